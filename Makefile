@@ -1,0 +1,32 @@
+# Newcomer commands: `make demo` (set up, then run the main job) and `make test`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= runs/demo
+
+.PHONY: setup demo demo-embedded test test-all bench clean
+
+$(BIN)/swarm: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first and pinned: anything else pulls a multi-GB CUDA build.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(BIN)/swarm
+
+setup: $(BIN)/swarm
+
+# The main job: a swarm exploring a small-preset map (embedded default: no router, no GPU).
+demo: setup
+	$(BIN)/swarm run --runtime $(or $(RUNTIME),embedded) --planner utility --agents 5 --preset small --difficulty 0.3 --seed 1 --out $(OUT)
+
+test: setup
+	$(BIN)/python -m pytest -q -m "not soak" --timeout=600
+
+bench: setup
+	$(BIN)/python bench/mapgen.py
+	$(BIN)/python bench/fusion.py
+	$(BIN)/python bench/embedded.py
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,238 @@
+"""The robots' minds: the four maps each robot keeps, built only from its own sensing and
+from what the radio delivered (paper Sec. 2 and 5), batched over ``n`` robots.
+
+The same class serves both runtimes: the embedded team loop holds one ``Minds`` for all N
+robots; an agent process holds one for its single robot.  Every per-robot computation is
+independent of the others in the batch, so both give bit-identical maps.
+
+Per tick, in this order (DESIGN.md "One clock"):
+1. :meth:`Minds.sense`      - own sensor patch -> self maps (O_s, E_s);
+2. :meth:`Minds.integrate`  - this tick's deliveries -> Algorithm 2 -> decode -> fusion;
+3. :meth:`Minds.view`       - what the controller may look at;
+4. :meth:`Minds.share`      - the outgoing share message (self maps only, encoded).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Sequence
+
+import numpy as np
+
+from sim.config import MindConfig
+
+from . import bitmaps
+from .codec import DecodeCache
+from .fusion import fuse_packed
+from .neighbours import choose_neighbours
+from .types import MapCodec, MindView, NeighbourSet, PeerMemory, SensorPatches, ShareMessage
+
+__all__ = ["Minds"]
+
+log = logging.getLogger(__name__)
+
+
+class Minds:
+    """Maps and radio memory of ``n`` robots.
+
+    ``self_obs``/``self_exp``/``fused_obs``/``fused_exp``: (n, H, Wq) uint64 packed maps.
+    ``peers``: what each robot last heard from each of the ``team_size`` robots.
+    ``rejected``: count of delivered messages dropped, per reason.
+    """
+
+    def __init__(
+        self,
+        ids: Sequence[int],
+        team_size: int,
+        shape: tuple[int, int],
+        cfg: MindConfig,
+        codec: MapCodec,
+        comm_range: float | None = None,
+    ) -> None:
+        self.ids = np.asarray(ids, dtype=np.int64)
+        if self.ids.ndim != 1 or self.ids.size == 0:
+            raise ValueError("a Minds batch needs at least one robot id")
+        if np.any(self.ids < 0) or np.any(self.ids >= team_size):
+            raise ValueError(f"robot ids {self.ids.tolist()} outside 0..{team_size - 1}")
+        self.team_size = int(team_size)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.cfg = cfg
+        self.codec = codec
+        self.comm_range = comm_range
+        n, (h, w) = self.ids.size, self.shape
+        wq = bitmaps.words_per_row(w)
+        self.self_obs = np.zeros((n, h, wq), dtype=np.uint64)
+        self.self_exp = np.zeros_like(self.self_obs)
+        self.fused_obs = np.zeros_like(self.self_obs)
+        self.fused_exp = np.zeros_like(self.self_obs)
+        self.peers = PeerMemory.empty(n, self.team_size)
+        self.rejected: Counter[str] = Counter()
+        self._cache = DecodeCache(codec, self.shape)
+        self._row = {int(r): i for i, r in enumerate(self.ids)}
+
+    @property
+    def n(self) -> int:
+        return int(self.ids.size)
+
+    # ------------------------------------------------------------------ sensing
+    def sense(self, patches: SensorPatches) -> None:
+        """Write each robot's sensed window into its self maps (O_s, E_s)."""
+        h, w = self.shape
+        p = patches.sensed.shape[-1]
+        for i in range(self.n):
+            r0, c0 = (int(v) for v in patches.origin[i])
+            ra, rb = max(r0, 0), min(r0 + p, h)
+            ca, cb = max(c0, 0), min(c0 + p, w)
+            if ra >= rb or ca >= cb:
+                continue
+            seen = patches.sensed[i, ra - r0 : rb - r0, ca - c0 : cb - c0]
+            obst = patches.obstacles[i, ra - r0 : rb - r0, ca - c0 : cb - c0]
+            bitmaps.assign_region(self.self_obs[i], ra, ca, obst, seen)
+            bitmaps.or_region(self.self_exp[i], ra, ca, seen)
+
+    # ------------------------------------------------------------------ radio in
+    def _reject(self, kind: str, detail: str) -> None:
+        if self.rejected[kind] == 0:
+            log.warning("dropping share message (%s): %s", kind, detail)
+        self.rejected[kind] += 1
+
+    def _usable(self, row: int, msg: ShareMessage) -> bool:
+        if not (0 <= msg.sender < self.team_size):
+            self._reject("bad_sender", f"sender {msg.sender} outside 0..{self.team_size - 1}")
+            return False
+        if msg.sender == self.ids[row]:
+            self._reject("own_message", f"robot {msg.sender} heard itself")
+            return False
+        if msg.codec != self.codec.name:
+            self._reject("wrong_codec", f"codec {msg.codec!r}, expected {self.codec.name!r}")
+            return False
+        for name in ("position", "velocity", "target"):
+            v = np.asarray(getattr(msg, name))
+            if v.shape != (2,) or not np.all(np.isfinite(v)):
+                self._reject("bad_state", f"{name} of robot {msg.sender} is not 2 finite numbers")
+                return False
+        return True
+
+    def _decode(self, msgs: list[ShareMessage]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Decode both self maps of ``msgs``; ok (k,) marks the ones that decoded."""
+        payloads = [m.obstacles for m in msgs] + [m.explored for m in msgs]
+        k = len(msgs)
+        try:
+            maps = self._cache.decode(payloads)
+            return maps[:k], maps[k:], np.ones(k, dtype=bool)
+        except ValueError:
+            pass
+        wq = bitmaps.words_per_row(self.shape[1])
+        obs = np.zeros((k, self.shape[0], wq), dtype=np.uint64)
+        exp = np.zeros_like(obs)
+        ok = np.zeros(k, dtype=bool)
+        for j, m in enumerate(msgs):
+            try:
+                pair = self._cache.decode([m.obstacles, m.explored])
+            except ValueError as exc:
+                self._reject("bad_payload", f"robot {m.sender}: {exc}")
+                continue
+            obs[j], exp[j], ok[j] = pair[0], pair[1], True
+        return obs, exp, ok
+
+    def integrate(self, tick: int, pos: np.ndarray, deliveries: Sequence[Sequence[ShareMessage]]) -> NeighbourSet:
+        """Algorithm 2 over this tick's deliveries, then the fusion of Sec. 5.
+
+        ``pos``: (n, 2) own positions; ``deliveries[i]``: messages delivered to batch row i
+        at this tick (any order: they are sorted by sender id).  Returns the neighbour set.
+        """
+        n, m_max = self.n, self.cfg.max_neighbours
+        self._cache.clear()
+        usable = [sorted((m for m in deliveries[i] if self._usable(i, m)), key=lambda m: m.sender) for i in range(n)]
+        # One message per sender: a duplicate (radio retransmission) keeps the newest tick.
+        usable = [list({m.sender: m for m in sorted(row, key=lambda m: m.tick)}.values()) for row in usable]
+        usable = [sorted(row, key=lambda m: m.sender) for row in usable]
+        k = max((len(row) for row in usable), default=0)
+        k = max(k, 1)
+        cand_ids = np.full((n, k), -1, dtype=np.int64)
+        cand_pos = np.zeros((n, k, 2))
+        cand_vel = np.zeros((n, k, 2))
+        cand_tgt = np.zeros((n, k, 2))
+        for i, row in enumerate(usable):
+            for j, msg in enumerate(row):
+                cand_ids[i, j] = msg.sender
+                cand_pos[i, j] = msg.position
+                cand_vel[i, j] = msg.velocity
+                cand_tgt[i, j] = msg.target
+                s = msg.sender
+                if msg.tick >= self.peers.last_tick[i, s]:
+                    self.peers.last_tick[i, s] = msg.tick
+                    self.peers.position[i, s] = msg.position
+                    self.peers.velocity[i, s] = msg.velocity
+                    self.peers.target[i, s] = msg.target
+        nbrs = choose_neighbours(
+            np.asarray(pos, dtype=np.float64), self.ids, cand_ids, cand_pos, cand_vel, cand_tgt,
+            m_max, self.shape, self.comm_range,
+        )
+        h, wq = self.shape[0], self.self_obs.shape[-1]
+        nbr_obs = np.zeros((n, m_max, h, wq), dtype=np.uint64)
+        nbr_exp = np.zeros_like(nbr_obs)
+        real = nbrs.real.copy()
+        chosen = [(i, j, usable[i][int(np.flatnonzero(cand_ids[i] == nbrs.ids[i, j])[0])])
+                  for i in range(n) for j in range(m_max) if real[i, j]]
+        if chosen:
+            obs, exp, ok = self._decode([c[2] for c in chosen])
+            for (i, j, _), o, e, good in zip(chosen, obs, exp, ok):
+                if good:
+                    nbr_obs[i, j], nbr_exp[i, j] = o, e
+                else:
+                    real[i, j] = False
+        self.fused_obs, self.fused_exp = fuse_packed(
+            self.self_obs, self.self_exp, self.fused_obs, self.fused_exp, nbr_obs, nbr_exp, real, self.cfg.trust
+        )
+        return nbrs
+
+    # ------------------------------------------------------------------ out
+    def view(self, tick: int, pos: np.ndarray, vel: np.ndarray, neighbours: NeighbourSet) -> MindView:
+        """What the controllers may see at this tick (no ground truth in it)."""
+        return MindView(
+            tick=int(tick), ids=self.ids, pos=np.asarray(pos, dtype=np.float64), vel=np.asarray(vel, dtype=np.float64),
+            shape=self.shape, fused_obs=self.fused_obs, fused_exp=self.fused_exp, self_obs=self.self_obs,
+            self_exp=self.self_exp, neighbours=neighbours, peers=self.peers,
+        )
+
+    def share(self, tick: int, pos: np.ndarray, vel: np.ndarray, targets: np.ndarray) -> list[ShareMessage]:
+        """One share message per robot: id, tick, state, target and the encoded self maps."""
+        n = self.n
+        payloads = self.codec.encode(np.concatenate([self.self_obs, self.self_exp]), self.shape)
+        return [
+            ShareMessage(
+                sender=int(self.ids[i]), tick=int(tick),
+                position=np.array(pos[i], dtype=np.float64), velocity=np.array(vel[i], dtype=np.float64),
+                target=np.array(targets[i], dtype=np.float64),
+                obstacles=payloads[i], explored=payloads[n + i], codec=self.codec.name,
+            )
+            for i in range(n)
+        ]
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Copies of every array the minds hold (for checkpoints and equivalence tests)."""
+        return {
+            "ids": self.ids.copy(), "self_obs": self.self_obs.copy(), "self_exp": self.self_exp.copy(),
+            "fused_obs": self.fused_obs.copy(), "fused_exp": self.fused_exp.copy(),
+            "peer_last_tick": self.peers.last_tick.copy(), "peer_position": self.peers.position.copy(),
+            "peer_velocity": self.peers.velocity.copy(), "peer_target": self.peers.target.copy(),
+        }
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore what :meth:`state_dict` returned; shapes must match this batch."""
+        for name in ("self_obs", "self_exp", "fused_obs", "fused_exp"):
+            arr = np.asarray(state[name], dtype=np.uint64)
+            if arr.shape != self.self_obs.shape:
+                raise ValueError(f"checkpoint {name} has shape {arr.shape}, expected {self.self_obs.shape}")
+            setattr(self, name, arr.copy())
+        if not np.array_equal(np.asarray(state["ids"]), self.ids):
+            raise ValueError(f"checkpoint is for robots {np.asarray(state['ids']).tolist()}, not {self.ids.tolist()}")
+        self.peers = PeerMemory(
+            last_tick=np.asarray(state["peer_last_tick"], dtype=np.int64).copy(),
+            position=np.asarray(state["peer_position"], dtype=np.float64).copy(),
+            velocity=np.asarray(state["peer_velocity"], dtype=np.float64).copy(),
+            target=np.asarray(state["peer_target"], dtype=np.float64).copy(),
+        )

@@ -1,0 +1,188 @@
+"""The embedded runtime: N robots' minds against the world in one process, batched.
+
+One tick (DESIGN.md "One clock"): the world senses -> every robot reads its inputs for tick k
+(state, sensor patch, radio deliveries due at k) -> every robot returns an acceleration and a
+share message -> the world integrates -> the radio schedules deliveries for k + 1 + latency.
+
+The team holds the ground truth (the world); the minds only get what a robot would.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from sim import kinematics, metrics, sensing
+from sim.config import Preset
+from sim.radio import RadioModel
+
+from . import bitmaps
+from .mind import Minds
+from .types import MapCodec, SensorPatches, ShareMessage
+
+__all__ = ["EmbeddedTeam", "Frame", "TickInputs", "run_seeds"]
+
+
+def run_seeds(seed: int) -> dict[str, np.random.SeedSequence]:
+    """The named random streams of a run, all derived from one seed (both runtimes)."""
+    root = np.random.SeedSequence(int(seed))
+    spawn, radio, world = root.spawn(3)
+    return {"spawn": spawn, "radio": radio, "world": world}
+
+
+@dataclass
+class Frame:
+    """A snapshot for the animation: what the team knew at one tick.
+
+    ``explored``: (H, W) bool collective fused exploration; ``pos``: (N, 2); ``targets``:
+    (N, 2); ``robot_maps``: the watched robot's (fused_obs, fused_exp, self_obs, self_exp).
+    """
+
+    tick: int
+    explored: np.ndarray
+    pos: np.ndarray
+    targets: np.ndarray
+    robot_maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+@dataclass
+class TickInputs:
+    """What robot row i reads at tick k (also what an agent process records per tick)."""
+
+    tick: int
+    pos: np.ndarray
+    vel: np.ndarray
+    patches: SensorPatches
+    deliveries: list[list[ShareMessage]]
+
+
+@dataclass
+class EmbeddedTeam:
+    """N robots exploring ``grid`` (H, W) bool, True = obstacle.
+
+    ``controller``: anything with ``reset(ids, seed)`` and ``act(view) -> (accel, targets)``
+    (see :class:`agents.planning.controller.HierarchicalController`).
+    ``codec``: how self maps travel on the radio.  ``watch``: robot whose maps are recorded
+    in frames.  ``frame_every``: ticks between frames (0: none).
+    """
+
+    grid: np.ndarray
+    preset: Preset
+    n_agents: int
+    controller: object
+    codec: MapCodec
+    seed: int = 0
+    frame_every: int = 0
+    watch: int = 0
+    on_inputs: Callable[[TickInputs], None] | None = None
+    frames: list[Frame] = field(default_factory=list, init=False)
+
+    def __post_init__(self) -> None:
+        if self.n_agents < 1:
+            raise ValueError(f"need at least one robot, got {self.n_agents}")
+        self.grid = np.asarray(self.grid, dtype=bool)
+        if self.grid.ndim != 2:
+            raise ValueError(f"grid must be 2-D, got shape {self.grid.shape}")
+        self.reset()
+
+    # ------------------------------------------------------------------ setup
+    def reset(self) -> None:
+        cfg = self.preset
+        streams = run_seeds(self.seed)
+        self.ids = np.arange(self.n_agents, dtype=np.int64)
+        self.forbidden = kinematics.forbidden_grid(self.grid, cfg.world.collision_radius)
+        pos = kinematics.spawn(self.n_agents, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
+                               forbidden=self.forbidden)
+        self.state = kinematics.RobotState.at_rest(pos)
+        self.radio = RadioModel(self.n_agents, cfg.radio, cfg.radio_range, streams["radio"])
+        self.minds = Minds(self.ids, self.n_agents, self.grid.shape, cfg.mind, self.codec, comm_range=None)
+        self.controller.reset(self.ids, int(self.seed))
+        self.targets = pos.copy()
+        self.tick = 0
+        self.recorder = metrics.EpisodeRecorder(self.n_agents, cfg.world.dt)
+        self.coverage = 0.0
+        self.frames = []
+
+    # ------------------------------------------------------------------ loop
+    def step(self) -> dict[str, float]:
+        """Advance one tick; returns this tick's record (coverage etc.)."""
+        cfg, k = self.preset, self.tick
+        pos, vel = self.state.pos.copy(), self.state.vel.copy()
+        origin, sensed, obstacles = sensing.sense(self.grid, pos, cfg.world.sensing_radius, cfg.world.line_of_sight)
+        patches = SensorPatches(origin, sensed, obstacles)
+        inbox = self._inbox(k)
+        if self.on_inputs is not None:
+            self.on_inputs(TickInputs(k, pos, vel, patches, inbox))
+        self.minds.sense(patches)
+        nbrs = self.minds.integrate(k, pos, inbox)
+        view = self.minds.view(k, pos, vel, nbrs)
+        accel, targets = self.controller.act(view)
+        self.targets = np.asarray(targets, dtype=np.float64)
+        messages = self.minds.share(k, pos, vel, self.targets)
+        # Setpoints travel as MAVLink float32 in the distributed runtime; rounding them here
+        # too makes both runtimes integrate identical commands (bit-for-bit equivalence).
+        accel = np.asarray(accel, dtype=np.float64).astype(np.float32).astype(np.float64)
+        result = kinematics.step(self.state, accel, self.grid, cfg.world, self.forbidden)
+        self.state = result.state
+        self._broadcast(k, messages, pos)
+        # Collective coverage = union of what the robots really sensed (their self maps).
+        # With the lossless codec it equals the paper's union of fused maps; with latents it
+        # does not count decoding artefacts as explored, and the sim process can compute it.
+        union = np.bitwise_or.reduce(self.minds.self_exp, axis=0)
+        self.coverage = float(bitmaps.popcount(union)) / self.grid.size
+        self.recorder.record(self.coverage, result.moved, result.obstacle_hit, result.robot_hit,
+                             bytes_sent=sum(m.payload_bytes() for m in messages))
+        if self.frame_every and k % self.frame_every == 0:
+            self._snapshot(bitmaps.unpack(union, self.grid.shape[1]))
+        self.tick += 1
+        return {"tick": k, "coverage": self.coverage}
+
+    def _broadcast(self, tick: int, messages: list[ShareMessage], pos: np.ndarray) -> None:
+        """Hand this tick's share messages to the radio (true positions at send time)."""
+        # The message itself rides along as a third, opaque payload: the radio only noises
+        # float vectors, so the header reaches the receiver unchanged.
+        self.radio.schedule(tick, [m.sender for m in messages], pos, [[m.obstacles, m.explored, m] for m in messages])
+
+    def _inbox(self, tick: int) -> list[list[ShareMessage]]:
+        """Messages delivered at ``tick``, per robot, with the radio's (noisy) payloads."""
+        due = self.radio.pop_due(tick)
+        inbox: list[list[ShareMessage]] = [[] for _ in self.ids]
+        for receiver, deliveries in due.items():
+            for d in deliveries:
+                inbox[receiver].append(replace(d.payloads[2], obstacles=d.payloads[0], explored=d.payloads[1]))
+        return inbox
+
+    def _snapshot(self, explored: np.ndarray) -> None:
+        w = self.grid.shape[1]
+        i = int(np.clip(self.watch, 0, self.n_agents - 1))
+        maps = tuple(bitmaps.unpack(getattr(self.minds, name)[i], w) for name in ("fused_obs", "fused_exp", "self_obs", "self_exp"))
+        self.frames.append(Frame(self.tick, explored, self.state.pos.copy(), self.targets.copy(), maps))
+
+    def done(self) -> bool:
+        ep = self.preset.episode
+        return self.tick >= ep.max_steps or self.coverage >= ep.stop_coverage
+
+    def run(self, max_steps: int | None = None, progress: Callable[[int, float], None] | None = None) -> dict:
+        """Run until the stop coverage or ``max_steps`` (default: the preset's limit)."""
+        limit = self.preset.episode.max_steps if max_steps is None else int(max_steps)
+        while self.tick < limit and self.coverage < self.preset.episode.stop_coverage:
+            rec = self.step()
+            if progress is not None:
+                progress(self.tick, rec["coverage"])
+        if self.frame_every:
+            self._snapshot(bitmaps.unpack(np.bitwise_or.reduce(self.minds.fused_exp, axis=0), self.grid.shape[1]))
+        return self.summary()
+
+    def summary(self) -> dict:
+        """The episode's metrics (JSON-serialisable), including map accuracy."""
+        w = self.grid.shape[1]
+        obs = bitmaps.unpack(np.bitwise_or.reduce(self.minds.fused_obs, axis=0), w)
+        exp = bitmaps.unpack(np.bitwise_or.reduce(self.minds.fused_exp, axis=0), w)
+        self_exp = bitmaps.unpack(self.minds.self_exp, w)
+        out = self.recorder.summary(ground=self.grid, obstacles=obs, explored=exp, self_exp=self_exp)
+        out["rejected_messages"] = int(sum(self.minds.rejected.values()))
+        out["radio"] = self.radio.totals()
+        out["rejected_commands"] = int(self.state.rejected_commands.sum())
+        return out

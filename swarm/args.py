@@ -1,0 +1,99 @@
+"""Argument types shared by the subcommands: each rejects bad input with a one-line message."""
+
+from __future__ import annotations
+
+import argparse
+
+from sim.config import PRESETS
+
+__all__ = ["preset_name", "difficulty", "positive_int", "nonneg_int", "int_list", "float_list", "probability", "add_scenario_args"]
+
+
+def preset_name(text: str) -> str:
+    if text not in PRESETS:
+        raise argparse.ArgumentTypeError(f"unknown preset {text!r} (known: {', '.join(sorted(PRESETS))})")
+    return text
+
+
+def difficulty(text: str) -> float:
+    try:
+        d = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"difficulty must be a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= d <= 1.0:
+        raise argparse.ArgumentTypeError(f"difficulty must be in [0, 1], got {d}")
+    return d
+
+
+def probability(text: str) -> float:
+    try:
+        p = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text!r}") from None
+    if not 0.0 <= p <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {p}")
+    return p
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer (>= 1), got {v}")
+    return v
+
+
+def nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
+
+
+def int_list(text: str) -> list[int]:
+    """``"1,5,10"`` -> [1, 5, 10] (each >= 1)."""
+    return [positive_int(t.strip()) for t in text.split(",") if t.strip()] or _empty(text)
+
+
+def float_list(text: str) -> list[float]:
+    """``"0.1,0.2"`` -> [0.1, 0.2] (each finite and >= 0)."""
+    out = []
+    for t in text.split(","):
+        t = t.strip()
+        if not t:
+            continue
+        try:
+            v = float(t)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {t!r}") from None
+        if not (v == v and v >= 0 and v != float("inf")):
+            raise argparse.ArgumentTypeError(f"expected finite non-negative numbers, got {t!r}")
+        out.append(v)
+    return out or _empty(text)
+
+
+def difficulty_list(text: str) -> list[float]:
+    return [difficulty(t.strip()) for t in text.split(",") if t.strip()] or _empty(text)
+
+
+def _empty(text: str):
+    raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    """Options every run-like command shares: preset, map, seed, radio."""
+    p.add_argument("--preset", type=preset_name, default="small", help="paper (512x512) or small (256x256)")
+    p.add_argument("--difficulty", type=difficulty, default=0.3, help="map difficulty d in [0, 1] (Algorithm 1)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="run seed: map, spawns, radio and planners derive from it")
+    p.add_argument("--map", default=None, help="run on this occupancy grid instead (PNG, dark = obstacle, or .npy of booleans)")
+    p.add_argument("--unfamiliar", default=None, metavar="KIND", help="run on a handcrafted unfamiliar map of this kind (or 'random')")
+    p.add_argument("--loss", type=probability, default=0.0, help="radio loss probability per message and link")
+    p.add_argument("--latency", type=nonneg_int, default=0, help="radio latency (ticks)")
+    p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma on latent payloads")
+    p.add_argument("--trust", type=probability, default=None, help="fusion trust beta (default: the preset's 0.8)")
+    p.add_argument("--line-of-sight", action="store_true", help="ray-cast sensing instead of the paper's disk")

@@ -1,0 +1,70 @@
+"""The ``swarm`` command line.
+
+Each subcommand lives in its own ``swarm/cmd_<name>.py`` module exposing
+``register(subparsers) -> None``, which adds its parser and sets ``func`` to a callable
+``func(args) -> int``.  Errors the user can fix (bad arguments, unreadable files) raise
+:class:`UsageError` and end as one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+__all__ = ["main", "UsageError", "COMMAND_MODULES"]
+
+COMMAND_MODULES = [
+    "swarm.cmd_mapgen",
+    "swarm.cmd_run",
+    "swarm.cmd_eval",
+    "swarm.cmd_train",
+    "swarm.cmd_nodes",
+    "swarm.cmd_faults",
+    "swarm.cmd_telemetry",
+    "swarm.cmd_compose",
+    "swarm.cmd_keys",
+]
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for; printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (no usage dump), exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="swarm", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # subcommand not built (yet) in this checkout
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"swarm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,262 @@
+"""``swarm eval``: the paper's evaluation protocol, the same seeds for every planner.
+
+- ``swarm eval grid``: Tables 3-4 (time and summed distance to 80 %, mean and std over
+  seeded episodes) for N x d, per planner, with Fig. 10-12 style plots.
+- ``swarm eval noise``: Fig. 16 (final map accuracy over trust beta x noise sigma).
+- ``swarm eval unfamiliar``: Sec. 7.2 (handcrafted maps), per planner.
+
+Episode e of a cell uses run seed ``--seed + e``: the map, the spawns and the radio draws
+depend only on it, so every planner meets the same worlds.  Episodes run in parallel worker
+processes (``--workers``); results are simulated times, never wall clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .args import difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name
+from .scenario import CODECS, PLANNERS, Scenario
+
+__all__ = ["register", "run_episode", "aggregate"]
+
+
+def _planner_list(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in PLANNERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown planner(s) {bad or text!r} (known: {', '.join(PLANNERS)})")
+    return names
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluation sweeps (paper Tables 3-5)", description=__doc__)
+    esub = p.add_subparsers(dest="eval_command", required=True, metavar="SWEEP")
+
+    def common(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--preset", type=preset_name, default="small")
+        q.add_argument("--episodes", type=positive_int, default=10, help="seeded episodes per cell")
+        q.add_argument("--seed", type=nonneg_int, default=0, help="first episode's run seed")
+        q.add_argument("--max-steps", type=positive_int, default=None, help="tick limit (default: the preset's 9000)")
+        q.add_argument("--workers", type=positive_int, default=max(1, min(2, os.cpu_count() or 1)))
+        q.add_argument("--codec", choices=CODECS, default="lossless")
+        q.add_argument("--out", required=True)
+
+    g = esub.add_parser("grid", help="time and distance to 80 %% over N x d (Tables 3-4)")
+    g.add_argument("--planner", type=_planner_list, default=["frontier", "utility"], help="comma-separated planners")
+    g.add_argument("--agents", type=int_list, default=[1, 5, 10, 15, 20])
+    g.add_argument("--difficulty", type=difficulty_list, default=[0.1, 0.2, 0.3, 0.4])
+    common(g)
+    g.set_defaults(func=main_grid)
+
+    n = esub.add_parser("noise", help="final map accuracy over beta x sigma (Fig. 16)")
+    n.add_argument("--planner", type=_planner_list, default=["utility"])
+    n.add_argument("--beta", type=float_list, default=[0.1, 0.3, 0.5, 0.7, 0.9])
+    n.add_argument("--sigma", type=float_list, default=[0.0, 0.001, 0.002, 0.003, 0.004])
+    n.add_argument("--agents", type=positive_int, default=10)
+    n.add_argument("--difficulty", type=difficulty_list, default=[0.35])
+    common(n)
+    n.set_defaults(func=main_noise, codec="latent")
+
+    u = esub.add_parser("unfamiliar", help="handcrafted unfamiliar maps (Sec. 7.2)")
+    u.add_argument("--planner", type=_planner_list, default=["frontier", "utility"])
+    u.add_argument("--agents", type=int_list, default=[10])
+    common(u)
+    u.set_defaults(func=main_unfamiliar)
+
+
+def run_episode(sc_dict: dict) -> dict:
+    """Run one scenario (given as :meth:`Scenario.to_dict`) and return its metrics + curve."""
+    from .cmd_run import run_embedded
+
+    sc = Scenario.from_dict(sc_dict)
+    team, metrics = run_embedded(sc, progress=False)
+    metrics["curve"] = [round(float(c), 5) for c in team.recorder.curve]
+    metrics["scenario"] = sc_dict
+    return metrics
+
+
+def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[dict] = []
+    with open(out / "episodes.jsonl", "w") as log, tqdm(total=len(scenarios), desc=desc, unit="episode") as bar:
+        if workers <= 1:
+            it = map(run_episode, (s.to_dict() for s in scenarios))
+            pool = None
+        else:
+            pool = ProcessPoolExecutor(max_workers=workers)
+            it = pool.map(run_episode, [s.to_dict() for s in scenarios])
+        try:
+            for r in it:
+                results.append(r)
+                log.write(json.dumps({k: v for k, v in r.items() if k != "curve"}, default=float) + "\n")
+                log.flush()
+                bar.update(1)
+                t = r.get("t80_s")
+                bar.set_postfix_str(f"last T80 {t:.0f}s" if t is not None else "last: limit")
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
+    return results
+
+
+def episode_time(m: dict) -> float:
+    """Time to 80 % in simulated seconds, or the time limit when never reached (Table 3)."""
+    return float(m["t80_s"]) if m.get("t80_s") is not None else float(m["steps"]) * 0.1
+
+
+def aggregate(results: list[dict], keys: tuple[str, ...]) -> dict[tuple, dict[str, float]]:
+    """Mean and std of time, distance and other metrics per cell named by ``keys``."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in results:
+        sc = r["scenario"]
+        cells.setdefault(tuple(sc[k] if k in sc else sc["radio"][k] for k in keys), []).append(r)
+    table = {}
+    for key, rs in cells.items():
+        times = np.array([episode_time(r) for r in rs])
+        dist = np.array([r["distance_px"] for r in rs])
+        acc = np.array([r["accuracy"] for r in rs])
+        table[key] = {
+            "episodes": len(rs), "time_mean": float(times.mean()), "time_std": float(times.std()),
+            "distance_mean": float(dist.mean()), "distance_std": float(dist.std()),
+            "reached": int(sum(r.get("t80_s") is not None for r in rs)),
+            "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std()),
+            "collisions_mean": float(np.mean([r["collisions"] for r in rs])),
+            "curve_area_mean": float(np.mean([r.get("curve_area", 0.0) for r in rs])),
+            "overlap_mean": float(np.mean([r.get("overlap_ratio", 0.0) for r in rs])),
+            "bytes_per_robot_s_mean": float(np.mean([r["bytes_sent_per_robot_s"] for r in rs])),
+        }
+    return table
+
+
+def _markdown_table(title: str, rows: list, cols: list, cell) -> str:
+    head = f"| N / d | " + " | ".join(f"{c:.2f}" for c in cols) + " |"
+    sep = "|" + "---|" * (len(cols) + 1)
+    body = [f"| {r} | " + " | ".join(cell(r, c) for c in cols) + " |" for r in rows]
+    return "\n".join([f"**{title}**", "", head, sep, *body, ""])
+
+
+def _scenarios(args, planner: str, cells) -> list[Scenario]:
+    from sim.config import get_preset
+
+    preset = get_preset(args.preset)
+    if args.max_steps is not None:
+        preset = preset.with_overrides(episode={"max_steps": args.max_steps})
+    out = []
+    for extra in cells:
+        for e in range(args.episodes):
+            base = Scenario(preset=preset, difficulty=0.3, seed=args.seed + e, n_agents=1, planner=planner, codec=args.codec)
+            out.append(extra(base))
+    return out
+
+
+def main_grid(args: argparse.Namespace) -> int:
+    from .plots import plot_curves, plot_grid_tables
+
+    out = Path(args.out)
+    md = [f"# Exploration grid: preset `{args.preset}`, {args.episodes} episodes per cell, seeds {args.seed}..{args.seed + args.episodes - 1}", ""]
+    summary = {}
+    for planner in args.planner:
+        cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
+        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"eval {planner}")
+        table = aggregate(results, ("n_agents", "difficulty"))
+        summary[planner] = {f"{n},{d}": v for (n, d), v in table.items()}
+        with open(out / planner / "table.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["planner", "N", "d", "episodes", "reached_80", "time_mean_s", "time_std_s", "distance_mean_px", "distance_std_px",
+                        "collisions_mean", "accuracy_mean", "curve_area_mean", "overlap_mean", "bytes_per_robot_s_mean"])
+            for (n, d), v in sorted(table.items()):
+                w.writerow([planner, n, d, v["episodes"], v["reached"], f"{v['time_mean']:.2f}", f"{v['time_std']:.2f}",
+                            f"{v['distance_mean']:.1f}", f"{v['distance_std']:.1f}", f"{v['collisions_mean']:.2f}",
+                            f"{v['accuracy_mean']:.4f}", f"{v['curve_area_mean']:.4f}", f"{v['overlap_mean']:.3f}",
+                            f"{v['bytes_per_robot_s_mean']:.0f}"])
+        md.append(f"## {planner}\n")
+        md.append(_markdown_table("Average time (s) to 80 % (limit counts as the time limit)", args.agents, args.difficulty,
+                                  lambda n, d: f"{table[(n, d)]['time_mean']:.2f} ± {table[(n, d)]['time_std']:.2f}"))
+        md.append(_markdown_table("Average summed distance (px)", args.agents, args.difficulty,
+                                  lambda n, d: f"{table[(n, d)]['distance_mean']:.0f} ± {table[(n, d)]['distance_std']:.0f}"))
+        md.append(_markdown_table("Episodes reaching 80 %", args.agents, args.difficulty,
+                                  lambda n, d: f"{table[(n, d)]['reached']}/{table[(n, d)]['episodes']}"))
+        plot_grid_tables(table, args.agents, args.difficulty, out / planner, planner)
+        by_n: dict[int, list] = {}
+        for r in results:
+            by_n.setdefault(r["scenario"]["n_agents"], []).append(r["curve"])
+        plot_curves({f"N={n}": _mean_curve(c) for n, c in sorted(by_n.items())}, 0.1, out / planner / "coverage_curves.png", f"{planner}: mean coverage")
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print("\n".join(md))
+    print(f"-> {out / 'results.md'}")
+    return 0
+
+
+def _mean_curve(curves: list[list[float]]) -> np.ndarray:
+    """Mean of coverage curves of different lengths (each held at its last value)."""
+    t = max(len(c) for c in curves)
+    arr = np.array([np.pad(np.asarray(c, float), (0, t - len(c)), mode="edge") for c in curves])
+    return arr.mean(0)
+
+
+def main_noise(args: argparse.Namespace) -> int:
+    from .plots import plt
+
+    out = Path(args.out)
+    cells = [lambda s, b=b, sg=sg, d=d: replace(s, n_agents=args.agents, difficulty=d,
+                                                 preset=s.preset.with_overrides(mind={"trust": b}, radio={"noise_sigma": sg}))
+             for b in args.beta for sg in args.sigma for d in args.difficulty]
+    md = [f"# Noise test: accuracy over beta x sigma, N={args.agents}, d={args.difficulty}, codec {args.codec}, {args.episodes} episodes", ""]
+    for planner in args.planner:
+        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"noise {planner}")
+        acc = {}
+        for r in results:
+            key = (r["scenario"]["trust"], r["scenario"]["radio"]["noise_sigma"])
+            acc.setdefault(key, []).append(r["accuracy"])
+        grid = np.array([[np.mean(acc[(b, s)]) for s in args.sigma] for b in args.beta])
+        with open(out / planner / "accuracy.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["beta"] + [f"sigma={s:g}" for s in args.sigma])
+            for b, row in zip(args.beta, grid):
+                w.writerow([b] + [f"{v:.5f}" for v in row])
+        md.append(f"## {planner}\n\n| beta / sigma | " + " | ".join(f"{s:g}" for s in args.sigma) + " |")
+        md.append("|" + "---|" * (len(args.sigma) + 1))
+        for b, row in zip(args.beta, grid):
+            md.append(f"| {b:g} | " + " | ".join(f"{100 * v:.2f} %" for v in row) + " |")
+        md.append("")
+        if len(args.beta) >= 2 and len(args.sigma) >= 2:
+            fig, ax = plt.subplots(figsize=(5, 4), dpi=110)
+            cs = ax.contourf(args.sigma, args.beta, 100 * grid, levels=12, cmap="viridis")
+            fig.colorbar(cs, ax=ax, label="accuracy (%)")
+            ax.set_xlabel("noise sigma")
+            ax.set_ylabel("trust beta")
+            ax.set_title(f"Final map accuracy ({planner})")
+            fig.tight_layout()
+            fig.savefig(out / planner / "accuracy_contour.png")
+            plt.close(fig)
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+def main_unfamiliar(args: argparse.Namespace) -> int:
+    from sim.unfamiliar import UNFAMILIAR_KINDS
+
+    out = Path(args.out)
+    cells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.agents for k in UNFAMILIAR_KINDS]
+    md = [f"# Unfamiliar maps: preset `{args.preset}`, {args.episodes} episodes per kind", ""]
+    for planner in args.planner:
+        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"unfamiliar {planner}")
+        table = aggregate(results, ("n_agents", "unfamiliar"))
+        md.append(f"## {planner}\n\n| N | map kind | time to 80 % (s) | distance (px) | reached |\n|---|---|---|---|---|")
+        for (n, k), v in sorted(table.items()):
+            md.append(f"| {n} | {k} | {v['time_mean']:.1f} ± {v['time_std']:.1f} | {v['distance_mean']:.0f} | {v['reached']}/{v['episodes']} |")
+        md.append("")
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0

@@ -1,0 +1,58 @@
+"""``swarm train <what>``: training commands for the learned parts.
+
+``swarm train autoencoder --preset small|paper [--epochs E] [--batch B] [--resume] --out PATH``
+
+Each trainer is one ``register_<what>(train_subparsers)`` function listed in
+:data:`TRAINERS`; add another (``navigation``, ``exploration``) by writing its function and
+appending it there.  Torch is imported only when a command runs, so ``swarm --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Callable
+
+from .cli import UsageError
+
+__all__ = ["register", "register_autoencoder", "TRAINERS"]
+
+
+def _run_autoencoder(args: argparse.Namespace) -> int:
+    from policies.train_autoencoder import args_from_namespace, train
+
+    try:
+        targs = args_from_namespace(args)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        meta = train(targs, log=lambda s: print(s, flush=True))
+    except (FileNotFoundError, ValueError) as exc:  # --resume without / with a foreign checkpoint
+        raise UsageError(str(exc).splitlines()[0]) from None
+    full = meta["metrics"].get("full", {})
+    if full:
+        print(f"held-out full maps: pixel accuracy {full['pixel_accuracy']:.4f}, obstacle IoU {full['iou']:.4f}")
+    return 0
+
+
+def register_autoencoder(train_sub: argparse._SubParsersAction) -> None:
+    """``swarm train autoencoder`` (flags: :func:`policies.train_autoencoder.add_arguments`)."""
+    from policies.train_autoencoder import add_arguments  # argparse only, no torch
+
+    p = train_sub.add_parser(
+        "autoencoder",
+        help="train the map autoencoder (paper Sec. 4)",
+        description="Train the map autoencoder on generated and partial self maps; writes PATH and PATH.json.",
+    )
+    add_arguments(p)
+    p.set_defaults(func=_run_autoencoder)
+
+
+TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder]
+"""One registration function per ``swarm train`` subcommand."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train", help="train a learned part (autoencoder, ...)", description=__doc__.splitlines()[0])
+    train_sub = parser.add_subparsers(dest="train_target", required=True, metavar="WHAT")
+    for fn in TRAINERS:
+        fn(train_sub)

@@ -1,0 +1,146 @@
+"""One place that turns command-line choices into a runnable scenario: the preset with its
+overrides, the ground map, the codec and the controller.  Both runtimes and every command
+(run, eval, the nodes) build their scenario here, so the same flags mean the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.config import Preset, get_preset
+
+__all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS"]
+
+PLANNERS = ("frontier", "utility", "learned")
+CODECS = ("lossless", "latent")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything that defines a run except the runtime: same scenario, same result."""
+
+    preset: Preset
+    difficulty: float
+    seed: int
+    n_agents: int
+    planner: str = "utility"
+    codec: str = "lossless"
+    map_path: str | None = None
+    unfamiliar: str | None = None
+
+    def to_dict(self) -> dict:
+        p = self.preset
+        return {
+            "preset": p.name, "difficulty": self.difficulty, "seed": self.seed, "n_agents": self.n_agents,
+            "planner": self.planner, "codec": self.codec, "map_path": self.map_path, "unfamiliar": self.unfamiliar,
+            "radio": {"loss": p.radio.loss, "latency_ticks": p.radio.latency_ticks, "noise_sigma": p.radio.noise_sigma},
+            "trust": p.mind.trust, "line_of_sight": p.world.line_of_sight, "max_steps": p.episode.max_steps,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Scenario":
+        preset = get_preset(d["preset"]).with_overrides(
+            radio={"loss": d["radio"]["loss"], "latency_ticks": d["radio"]["latency_ticks"], "noise_sigma": d["radio"]["noise_sigma"]},
+            mind={"trust": d["trust"]},
+            world={"line_of_sight": d["line_of_sight"]},
+            episode={"max_steps": d["max_steps"]},
+        )
+        return cls(preset, d["difficulty"], d["seed"], d["n_agents"], d["planner"], d["codec"], d["map_path"], d["unfamiliar"])
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """Build a scenario from the options of :func:`swarm.args.add_scenario_args` and run flags."""
+    from .cli import UsageError
+
+    preset = get_preset(args.preset)
+    overrides: dict[str, dict] = {
+        "radio": {"loss": args.loss, "latency_ticks": args.latency, "noise_sigma": float(args.noise)},
+        "world": {"line_of_sight": bool(args.line_of_sight)},
+    }
+    if not np.isfinite(args.noise) or args.noise < 0:
+        raise UsageError(f"--noise must be a finite sigma >= 0, got {args.noise}")
+    if args.trust is not None:
+        overrides["mind"] = {"trust": args.trust}
+    if getattr(args, "max_steps", None) is not None:
+        overrides["episode"] = {"max_steps": args.max_steps}
+    if args.map and args.unfamiliar:
+        raise UsageError("--map and --unfamiliar are exclusive: choose one map source")
+    return Scenario(
+        preset=preset.with_overrides(**overrides), difficulty=args.difficulty, seed=args.seed,
+        n_agents=getattr(args, "agents", 1), planner=getattr(args, "planner", "utility"),
+        codec=getattr(args, "codec", "lossless"), map_path=args.map, unfamiliar=args.unfamiliar,
+    )
+
+
+def build_grid(sc: Scenario) -> np.ndarray:
+    """The ground map (H, W) bool of a scenario: a user's file, an unfamiliar map, or Alg. 1."""
+    from agents.team import run_seeds
+
+    rng = np.random.default_rng(run_seeds(sc.seed)["world"])
+    size = sc.preset.world.size
+    clearing = sc.preset.world.clearing_radius
+    if sc.map_path:
+        from .cli import UsageError
+        from .mapio import MapFileError, load_grid
+
+        try:
+            return load_grid(sc.map_path)
+        except MapFileError as exc:
+            raise UsageError(str(exc)) from None
+    if sc.unfamiliar:
+        from sim import unfamiliar
+
+        if sc.unfamiliar == "random":
+            return unfamiliar.random_unfamiliar_map(size, rng, clearing_radius=clearing)
+        if sc.unfamiliar not in unfamiliar.UNFAMILIAR_KINDS:
+            from .cli import UsageError
+
+            raise UsageError(f"unknown unfamiliar map kind {sc.unfamiliar!r} (known: random, {', '.join(unfamiliar.UNFAMILIAR_KINDS)})")
+        return unfamiliar.unfamiliar_map(sc.unfamiliar, size, rng, clearing_radius=clearing)
+    from sim.mapgen import generate_map
+
+    return generate_map(size, sc.difficulty, rng, clearing_radius=clearing)
+
+
+def make_codec(sc: Scenario):
+    """The map codec of a scenario; ``latent`` needs the preset's trained autoencoder."""
+    from .cli import UsageError
+
+    if sc.codec == "lossless":
+        from agents.codec import LosslessCodec
+
+        return LosslessCodec()
+    if sc.codec == "latent":
+        try:
+            from policies.latent_codec import LatentCodec, load_autoencoder
+        except ImportError as exc:
+            raise UsageError(f"the latent codec is not available in this checkout ({exc})") from None
+        try:
+            model = load_autoencoder(sc.preset.name)
+        except (FileNotFoundError, ValueError) as exc:
+            raise UsageError(str(exc)) from None
+        return LatentCodec(model)
+    raise UsageError(f"unknown codec {sc.codec!r} (known: {', '.join(CODECS)})")
+
+
+def make_controller(sc: Scenario):
+    """The controller of a scenario's planner (classical, or the learned policy's files)."""
+    from .cli import UsageError
+
+    if sc.planner in ("frontier", "utility"):
+        from agents.planning.controller import make_controller as make_classical
+
+        return make_classical(sc.planner, sc.preset.world, sc.preset.episode)
+    if sc.planner == "learned":
+        try:
+            from policies.controllers import load_learned_controller
+        except ImportError as exc:
+            raise UsageError(f"the learned planner is not available in this checkout ({exc})") from None
+        try:
+            return load_learned_controller(sc.preset)
+        except (FileNotFoundError, ValueError) as exc:
+            raise UsageError(str(exc)) from None
+    raise UsageError(f"unknown planner {sc.planner!r} (known: {', '.join(PLANNERS)})")
