@@ -130,7 +130,8 @@ def _check_inputs(
         if named[name].shape != base:
             raise ValueError(f"{name} has shape {named[name].shape}, expected {base} like self_obs")
     if nbr_obs.ndim != 4 or nbr_obs.shape[0] != base[0] or nbr_obs.shape[2:] != base[1:]:
-        raise ValueError(f"nbr_obs must have shape (n, M, {base[1]}, {base[2]}) with n={base[0]}, got {nbr_obs.shape}")
+        want = f"({base[0]}, M, {base[1]}, {base[2]})"
+        raise ValueError(f"nbr_obs must have shape {want}, got {nbr_obs.shape}")
     if nbr_exp.shape != nbr_obs.shape:
         raise ValueError(f"nbr_exp has shape {nbr_exp.shape}, expected {nbr_obs.shape} like nbr_obs")
     n, m = nbr_obs.shape[:2]

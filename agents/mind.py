@@ -148,8 +148,40 @@ class Minds:
         # One message per sender: a duplicate (radio retransmission) keeps the newest tick.
         usable = [list({m.sender: m for m in sorted(row, key=lambda m: m.tick)}.values()) for row in usable]
         usable = [sorted(row, key=lambda m: m.sender) for row in usable]
-        k = max((len(row) for row in usable), default=0)
-        k = max(k, 1)
+        # Choose, decode the chosen; a neighbour whose maps do not decode is dropped and the
+        # choice is made again without it (decoding only the chosen keeps latents cheap).
+        while True:
+            nbrs = self._choose(pos, usable)
+            chosen = [(i, j, next(m for m in usable[i] if m.sender == nbrs.ids[i, j]))
+                      for i in range(n) for j in range(m_max) if nbrs.ids[i, j] >= 0]
+            obs, exp, ok = self._decode([c[2] for c in chosen]) if chosen else (None, None, np.ones(0, bool))
+            if ok.all():
+                break
+            bad = {id(c[2]) for c, good in zip(chosen, ok) if not good}
+            usable = [[m for m in row if id(m) not in bad] for row in usable]
+        for i, row in enumerate(usable):
+            for msg in row:
+                s = msg.sender
+                if msg.tick >= self.peers.last_tick[i, s]:
+                    self.peers.last_tick[i, s] = msg.tick
+                    self.peers.position[i, s] = msg.position
+                    self.peers.velocity[i, s] = msg.velocity
+                    self.peers.target[i, s] = msg.target
+        h, wq = self.shape[0], self.self_obs.shape[-1]
+        nbr_obs = np.zeros((n, m_max, h, wq), dtype=np.uint64)
+        nbr_exp = np.zeros_like(nbr_obs)
+        for (i, j, _), o, e in zip(chosen, obs if chosen else [], exp if chosen else []):
+            nbr_obs[i, j], nbr_exp[i, j] = o, e
+        real = nbrs.real
+        self.fused_obs, self.fused_exp = fuse_packed(
+            self.self_obs, self.self_exp, self.fused_obs, self.fused_exp, nbr_obs, nbr_exp, real, self.cfg.trust
+        )
+        return nbrs
+
+    def _choose(self, pos: np.ndarray, usable: list[list[ShareMessage]]) -> NeighbourSet:
+        """Algorithm 2 over the usable messages of each batch row."""
+        n = self.n
+        k = max(1, max((len(row) for row in usable), default=0))
         cand_ids = np.full((n, k), -1, dtype=np.int64)
         cand_pos = np.zeros((n, k, 2))
         cand_vel = np.zeros((n, k, 2))
@@ -160,33 +192,10 @@ class Minds:
                 cand_pos[i, j] = msg.position
                 cand_vel[i, j] = msg.velocity
                 cand_tgt[i, j] = msg.target
-                s = msg.sender
-                if msg.tick >= self.peers.last_tick[i, s]:
-                    self.peers.last_tick[i, s] = msg.tick
-                    self.peers.position[i, s] = msg.position
-                    self.peers.velocity[i, s] = msg.velocity
-                    self.peers.target[i, s] = msg.target
-        nbrs = choose_neighbours(
+        return choose_neighbours(
             np.asarray(pos, dtype=np.float64), self.ids, cand_ids, cand_pos, cand_vel, cand_tgt,
-            m_max, self.shape, self.comm_range,
+            self.cfg.max_neighbours, self.shape, self.comm_range,
         )
-        h, wq = self.shape[0], self.self_obs.shape[-1]
-        nbr_obs = np.zeros((n, m_max, h, wq), dtype=np.uint64)
-        nbr_exp = np.zeros_like(nbr_obs)
-        real = nbrs.real.copy()
-        chosen = [(i, j, usable[i][int(np.flatnonzero(cand_ids[i] == nbrs.ids[i, j])[0])])
-                  for i in range(n) for j in range(m_max) if real[i, j]]
-        if chosen:
-            obs, exp, ok = self._decode([c[2] for c in chosen])
-            for (i, j, _), o, e, good in zip(chosen, obs, exp, ok):
-                if good:
-                    nbr_obs[i, j], nbr_exp[i, j] = o, e
-                else:
-                    real[i, j] = False
-        self.fused_obs, self.fused_exp = fuse_packed(
-            self.self_obs, self.self_exp, self.fused_obs, self.fused_exp, nbr_obs, nbr_exp, real, self.cfg.trust
-        )
-        return nbrs
 
     # ------------------------------------------------------------------ out
     def view(self, tick: int, pos: np.ndarray, vel: np.ndarray, neighbours: NeighbourSet) -> MindView:

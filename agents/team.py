@@ -101,7 +101,7 @@ class EmbeddedTeam:
         self.controller.reset(self.ids, int(self.seed))
         self.targets = pos.copy()
         self.tick = 0
-        self.recorder = metrics.EpisodeRecorder(self.n_agents, cfg.world.dt)
+        self.recorder = metrics.EpisodeRecorder(self.n_agents, cfg.world.dt, horizon_s=cfg.episode.max_steps * cfg.world.dt)
         self.coverage = 0.0
         self.frames = []
 

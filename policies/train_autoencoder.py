@@ -96,6 +96,9 @@ class TrainArgs:
     """Show tqdm progress bars."""
     time_limit_min: float = 0.0
     """Stop cleanly after the epoch during which this many minutes passed (0: no limit)."""
+    stop_after: int = 0
+    """Stop after this epoch (0: run to ``epochs``), as an interruption would: the lr schedule
+    still spans ``epochs``, so ``--resume`` continues the same run."""
     config: AutoencoderConfig | None = field(default=None, repr=False)
     """Override of the preset's autoencoder config (tests use a tiny one)."""
 
@@ -251,6 +254,7 @@ def train(
         rec: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "lr": _lr_at(args, (epoch + 1) * steps, total), "seconds": time.time() - e_t0}
         last = epoch + 1 == args.epochs
         out_of_time = args.time_limit_min > 0 and (time.time() - run_t0) / 60 >= args.time_limit_min
+        out_of_time = out_of_time or (args.stop_after > 0 and epoch + 1 >= args.stop_after)
         if last or out_of_time or (args.eval_every > 0 and (epoch + 1) % args.eval_every == 0):
             metrics = evaluate(model, sets)
             rec["test"] = metrics
@@ -273,7 +277,7 @@ def train(
             ckpt,
         )
         if out_of_time and not last:
-            log(f"time limit of {args.time_limit_min} min reached after epoch {epoch + 1}")
+            log(f"stopping after epoch {epoch + 1} of {args.epochs} (time limit / stop_after); --resume continues")
             epoch += 1
             break
     else:
@@ -345,6 +349,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default=None, help="map cache folder (default ~/.cache/swarm-explore)")
     p.add_argument("--eval-every", type=int, default=d.eval_every, help="epochs between held-out evaluations")
     p.add_argument("--time-limit-min", type=float, default=0.0, help="stop after the epoch that passes this many minutes")
+    p.add_argument("--stop-after", type=int, default=0, help="stop after this epoch (resumable; 0: run all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, help="weights file to write (metadata: <out>.json)")
 
@@ -365,7 +370,7 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         out=ns.out, preset=ns.preset, epochs=ns.epochs, batch=ns.batch, lr=ns.lr, seed=ns.seed,
         data_seed=ns.data_seed, maps=ns.maps, full_share=ns.full_share, threads=ns.threads,
         resume=ns.resume, checkpoint_dir=ns.checkpoint_dir, cache_dir=ns.cache_dir,
-        eval_every=ns.eval_every, time_limit_min=ns.time_limit_min, progress=not ns.no_progress,
+        eval_every=ns.eval_every, time_limit_min=ns.time_limit_min, stop_after=ns.stop_after, progress=not ns.no_progress,
     )
 
 

@@ -132,7 +132,8 @@ def test_batch_matches_per_robot_oracle(seed):
     assert ns.ids.shape == (n, M) and ns.ids.dtype == np.int64
     assert ns.position.shape == ns.velocity.shape == ns.target.shape == (n, M, 2)
     for i in range(n):
-        rows = _oracle(own_pos[i], own_ids[i], cand_ids[i], cand_pos[i], cand_vel[i], cand_tgt[i], M, shape, comm_range)
+        cand = (cand_ids[i], cand_pos[i], cand_vel[i], cand_tgt[i])
+        rows = _oracle(own_pos[i], own_ids[i], *cand, M, shape, comm_range)
         assert ns.ids[i].tolist() == [r[0] for r in rows]
         assert np.array_equal(ns.position[i], np.array([r[1] for r in rows]))
         assert np.array_equal(ns.velocity[i], np.array([r[2] for r in rows]))

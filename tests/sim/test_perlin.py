@@ -31,7 +31,7 @@ def _reference_raw(shape: tuple[int, int], octaves: int, rng: np.random.Generato
     return out
 
 
-@pytest.mark.parametrize("shape,octaves", [((64, 64), 1), ((128, 128), 7), ((40, 100), 5), ((100, 40), 20), ((33, 17), 3)])
+@pytest.mark.parametrize("shape,octaves", [((64, 64), 1), ((128, 128), 7), ((40, 100), 5), ((100, 40), 20), ((33, 17), 3), ((24, 2100), 9)])
 def test_matches_per_pixel_reference(shape: tuple[int, int], octaves: int) -> None:
     fast = perlin_raw(shape, octaves, np.random.default_rng(7))
     ref = _reference_raw(shape, octaves, np.random.default_rng(7))

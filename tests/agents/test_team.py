@@ -1,0 +1,109 @@
+"""The embedded runtime: same seed same episode, the clock's order, the radio's effect."""
+
+import numpy as np
+import pytest
+
+from agents import bitmaps
+from agents.codec import LosslessCodec
+from agents.simple import RandomWaypointController
+from agents.team import EmbeddedTeam
+from sim.config import get_preset
+from sim.mapgen import generate_map
+
+
+def _team(n=4, seed=3, **radio):
+    preset = get_preset("small").with_overrides(world={"size": 128, "clearing_radius": 20}, radio=radio)
+    grid = generate_map(128, 0.3, np.random.default_rng(seed), clearing_radius=20)
+    return EmbeddedTeam(grid, preset, n, RandomWaypointController(grid.shape), LosslessCodec(), seed=seed)
+
+
+def _trace(team, ticks):
+    out = []
+    for _ in range(ticks):
+        team.step()
+        out.append(team.state.pos.copy())
+    return np.array(out)
+
+
+def test_same_seed_same_episode_bit_for_bit():
+    a, b = _team(), _team()
+    ta, tb = _trace(a, 120), _trace(b, 120)
+    assert np.array_equal(ta, tb)
+    for k, v in a.minds.state_dict().items():
+        assert np.array_equal(v, b.minds.state_dict()[k]), k
+    assert a.summary() == b.summary()
+
+
+def test_different_seed_differs():
+    assert not np.array_equal(_trace(_team(seed=3), 60), _trace(_team(seed=4), 60))
+
+
+def test_coverage_never_decreases_and_metrics_have_the_keys():
+    team = _team()
+    cov = []
+    for _ in range(150):
+        cov.append(team.step()["coverage"])
+    assert np.all(np.diff(cov) >= 0)
+    m = team.summary()
+    for key in ("t80_s", "coverage", "distance_px", "steps", "collisions", "accuracy", "bytes_sent_per_robot_s"):
+        assert key in m
+    assert m["steps"] == 150
+    assert m["accuracy"] == 1.0  # lossless, noiseless: every fused obstacle is true
+    assert m["bytes_sent_per_robot_s"] > 0
+
+
+def _others_cells(team):
+    """Cells in each robot's fused map that its own sensing never covered."""
+    w = team.grid.shape[1]
+    fused = bitmaps.unpack(team.minds.fused_exp, w)
+    own = bitmaps.unpack(team.minds.self_exp, w)
+    return (fused & ~own).sum(axis=(1, 2))
+
+
+def test_total_loss_keeps_every_robot_alone():
+    team = _team(loss=1.0)
+    _trace(team, 100)
+    assert team.radio.totals()["delivered"] == 0
+    assert np.all(_others_cells(team) == 0)
+
+
+def test_lossless_radio_shares_maps():
+    team = _team(loss=0.0)
+    _trace(team, 100)
+    assert team.radio.totals()["delivered"] > 0
+    assert _others_cells(team).sum() > 0
+
+
+def test_latency_delays_first_delivery():
+    from sim.radio import LinkFaults
+
+    team = _team(latency_ticks=5)
+    got = []
+    orig = team.minds.integrate
+
+    def spy(tick, pos, deliveries):
+        got.append((tick, sum(len(d) for d in deliveries)))
+        return orig(tick, pos, deliveries)
+
+    team.minds.integrate = spy
+    _trace(team, 10)
+    assert [t for t, c in got if c] and min(t for t, c in got if c) == 6
+    assert all(c == 0 for t, c in got if t < 6)
+
+
+def test_partition_keeps_groups_apart():
+    from sim.radio import LinkFaults
+
+    team = _team(n=4)
+    team.radio.set_faults(LinkFaults(partition=(frozenset({0, 1}), frozenset({2, 3}))))
+    _trace(team, 100)
+    c = team.radio.counts["delivered"]
+    assert c[0, 2] == c[0, 3] == c[1, 2] == c[1, 3] == 0
+    assert c[2, 0] == c[3, 0] == c[2, 1] == c[3, 1] == 0
+    heard = team.minds.peers.last_tick
+    assert np.all(heard[0, 2:] == -1) and np.all(heard[2, :2] == -1)
+
+
+def test_bad_team_size():
+    with pytest.raises(ValueError, match="at least one robot"):
+        _team(n=0)
