@@ -34,7 +34,7 @@ def main() -> None:
     from swarm.scenario import Scenario, build_grid, make_controller
 
     preset = get_preset(args.preset)
-    original_sense = team_mod.sensing.sense
+    original_sense, original_step = team_mod.sensing.sense, team_mod.kinematics.step
     print(f"preset {args.preset} ({preset.world.size}x{preset.world.size}), planner {args.planner}, d={args.difficulty}, "
           f"{args.ticks} ticks after {args.warmup} warm-up")
     for n in [int(x) for x in args.agents.split(",")]:
@@ -58,7 +58,7 @@ def main() -> None:
         timed(team.minds, "integrate", "alg2+decode+fusion")
         timed(team.minds, "share", "encode")
         timed(team.controller, "act", "planner+navigator")
-        timed(team.world, "step", "kinematics")
+        timed(team_mod.kinematics, "step", "kinematics")
         timed(team.radio, "schedule", "radio")
         timed(team_mod.sensing, "sense", "sensing")
         for _ in range(args.warmup):
@@ -70,10 +70,10 @@ def main() -> None:
         total = time.perf_counter() - t0
         ms = 1000 * total / args.ticks
         print(f"N={n:3d}: {ms:7.2f} ms/tick  {args.ticks / total:7.1f} ticks/s  ({100 / ms:.1f}x real time)  "
-              f"coverage {team.recorder.coverage:.1%} at tick {team.tick}")
+              f"coverage {team.coverage:.1%} at tick {team.tick}")
         for label, sec in sorted(parts.items(), key=lambda kv: -kv[1]):
             print(f"        {label:20s} {1000 * sec / args.ticks:7.2f} ms/tick")
-        team_mod.sensing.sense = original_sense
+        team_mod.sensing.sense, team_mod.kinematics.step = original_sense, original_step
 
 
 if __name__ == "__main__":

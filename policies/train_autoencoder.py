@@ -40,12 +40,12 @@ import numpy as np
 
 from sim.config import AutoencoderConfig, get_preset
 
-from .ae_data import AEDataset, DataSpec, GeneratedMaps, Mix, PartialMapSource, default_cache_dir, evaluation_sets
+from .ae_data import AEDataset, DataSpec, GeneratedMaps, Mix, PackedPairPool, PartialMapSource, default_cache_dir, evaluation_sets
 
 if TYPE_CHECKING:  # torch is imported by the functions that need it: the CLI's flags stay light
     from .autoencoder import MapAutoencoder
 
-__all__ = ["TrainArgs", "train", "evaluate", "save_weights", "WEIGHTS_FORMAT", "main", "add_arguments", "args_from_namespace"]
+__all__ = ["TrainArgs", "train", "evaluate", "evaluate_weights", "save_weights", "WEIGHTS_FORMAT", "main", "add_arguments", "args_from_namespace"]
 
 WEIGHTS_FORMAT = "swarm-ae/1"
 
@@ -79,6 +79,11 @@ class TrainArgs:
     full_share: float = 0.6
     """Share of full generated maps among training images; the rest are partial self
     obstacle / exploration maps of the same ground maps."""
+    partial_pool: str = ""
+    """Optional ``.npz`` of recorded partial self maps (``obstacles``/``explored`` packed
+    (k, S, Wq) uint64, e.g. from classical-planner rollouts) used instead of the built-in
+    random-walk partial maps, for training and for the partial-map metrics (hold a separate
+    pool out yourself to measure on unseen rollouts: see :func:`evaluate_weights`)."""
     threads: int = 1
     """torch intra-op threads (the machine is shared: 1 leaves a core to others)."""
     resume: bool = False
@@ -124,6 +129,34 @@ def evaluate(model: MapAutoencoder, sets: dict[str, np.ndarray], batch: int = 32
         pred = model.reconstruct(maps, batch) >= 0.5
         out[name] = metrics_of(pred, maps)
     return out
+
+
+def evaluate_weights(
+    weights: str | Path,
+    partials: PartialMapSource | None = None,
+    data_seed: int | None = None,
+    maps: int | None = None,
+) -> dict[str, dict[str, float]]:
+    """Held-out metrics of a weights file (or preset name) on the split recorded in its
+    ``.json`` (or ``data_seed``/``maps``), with partial maps from ``partials`` (default: the
+    random-walk source; pass a :class:`PackedPairPool` of held-out rollout maps to measure
+    on the maps the codec really carries)."""
+    from .latent_codec import load_autoencoder, weights_path
+    from sim.config import PRESETS
+
+    model = load_autoencoder(weights)
+    path = weights_path(str(weights)) if str(weights) in PRESETS else Path(weights)
+    meta_path = path.with_name(path.name + ".json")
+    d = json.loads(meta_path.read_text())["data"] if meta_path.exists() else {}
+    spec = DataSpec(
+        size=model.input_size,
+        count=int(maps if maps is not None else d.get("count", 2000)),
+        seed=int(data_seed if data_seed is not None else d.get("seed", DataSpec.seed)),
+        test_fraction=float(d.get("test_fraction", 0.1)),
+        clearing_radius=int(d.get("clearing_radius", 32)),
+    )
+    gm = GeneratedMaps.load_or_generate(spec)
+    return evaluate(model, evaluation_sets(gm, gm.test_idx, partials, seed=spec.seed))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -221,6 +254,8 @@ def train(
         start_epoch, history, train_seconds = int(state["epoch"]), list(state["history"]), float(state.get("train_seconds", 0.0))
         log(f"resumed from {ckpt} at epoch {start_epoch}")
 
+    if partials is None and args.partial_pool:
+        partials = PackedPairPool.load(args.partial_pool, cfg.input_size)
     data = AEDataset(maps, maps.train_idx, seed=spec.seed, mix=Mix(args.full_share), partials=partials)
     test_idx = maps.test_idx[: args.eval_limit] if args.eval_limit else maps.test_idx
     sets = evaluation_sets(maps, test_idx, data.partials, seed=spec.seed)
@@ -343,6 +378,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-seed", type=int, default=d.data_seed, help="seed of the generated maps and split")
     p.add_argument("--maps", type=int, default=d.maps, help="number of generated maps (default 2000)")
     p.add_argument("--full-share", type=float, default=d.full_share, help="share of full maps among training images")
+    p.add_argument("--partial-pool", default="", help="npz of recorded partial self maps (obstacles/explored, packed) to train on")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads (default 1)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint folder's last.pt")
     p.add_argument("--checkpoint-dir", default="", help="checkpoint folder (default ~/.cache/swarm-explore/checkpoints/<out name>)")
@@ -364,11 +400,13 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         raise ValueError(f"--full-share must be in [0, 1], got {ns.full_share}")
     if ns.lr <= 0:
         raise ValueError(f"--lr must be > 0, got {ns.lr}")
+    if ns.partial_pool and not Path(ns.partial_pool).is_file():
+        raise ValueError(f"--partial-pool: no file {ns.partial_pool}")
     if not str(ns.out).endswith(".pt"):
         raise ValueError(f"--out must name a .pt file, got {ns.out!r}")
     return TrainArgs(
         out=ns.out, preset=ns.preset, epochs=ns.epochs, batch=ns.batch, lr=ns.lr, seed=ns.seed,
-        data_seed=ns.data_seed, maps=ns.maps, full_share=ns.full_share, threads=ns.threads,
+        data_seed=ns.data_seed, maps=ns.maps, full_share=ns.full_share, threads=ns.threads, partial_pool=ns.partial_pool,
         resume=ns.resume, checkpoint_dir=ns.checkpoint_dir, cache_dir=ns.cache_dir,
         eval_every=ns.eval_every, time_limit_min=ns.time_limit_min, stop_after=ns.stop_after, progress=not ns.no_progress,
     )

@@ -53,7 +53,6 @@ import binascii
 import hashlib
 import hmac
 import math
-import struct
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Union

@@ -264,17 +264,19 @@ def _unpack(data: Any, limits: Limits) -> Any:
         data = to_bytes()
     if len(data) > limits.max_message_bytes:
         raise WireError("too_large", f"message of {len(data)} bytes > {limits.max_message_bytes}")
-    n = len(data)
     try:
+        # fixed caps (not the input length), so that a cut message reads as "truncated" and a
+        # length beyond any sane message as "too_large"; an array header allocates at most 64 Ki slots
         return msgpack.unpackb(
             data,
             raw=False,
             use_list=True,
             strict_map_key=True,
-            max_bin_len=n,
-            max_str_len=min(n, 1 << 20),
-            max_array_len=min(n, 1 << 20),
-            max_map_len=min(n, 64),
+            max_bin_len=limits.max_message_bytes,
+            max_str_len=1 << 16,
+            max_array_len=1 << 16,
+            max_map_len=64,
+            max_ext_len=1 << 16,
         )
     except msgpack.ExtraData:
         raise WireError("extra_data", "bytes after the message") from None

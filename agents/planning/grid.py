@@ -3,13 +3,15 @@
 Conventions (see :mod:`agents.types`): positions are ``(x, y)`` px, cell ``(row, col) =
 (floor(y), floor(x))``; maps are bool ``(H, W)``, True = obstacle / explored.
 
-Planning runs on a *coarse* grid of ``scale x scale`` blocks (``scale = 2`` by default).
-Measured here (2 shared cores): Dijkstra (``skimage.graph.MCP_Geometric``) over a full
-512 x 512 grid costs 60-100 ms, over the 256 x 256 block grid ~12 ms (of which ~2 ms is the
-MCP constructor), over a 128 x 128 grid (scale 4) ~3 ms.  Scale 4 closes every passage
-narrower than ~18 px, which cuts off a good part of the d = 0.4 maps, so scale 2 is the
-default; the searches are also cropped to the region that matters (explored cells for
-frontier choice, the start/goal box for a path) and stop early where they can.
+Planning runs on a grid of ``scale x scale`` blocks, at most 256 blocks a side by default
+(scale 1 on the 256 px small preset, 2 on the 512 px paper preset).  Measured here (2
+shared cores): Dijkstra (``skimage.graph.MCP_Geometric``) over a full 512 x 512 grid costs
+60-100 ms, over 256 x 256 ~12 ms (~2 ms of it the MCP constructor), over 128 x 128 ~3 ms.
+Coarser grids close narrow passages: scale 4 on 512 (and scale 2 on 256, whose Perlin
+features are half as wide) cut off up to a third of the reachable area of d = 0.4 maps,
+scale 2 on 512 keeps all of it within sensing reach.  The searches are also cropped to the
+region that matters (explored cells for frontier choice, the start/goal box for a path)
+and stop at the first goal reached where they can.
 
 Configuration space: a cell is *c-free* when its centre is farther than ``inflation`` px from
 every known obstacle cell's centre (and from the outside of the map); unknown cells count
@@ -54,8 +56,10 @@ class GridParams:
     """The world's collision radius (a cell within it of an obstacle centre is forbidden)."""
     safety_margin: float = 1.5
     """Extra inflation that absorbs tracking errors of the point robot."""
-    scale: int = 2
-    """Side of a planning block in cells."""
+    scale: int | None = None
+    """Side of a planning block in cells; None: :meth:`scale_for` the map (at most
+    ``max_blocks`` blocks a side)."""
+    max_blocks: int = 256
     near_band: float = 3.0
     """Width of the band around the inflated obstacles where steps cost extra."""
     near_cost: float = 1.0
@@ -64,6 +68,13 @@ class GridParams:
     @property
     def inflation(self) -> float:
         return float(self.collision_radius + self.safety_margin)
+
+    def scale_for(self, shape: tuple[int, int]) -> int:
+        """Block side for a map of ``shape``: ``scale``, or the smallest one that keeps
+        the grid within ``max_blocks`` a side (256 -> 1, 512 -> 2)."""
+        if self.scale is not None:
+            return int(self.scale)
+        return max(1, -(-max(int(shape[0]), int(shape[1])) // int(self.max_blocks)))
 
 
 def dilate(mask: np.ndarray, offsets: np.ndarray, fill: bool) -> np.ndarray:
@@ -227,7 +238,7 @@ class PlanGrid:
 
 def build_plan_grid(obstacles: np.ndarray, params: GridParams) -> PlanGrid:
     """The coarse planning grid of a fused obstacle map (H, W) bool (cost: ~0.3 ms at 512)."""
-    s = int(params.scale)
+    s = params.scale_for(obstacles.shape)
     coarse_obs = _downsample_any(np.asarray(obstacles, dtype=bool), s)
     blocked = dilate(coarse_obs, block_offsets(params.inflation, s), fill=True)
     cost = np.ones(blocked.shape)
@@ -242,10 +253,11 @@ class CostField:
     """Path costs (px) from one robot over a :class:`PlanGrid` (Dijkstra, 8-connected).
 
     ``start``: the robot's ``(x, y)``.  If its block is blocked (it stands close to an
-    obstacle) the search starts from the nearest free block within ``escape_blocks``.
+    obstacle) the search starts from the nearest free block within ``escape`` px.
     ``ends``: optional (k, 2) blocks; with ``find_all_ends=False`` the search stops at the
     first one reached.  ``window``: optional ``(r0, r1, c0, c1)`` block box the search is
-    confined to (the start must lie inside it).  ``ok`` is False when no free start exists.
+    confined to (the start must lie inside it).  ``escape``: px.  ``ok`` is False when no
+    free start exists.
     """
 
     def __init__(
@@ -255,14 +267,14 @@ class CostField:
         ends: np.ndarray | None = None,
         find_all_ends: bool = True,
         window: tuple[int, int, int, int] | None = None,
-        escape_blocks: int = 6,
+        escape: float = 12.0,
     ) -> None:
         self.grid = grid
         self.start_pos = np.asarray(start, dtype=np.float64).reshape(2)
         hc, wc = grid.blocked.shape
         self.window = (0, hc, 0, wc) if window is None else tuple(int(v) for v in window)
         r0, r1, c0, c1 = self.window
-        start_block = grid.nearest_free(grid.block_of(self.start_pos), escape_blocks)
+        start_block = grid.nearest_free(grid.block_of(self.start_pos), int(np.ceil(escape / grid.scale)))
         inside = start_block is not None and r0 <= start_block[0] < r1 and c0 <= start_block[1] < c1
         self.ok = bool(inside)
         self.start_block = start_block

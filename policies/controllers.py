@@ -1,0 +1,155 @@
+"""Learned controllers: the trained SAC actors behind the classical planner / navigator interfaces.
+
+- :class:`LearnedNavigator` implements :class:`agents.types.Navigator` (navigation policy,
+  Sec. 6.2): observation -> deterministic action in [-1, 1]^2 -> ``amax``-scaled acceleration.
+- :class:`LearnedPlanner` implements :class:`agents.types.WaypointPlanner` (exploration policy,
+  Sec. 6.3): observation -> waypoint ``(a + 1) / 2 * (W - 1, H - 1)`` px.
+- :func:`load_learned_controller` puts both into the project's
+  :class:`agents.planning.controller.HierarchicalController` (``reset(ids, seed)``,
+  ``act(view) -> (accel, targets)``), so both runtimes load the learned policy the same way.
+
+Weights: ``policies/weights/nav_<preset>.zip`` and ``expl_<preset>.zip``, each with a
+``.json`` beside it (written by ``swarm train navigation|exploration``).  A missing file is a
+FileNotFoundError naming the path and the command that trains it; a file for another
+preset / observation layout is a ValueError.  There is never a fallback to another planner.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from agents.types import MindView
+from sim.config import Preset, get_preset
+
+from .envs import scale_action
+from .observations import ObservationBuilder
+
+__all__ = ["LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy", "WEIGHTS_DIR"]
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+_TASK_FILE = {"navigation": "nav", "exploration": "expl"}
+
+
+def policy_paths(preset: str, task: str, weights_dir: Path | None = None) -> tuple[Path, Path]:
+    """(weights .zip, metadata .json) of a preset's shipped policy."""
+    d = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+    zp = d / f"{_TASK_FILE[task]}_{preset}.zip"
+    return zp, zp.with_suffix(".json")
+
+
+def _train_hint(task: str, preset: str, path: Path) -> str:
+    return f"train it with: swarm train {task} --preset {preset} --out {path}"
+
+
+def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2048):
+    """The SB3 SAC model in ``path`` after checking its metadata against ``task``/``preset``."""
+    from stable_baselines3 import SAC
+
+    path = Path(path)
+    meta_path = path.with_suffix(".json")
+    if not path.exists():
+        raise FileNotFoundError(f"no {task} policy weights at {path}; {_train_hint(task, preset.name, path)}")
+    if not meta_path.exists():
+        raise FileNotFoundError(f"no metadata {meta_path} beside {path}; {_train_hint(task, preset.name, path)}")
+    meta = json.loads(meta_path.read_text())
+    m = int(preset.mind.max_neighbours)
+    want_dim = latent_dim + (6 if task == "navigation" else 4) + 4 * m
+    problems = []
+    if meta.get("format") != "swarm-sac/1":
+        problems.append(f"format {meta.get('format')!r} is not 'swarm-sac/1'")
+    if meta.get("task") != task:
+        problems.append(f"it is a {meta.get('task')!r} policy, not {task!r}")
+    if meta.get("preset") != preset.name:
+        problems.append(f"it was trained for preset {meta.get('preset')!r}, not {preset.name!r}")
+    if int(meta.get("obs_dim", -1)) != want_dim:
+        problems.append(f"observation length {meta.get('obs_dim')} != {want_dim}")
+    if problems:
+        raise ValueError(f"{path} does not fit: {'; '.join(problems)}; {_train_hint(task, preset.name, path)}")
+    try:
+        model = SAC.load(path, device="cpu")
+    except Exception as exc:  # noqa: BLE001 - any unreadable zip is the same user error
+        raise ValueError(f"{path} is not a readable SB3 SAC file ({type(exc).__name__}: {exc})") from None
+    if tuple(model.observation_space.shape) != (want_dim,):
+        raise ValueError(f"{path} takes observations of shape {model.observation_space.shape}, expected ({want_dim},)")
+    return model, meta
+
+
+class LearnedNavigator:
+    """The navigation SAC actor as a :class:`agents.types.Navigator`.
+
+    ``stuck`` is raised after ``max_ticks_per_target`` ticks on one target (the policy has no
+    notion of an unreachable target), so the planner picks another.
+    """
+
+    def __init__(self, model, builder: ObservationBuilder, amax: float, max_ticks_per_target: int = 600) -> None:
+        self.model = model
+        self.builder = builder
+        self.amax = float(amax)
+        self.max_ticks = int(max_ticks_per_target)
+        self._since: dict[int, int] = {}
+
+    @classmethod
+    def from_file(cls, path: str | Path, preset: Preset, encoder) -> "LearnedNavigator":
+        model, _ = load_policy(path, "navigation", preset, int(encoder.latent_dim))
+        return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration)
+
+    def reset(self, ids: np.ndarray, rng=None) -> None:
+        self._since = {}
+
+    def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        obs = self.builder.navigation(view, targets)
+        action = self.model.predict(obs, deterministic=True)[0]
+        stuck = np.zeros(view.n, dtype=bool)
+        for i, rid in enumerate(view.ids.tolist()):
+            if new_target[i] or rid not in self._since:
+                self._since[rid] = int(view.tick)
+            stuck[i] = view.tick - self._since[rid] >= self.max_ticks
+        return scale_action(action, self.amax), stuck
+
+
+class LearnedPlanner:
+    """The exploration SAC actor as a :class:`agents.types.WaypointPlanner`."""
+
+    def __init__(self, model, builder: ObservationBuilder) -> None:
+        self.model = model
+        self.builder = builder
+
+    @classmethod
+    def from_file(cls, path: str | Path, preset: Preset, encoder) -> "LearnedPlanner":
+        model, _ = load_policy(path, "exploration", preset, int(encoder.latent_dim))
+        return cls(model, ObservationBuilder(encoder, preset))
+
+    def reset(self, ids: np.ndarray, rng=None) -> None:
+        pass
+
+    def choose(self, view: MindView, which: np.ndarray) -> np.ndarray:
+        h, w = view.shape
+        obs = self.builder.exploration(view)
+        a = np.clip(self.model.predict(obs, deterministic=True)[0], -1.0, 1.0)
+        return (a + 1.0) / 2.0 * np.array([w - 1.0, h - 1.0])
+
+
+def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None):
+    """The learned hierarchical controller of ``preset``: exploration SAC picks a waypoint every
+    macro step, navigation SAC flies to it.  ``encoder``: the map autoencoder (default: the
+    preset's shipped one, :func:`policies.latent_codec.load_autoencoder`).
+
+    Raises FileNotFoundError (path + training command) or ValueError (mismatch); never falls back.
+    """
+    from agents.planning.controller import HierarchicalController
+
+    from .latent_codec import load_autoencoder
+
+    p = get_preset(preset) if isinstance(preset, str) else preset
+    nav_path, _ = policy_paths(p.name, "navigation", weights_dir)
+    expl_path, _ = policy_paths(p.name, "exploration", weights_dir)
+    for task, path in (("navigation", nav_path), ("exploration", expl_path)):
+        if not path.exists():
+            raise FileNotFoundError(f"no learned {task} policy for preset {p.name!r} at {path}; {_train_hint(task, p.name, path)}")
+    enc = encoder if encoder is not None else load_autoencoder(p.name)
+    nav = LearnedNavigator.from_file(nav_path, p, enc)
+    planner = LearnedPlanner.from_file(expl_path, p, enc)
+    return HierarchicalController(planner, nav, macro_step=p.episode.macro_step, arrival_radius=15.0)

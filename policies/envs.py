@@ -1,0 +1,446 @@
+"""Training environments of the two policies on the embedded runtime (paper Sec. 6.1-6.4).
+
+Pooled experience (paper Sec. 6.4: "a pooled experience replay buffer that treats each
+episode with N agents as N episodes from the perspective of a single agent"): the N robots of
+one world are the N sub-environments of one Stable-Baselines3 :class:`VecEnv`, so one SAC
+model (one shared policy) fills one replay buffer with every robot's transitions.
+
+**Same world, same minds.**  The environments hold an :class:`agents.team.EmbeddedTeam`
+(ground map, kinematics, radio model, :class:`agents.mind.Minds`) and drive its tick in two
+halves (:class:`TeamTicker`): ``begin`` = sense -> radio deliveries -> Algorithm 2 + fusion ->
+the :class:`MindView` the policy observes; ``end`` = share messages -> world integration ->
+radio scheduling -> coverage record.  That is exactly :meth:`EmbeddedTeam.step` with the
+controller call cut out (the policy acts between the halves); ``tests/policies/test_envs.py``
+checks that a ticker driven by a controller reproduces ``EmbeddedTeam.step`` bit for bit, and
+if the team grows ``begin_tick`` / ``end_tick`` methods the ticker uses them instead.
+
+**Randomness**: one seed (``VecEnv.seed(s)`` or the constructor's ``seed``); world episode
+``e`` draws its map difficulty, map, team seed and targets from ``SeedSequence(s,
+spawn_key=(e,))``; robot spawning and the radio use the team's own streams.
+
+**Navigation** (:class:`NavigationVecEnv`): one tick per step; action in [-1, 1]^2 scaled to
+``amax`` with direction-preserving clipping (norm > 1 scaled to 1); each robot gets a random
+valid target (a non-forbidden cell of the free component it stands in, optionally between
+``target_min_px`` and ``target_max_px`` away); a robot's sub-episode ends on arrival
+(terminated), on collision (terminated, when ``end_on_collision``), after
+``target_timeout`` ticks (truncated) or when the world episode ends after ``world_ticks``
+(truncated, new map).  After a robot's sub-episode it gets a new target where it stands.
+Collision for reward and termination = the world stopped the robot this tick, or the paper's
+prediction (next-step position within the collision radius of an obstacle / within twice the
+radius of another robot), see :mod:`policies.rewards`; rewards use the ground truth, the
+observation never does.
+
+**Exploration** (:class:`ExplorationVecEnv`): one step = one macro step of ``macro_step``
+ticks (50) of a frozen low-level navigator: the learned navigation policy when one is given
+(:class:`policies.controllers.LearnedNavigator`), otherwise the classical
+:class:`agents.planning.navigation.PathNavigator` (``info["navigator"]`` says which).
+Action in [-1, 1]^2 -> waypoint ``(a + 1) / 2 * (W - 1, H - 1)`` px (normalised map
+coordinates).  The episode ends for all robots at ``stop_coverage`` (terminated) or
+``max_ticks`` (truncated).
+
+:class:`SingleRobotEnv` wraps either with N = 1 as a plain ``gymnasium.Env`` for the checkers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+from scipy import ndimage
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from agents import bitmaps
+from agents.codec import LosslessCodec
+from agents.planning.navigation import NavParams, PathNavigator
+from agents.team import EmbeddedTeam
+from agents.types import MapCodec, MindView, SensorPatches
+from sim import kinematics, mapgen, sensing
+from sim.config import Preset
+
+from . import rewards
+from .observations import ObservationBuilder, expl_bounds, nav_bounds
+
+__all__ = ["TeamTicker", "NavEnvConfig", "ExplEnvConfig", "NavigationVecEnv", "ExplorationVecEnv",
+           "SingleRobotEnv", "scale_action", "world_streams"]
+
+
+def scale_action(action: np.ndarray, amax: float) -> np.ndarray:
+    """[-1, 1]^2 actions (n, 2) -> accelerations px/s^2: ``amax * a``, norm clipped to ``amax``
+    keeping the direction (paper Sec. 6.2)."""
+    a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 2), -1.0, 1.0)
+    return kinematics.clip_norm(a * amax, amax)
+
+
+def world_streams(seed: int, episode: int) -> np.random.Generator:
+    """The generator of world episode ``episode`` under run seed ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(episode),)))
+
+
+class _NoController:
+    """The team's controller slot: the environment acts between the halves of a tick."""
+
+    def reset(self, ids: np.ndarray, seed: int) -> None:
+        pass
+
+    def act(self, view: MindView):  # pragma: no cover - never called by the ticker
+        raise RuntimeError("the environment drives this team through TeamTicker")
+
+
+class TeamTicker:
+    """:meth:`EmbeddedTeam.step` split around the controller call (see the module docstring)."""
+
+    def __init__(self, team: EmbeddedTeam) -> None:
+        self.team = team
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+
+    def begin(self) -> MindView:
+        """First half of tick k: sensing, radio in, Algorithm 2, fusion -> the view."""
+        t = self.team
+        if hasattr(t, "begin_tick"):
+            view = t.begin_tick()
+            self._pending = (view.pos, view.vel)
+            return view
+        cfg, k = t.preset, t.tick
+        pos, vel = t.state.pos.copy(), t.state.vel.copy()
+        origin, sensed, obstacles = sensing.sense(t.grid, pos, cfg.world.sensing_radius, cfg.world.line_of_sight)
+        patches = SensorPatches(origin, sensed, obstacles)
+        inbox = t._inbox(k)
+        if t.on_inputs is not None:
+            from agents.team import TickInputs
+            t.on_inputs(TickInputs(k, pos, vel, patches, inbox))
+        t.minds.sense(patches)
+        nbrs = t.minds.integrate(k, pos, inbox)
+        self._pending = (pos, vel)
+        return t.minds.view(k, pos, vel, nbrs)
+
+    def end(self, accel: np.ndarray, targets: np.ndarray) -> kinematics.StepResult:
+        """Second half: share, integrate, radio out, coverage; returns the world's step result."""
+        t = self.team
+        if self._pending is None:
+            raise RuntimeError("TeamTicker.end() without begin()")
+        pos, vel = self._pending
+        self._pending = None
+        if hasattr(t, "end_tick"):
+            return t.end_tick(accel, targets)
+        cfg, k = t.preset, t.tick
+        t.targets = np.asarray(targets, dtype=np.float64)
+        messages = t.minds.share(k, pos, vel, t.targets)
+        accel = np.asarray(accel, dtype=np.float64).astype(np.float32).astype(np.float64)
+        result = kinematics.step(t.state, accel, t.grid, cfg.world, t.forbidden)
+        t.state = result.state
+        t._broadcast(k, messages, pos)
+        union = np.bitwise_or.reduce(t.minds.self_exp, axis=0)
+        t.coverage = float(bitmaps.popcount(union)) / t.grid.size
+        t.recorder.record(t.coverage, result.moved, result.obstacle_hit, result.robot_hit,
+                          bytes_sent=sum(m.payload_bytes() for m in messages))
+        if t.frame_every and k % t.frame_every == 0:
+            t._snapshot(bitmaps.unpack(union, t.grid.shape[1]))
+        t.tick += 1
+        return result
+
+
+# ------------------------------------------------------------------------------ configs
+@dataclass(frozen=True)
+class NavEnvConfig:
+    """Navigation environment settings (px, ticks)."""
+
+    n_agents: int = 8
+    """Robots per world = sub-environments of the VecEnv (paper Table 1 trains with 10)."""
+    difficulty: tuple[float, float] = (0.1, 0.4)
+    """Map difficulty d drawn uniformly per world (paper Table 1: 0.1 .. 0.4)."""
+    world_ticks: int = 1500
+    """Ticks per world before a new map (ours)."""
+    target_timeout: int = 600
+    """Ticks a robot has to reach one target (ours; 60 s)."""
+    target_min_px: float = 20.0
+    target_max_px: float | None = None
+    """Optional distance band of random targets from the robot (None: anywhere reachable)."""
+    end_on_collision: bool = True
+    teacher: bool = False
+    """Also compute the classical PathNavigator's action each tick (``teacher_action``)."""
+
+
+@dataclass(frozen=True)
+class ExplEnvConfig:
+    n_agents: int = 5
+    difficulty: tuple[float, float] = (0.1, 0.4)
+    max_ticks: int | None = None
+    """Tick limit of a world episode (default: the preset's 9000)."""
+
+
+def _new_grid(preset: Preset, rng: np.random.Generator, difficulty: tuple[float, float]) -> np.ndarray:
+    d = float(rng.uniform(*difficulty)) if difficulty[1] > difficulty[0] else float(difficulty[0])
+    size = preset.world.size
+    return mapgen.generate_map(size, d, rng, clearing_radius=int(preset.world.clearing_radius))
+
+
+class _TeamVecEnv(VecEnv):
+    """Shared plumbing: the world episode, the ticker, VecEnv boilerplate."""
+
+    def __init__(self, preset: Preset, encoder, n_agents: int, seed: int, codec: MapCodec | None,
+                 obs_bounds: tuple[np.ndarray, np.ndarray]) -> None:
+        self.preset = preset
+        self.builder = ObservationBuilder(encoder, preset)
+        self.codec = codec if codec is not None else LosslessCodec()
+        lo, hi = obs_bounds
+        super().__init__(int(n_agents), gym.spaces.Box(lo, hi, dtype=np.float32),
+                         gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32))
+        self._seed = int(seed)
+        self.episode = -1
+        self._actions: np.ndarray | None = None
+        self.team: EmbeddedTeam | None = None
+
+    # --- world
+    def _new_world(self) -> None:
+        self.episode += 1
+        self.rng = world_streams(self._seed, self.episode)
+        grid = _new_grid(self.preset, self.rng, self.difficulty)
+        team_seed = int(self.rng.integers(0, 2**31 - 1))
+        self.team = EmbeddedTeam(grid, self.preset, self.num_envs, _NoController(), self.codec, seed=team_seed)
+        self.ticker = TeamTicker(self.team)
+        labels, _ = ndimage.label(~self.team.forbidden)
+        self.labels = labels
+
+    # --- VecEnv boilerplate
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        if seed is not None:
+            self._seed = int(seed)
+            self.episode = -1
+        return [self._seed] * self.num_envs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
+
+    def close(self) -> None:
+        self.team = None
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
+        return [getattr(self, method_name)(*args, **kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def _get_indices(self, indices) -> Sequence[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return indices
+
+
+class NavigationVecEnv(_TeamVecEnv):
+    """N robots of one world as N sub-environments of the navigation task (module docstring).
+
+    ``encoder``: the map autoencoder (random weights are fine for tests).  ``info`` per robot
+    carries ``arrived``, ``collided``, ``is_success`` at the end of a sub-episode, the reward
+    ``terms`` every step, and SB3's ``terminal_observation`` / ``TimeLimit.truncated``.
+    """
+
+    def __init__(self, preset: Preset, encoder, cfg: NavEnvConfig = NavEnvConfig(), seed: int = 0,
+                 codec: MapCodec | None = None) -> None:
+        self.cfg = cfg
+        self.difficulty = cfg.difficulty
+        super().__init__(preset, encoder, cfg.n_agents, seed, codec,
+                         nav_bounds(int(encoder.latent_dim), preset.mind.max_neighbours))
+        self.teacher = PathNavigator(NavParams.from_world(preset.world)) if cfg.teacher else None
+        self.teacher_action: np.ndarray | None = None
+
+    # --- targets
+    def _draw_targets(self, which: np.ndarray) -> None:
+        pos = self.team.state.pos
+        h, w = self.team.grid.shape
+        for i in np.flatnonzero(which):
+            row, col = int(np.floor(pos[i, 1])), int(np.floor(pos[i, 0]))
+            lab = self.labels[min(max(row, 0), h - 1), min(max(col, 0), w - 1)]
+            cells = np.argwhere(self.labels == lab) if lab > 0 else np.argwhere(self.labels > 0)
+            xy = cells[:, ::-1] + 0.5
+            d = np.hypot(xy[:, 0] - pos[i, 0], xy[:, 1] - pos[i, 1])
+            ok = d >= self.cfg.target_min_px
+            if self.cfg.target_max_px is not None:
+                ok &= d <= self.cfg.target_max_px
+            if not ok.any():
+                ok = d >= min(self.cfg.target_min_px, float(d.max()))
+            pick = xy[ok]
+            self.targets[i] = pick[int(self.rng.integers(0, len(pick)))]
+        self.target_ticks[which] = 0
+        self.new_target[which] = True
+
+    def _observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """Begin the next tick; returns (latents, obs) for the current targets."""
+        self.view = self.ticker.begin()
+        latents = self.builder.encoder.encode(self.builder.crop_images(self.view))
+        return latents, self.builder.navigation(self.view, self.targets, latents)
+
+    def _teach(self) -> None:
+        if self.teacher is not None:
+            accel, _ = self.teacher.accelerate(self.view, self.targets, self.new_target)
+            a = kinematics.clip_norm(accel, self.preset.world.max_acceleration) / self.preset.world.max_acceleration
+            self.teacher_action = a.astype(np.float32)
+        self.new_target[:] = False
+
+    def _start_world(self) -> np.ndarray:
+        self._new_world()
+        n = self.num_envs
+        self.targets = self.team.state.pos.copy()
+        self.target_ticks = np.zeros(n, dtype=np.int64)
+        self.new_target = np.zeros(n, dtype=bool)
+        self._draw_targets(np.ones(n, dtype=bool))
+        if self.teacher is not None:
+            self.teacher.reset(self.team.ids, 0)
+        _, obs = self._observe()
+        self._teach()
+        return obs
+
+    def reset(self) -> np.ndarray:
+        obs = self._start_world()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return obs
+
+    def step_wait(self):
+        w = self.preset.world
+        n = self.num_envs
+        accel = scale_action(self._actions, w.max_acceleration)
+        prev = self.team.state.pos.copy()
+        res = self.ticker.end(accel, self.targets)
+        pos, vel = res.state.pos, res.state.vel
+        self.target_ticks += 1
+        predicted = rewards.collision_now(pos, vel, self.team.forbidden, w.dt, w.collision_radius)
+        collided = res.obstacle_hit | res.robot_hit | predicted
+        t_coll = rewards.time_to_collision(pos, vel, self.team.forbidden, w.dt, w.collision_radius)
+        rew, terms = rewards.navigation_reward(prev, pos, vel, self.targets, collided, t_coll)
+        arrived = terms["arrived"]
+        terminated = arrived | (collided & self.cfg.end_on_collision)
+        timeout = ~terminated & (self.target_ticks >= self.cfg.target_timeout)
+        world_over = self.team.tick >= self.cfg.world_ticks
+        truncated = timeout | (~terminated & world_over)
+        dones = terminated | truncated | world_over
+        infos: list[dict[str, Any]] = [
+            {"terms": {k: float(v[i]) for k, v in terms.items()}, "world_hit": bool(res.obstacle_hit[i] | res.robot_hit[i])}
+            for i in range(n)
+        ]
+        latents, obs = self._observe()
+        if dones.any():
+            for i in np.flatnonzero(dones):
+                infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": bool(truncated[i])},
+                                arrived=bool(arrived[i]), collided=bool(collided[i]), is_success=bool(arrived[i]),
+                                ticks=int(self.target_ticks[i]))
+            if world_over:
+                self.ticker._pending = None
+                obs = self._start_world()
+            else:
+                self._draw_targets(dones)
+                obs = self.builder.navigation(self.view, self.targets, latents)
+                self._teach()
+        else:
+            self._teach()
+        return obs, rew.astype(np.float32), dones, infos
+
+
+class ExplorationVecEnv(_TeamVecEnv):
+    """N robots of one world as N sub-environments of the exploration task (module docstring).
+
+    ``navigator``: a frozen low-level :class:`agents.types.Navigator` (e.g.
+    :class:`policies.controllers.LearnedNavigator`); None -> the classical PathNavigator.
+    """
+
+    def __init__(self, preset: Preset, encoder, cfg: ExplEnvConfig = ExplEnvConfig(), seed: int = 0,
+                 codec: MapCodec | None = None, navigator=None) -> None:
+        self.cfg = cfg
+        self.difficulty = cfg.difficulty
+        super().__init__(preset, encoder, cfg.n_agents, seed, codec,
+                         expl_bounds(int(encoder.latent_dim), preset.mind.max_neighbours))
+        self.navigator_name = "classical PathNavigator" if navigator is None else type(navigator).__name__
+        self.navigator = navigator if navigator is not None else PathNavigator(NavParams.from_world(preset.world))
+        self.max_ticks = int(cfg.max_ticks or preset.episode.max_steps)
+
+    def _self_fraction(self) -> np.ndarray:
+        return bitmaps.popcount(self.team.minds.self_exp, axis=(1, 2)) / float(self.team.grid.size)
+
+    def _start_world(self) -> np.ndarray:
+        self._new_world()
+        self.navigator.reset(self.team.ids, int(self.team.seed))
+        self.waypoints = self.team.state.pos.copy()
+        self.view = self.ticker.begin()
+        return self.builder.exploration(self.view)
+
+    def reset(self) -> np.ndarray:
+        obs = self._start_world()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return obs
+
+    def step_wait(self):
+        n = self.num_envs
+        h, w = self.team.grid.shape
+        a = np.clip(self._actions, -1.0, 1.0)
+        self.waypoints = (a + 1.0) / 2.0 * np.array([w - 1.0, h - 1.0])
+        start_pos = self.view.pos.copy()
+        self_prev = self._self_fraction()
+        new = np.ones(n, dtype=bool)
+        ep = self.preset.episode
+        for _ in range(ep.macro_step):
+            accel, _stuck = self.navigator.accelerate(self.view, self.waypoints, new)
+            new[:] = False
+            self.ticker.end(accel, self.waypoints)
+            self.view = self.ticker.begin()
+            if self.team.coverage >= ep.stop_coverage or self.team.tick >= self.max_ticks:
+                break
+        f_exp = self.team.coverage
+        terminated = f_exp >= ep.stop_coverage
+        done = terminated or self.team.tick >= self.max_ticks
+        rew, terms = rewards.exploration_reward(f_exp, self_prev, self._self_fraction(), start_pos, self.waypoints, done)
+        obs = self.builder.exploration(self.view)
+        infos = [{"terms": {k: float(v[i]) for k, v in terms.items()}, "coverage": f_exp, "navigator": self.navigator_name}
+                 for i in range(n)]
+        dones = np.full(n, done)
+        if done:
+            for i in range(n):
+                infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": not terminated},
+                                is_success=bool(terminated), ticks=int(self.team.tick))
+            self.ticker._pending = None
+            obs = self._start_world()
+        return obs, rew.astype(np.float32), dones, infos
+
+
+class SingleRobotEnv(gym.Env):
+    """One robot (N = 1) of a navigation / exploration VecEnv as a plain ``gymnasium.Env``.
+
+    ``make_vec(seed) -> VecEnv`` builds the one-robot VecEnv.  ``reset(seed=s)`` re-seeds and
+    starts a new world; ``step`` returns the sub-episode's end as ``terminated`` / ``truncated``
+    (the final observation, not the auto-reset one).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, make_vec: Callable[[int], VecEnv], seed: int = 0) -> None:
+        super().__init__()
+        self._make = make_vec
+        self.vec = make_vec(seed)
+        if self.vec.num_envs != 1:
+            raise ValueError(f"SingleRobotEnv needs a one-robot VecEnv, got {self.vec.num_envs}")
+        self.observation_space = self.vec.observation_space
+        self.action_space = self.vec.action_space
+        self._seed = int(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._seed = int(seed)
+        self.vec.seed(self._seed)
+        return self.vec.reset()[0], {}
+
+    def step(self, action):
+        obs, rew, done, infos = self.vec.step(np.asarray(action, dtype=np.float32)[None])
+        info = dict(infos[0])
+        if done[0]:
+            final = info.pop("terminal_observation")
+            truncated = bool(info.get("TimeLimit.truncated", False))
+            return final, float(rew[0]), not truncated, truncated, info
+        return obs[0], float(rew[0]), False, False, info

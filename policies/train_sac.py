@@ -1,0 +1,561 @@
+"""SAC training of the navigation and exploration policies (paper Sec. 6.2-6.4).
+
+``swarm train navigation|exploration --preset P [--steps K] --out PATH`` (registered by
+:func:`register_sac_commands`).  Writes, beside ``PATH`` (an SB3 ``.zip``):
+
+- ``PATH`` - the weights the robots load (the best evaluation so far, by success rate /
+  coverage; the last model is ``<stem>.ckpt/last.zip``);
+- ``<stem>.json`` - metadata: preset, task, observation layout, networks, steps, tricks used,
+  every evaluation, wall time, versions;
+- ``<stem>.curve.png`` - the learning curve (evaluations on held-out seeds + training outcomes);
+- ``<stem>.ckpt/`` - resumable checkpoint (``last.zip``, ``state.json``, optional replay buffer).
+
+Networks: the paper's ([1024, 512, 512, 128] navigation, [1024, 256, 64] exploration, LeakyReLU,
+actor and critics alike) for the paper preset.  Small preset: [256, 256] LeakyReLU for both:
+one SB3 update of the paper's navigation net costs ~150 ms on 2 cores, [256, 256] ~46 ms
+(DESIGN.md), so in a two-hour CPU budget the small net gets ~3x the updates, and the input
+(2066 floats) is dominated by the 2048-d latent, whose first layer sets most of the cost
+anyway.  The replay buffer is sized for 24 GiB (obs + next obs float32) and capped at the
+number of transitions the run can produce.
+
+CPU tricks (DESIGN.md "Learning on CPUs", all optional, all recorded in the metadata):
+``--bc-steps`` runs the classical :class:`agents.planning.navigation.PathNavigator` as a
+teacher (DART-style: its action plus Gaussian noise is executed, the clean action is the
+label), pre-fills the replay buffer with those transitions and warm-starts the actor by
+behaviour cloning (MSE of the deterministic action); N robots per world (N transitions per
+tick); encoder calls batched once per tick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["SacArgs", "train", "evaluate_navigation", "evaluate_exploration", "register_sac_commands",
+           "net_arch_for", "buffer_size_for", "make_model", "make_env", "PAPER_NETS", "SMALL_NETS"]
+
+PAPER_NETS = {"navigation": [1024, 512, 512, 128], "exploration": [1024, 256, 64]}
+SMALL_NETS = {"navigation": [256, 256], "exploration": [256, 256]}
+NAV_EVAL_SEEDS = (90001, 90002, 90003)
+EXPL_EVAL_SEEDS = (91001,)
+
+
+@dataclass
+class SacArgs:
+    """Arguments of one SAC training run (CleanRL style: one flat dataclass)."""
+
+    task: str = "navigation"
+    """``navigation`` or ``exploration``."""
+    preset: str = "small"
+    """Config preset (``small`` / ``paper``) or a :class:`sim.config.Preset` passed to :func:`train`."""
+    out: str = "policies/weights/nav_small.zip"
+    """Weights file; metadata, curve and checkpoint directory go beside it."""
+    steps: int = 200_000
+    """Total transitions (robot-steps: one tick of N robots counts N), demonstrations excluded."""
+    seed: int = 0
+    """One seed for worlds, SAC and torch."""
+    n_agents: int = 8
+    """Robots per world (sub-environments of the VecEnv; paper trains with 10)."""
+    net_arch: list[int] | None = None
+    """Hidden layers of actor and critics (None: paper nets for ``paper``, [256, 256] otherwise)."""
+    buffer_gib: float = 24.0
+    """Replay memory budget (GiB); the buffer holds min(budget / transition size, steps + demos)."""
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    gradient_steps: int = 1
+    """SAC updates per VecEnv step (= per N transitions)."""
+    learning_starts: int = 2000
+    """Transitions before the first update (ignored when demonstrations fill the buffer)."""
+    ent_coef: str = "auto_0.1"
+    bc_steps: int = 0
+    """Teacher VecEnv steps for the warm start (0: from scratch, the paper's path)."""
+    bc_epochs: int = 8
+    bc_noise: float = 0.3
+    """Std of the Gaussian noise added to the executed teacher action."""
+    target_max_px: float | None = 100.0
+    """Navigation targets at most this far (None: anywhere reachable). Ours, for the small budget."""
+    target_timeout: int = 600
+    world_ticks: int = 1500
+    eval_every: int = 20_000
+    """Transitions between evaluations / checkpoints."""
+    eval_ticks: int = 800
+    """Ticks per held-out navigation evaluation world."""
+    eval_seeds: tuple[int, ...] = NAV_EVAL_SEEDS
+    expl_max_ticks: int | None = None
+    """Tick limit of an exploration episode (None: the preset's 9000)."""
+    nav_policy: str | None = None
+    """Exploration only: frozen navigation weights (.zip); None -> classical PathNavigator."""
+    autoencoder: str = "preset"
+    """``preset`` (policies/weights/ae_<preset>.pt, required) or ``random`` (tests/dev only)."""
+    max_minutes: float | None = None
+    """Stop (with a checkpoint) after this much wall time."""
+    resume: bool = False
+    save_buffer: bool = False
+    """Also checkpoint the replay buffer (large: ~16.5 kB per navigation transition)."""
+    progress: bool = True
+    threads: int = 1
+
+
+# ------------------------------------------------------------------------------ helpers
+def net_arch_for(task: str, preset_name: str) -> list[int]:
+    return list((PAPER_NETS if preset_name == "paper" else SMALL_NETS)[task])
+
+
+def buffer_size_for(obs_dim: int, gib: float = 24.0) -> int:
+    """Transitions that fit ``gib`` GiB: obs + next obs float32, action, reward, done, timeout."""
+    per = 2 * 4 * obs_dim + 4 * 2 + 4 + 4 + 4
+    return int(gib * 2**30 // per)
+
+
+def _preset(args: SacArgs):
+    from sim.config import Preset, get_preset
+
+    return args.preset if isinstance(args.preset, Preset) else get_preset(args.preset)
+
+
+def _encoder(args: SacArgs, preset):
+    from .autoencoder import MapAutoencoder
+    from .latent_codec import load_autoencoder
+
+    if args.autoencoder == "random":
+        import torch
+
+        torch.manual_seed(args.seed)
+        return MapAutoencoder(preset.autoencoder).eval(), "random (untrained) - development only"
+    if args.autoencoder == "preset":
+        return load_autoencoder(preset.name), f"policies/weights/ae_{preset.name}.pt"
+    return load_autoencoder(args.autoencoder), args.autoencoder
+
+
+def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = None, teacher: bool = False,
+             world_ticks: int | None = None):
+    from .envs import ExplEnvConfig, ExplorationVecEnv, NavEnvConfig, NavigationVecEnv
+
+    n = int(n_agents or args.n_agents)
+    if args.task == "navigation":
+        cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
+                           target_max_px=args.target_max_px, teacher=teacher)
+        return NavigationVecEnv(preset, encoder, cfg, seed=seed)
+    if args.task == "exploration":
+        nav = None
+        if args.nav_policy:
+            from .controllers import LearnedNavigator
+
+            nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder)
+        return ExplorationVecEnv(preset, encoder, ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks), seed=seed, navigator=nav)
+    raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
+
+
+def make_model(args: SacArgs, env, preset):
+    import torch
+    from stable_baselines3 import SAC
+
+    arch = list(args.net_arch or net_arch_for(args.task, preset.name))
+    obs_dim = int(env.observation_space.shape[0])
+    demos = args.bc_steps * env.num_envs
+    buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
+    model = SAC(
+        "MlpPolicy", env, learning_rate=args.learning_rate, buffer_size=buf, batch_size=args.batch_size,
+        gamma=args.gamma, tau=args.tau, train_freq=1, gradient_steps=args.gradient_steps,
+        learning_starts=0 if demos else args.learning_starts, ent_coef=args.ent_coef, seed=args.seed,
+        device="cpu", verbose=0,
+        policy_kwargs=dict(net_arch=dict(pi=arch, qf=arch), activation_fn=torch.nn.LeakyReLU),
+    )
+    return model, arch, buf
+
+
+def _next_obs(next_obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.ndarray:
+    real = next_obs.copy()
+    for i in np.flatnonzero(dones):
+        real[i] = infos[i]["terminal_observation"]
+    return real
+
+
+def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.Generator, log: Callable[[str], None]):
+    """Run the teacher for ``steps`` VecEnv steps; fill the replay buffer; return (obs, labels)."""
+    obs = env.reset()
+    xs, ys = [], []
+    arrived = collided = 0
+    for _ in range(int(steps)):
+        label = env.teacher_action.copy()
+        act = np.clip(label + rng.normal(0.0, noise, label.shape), -1.0, 1.0).astype(np.float32)
+        nxt, rew, dones, infos = env.step(act)
+        model.replay_buffer.add(obs, _next_obs(nxt, dones, infos), act, rew, dones, infos)
+        xs.append(obs.astype(np.float32))
+        ys.append(label)
+        arrived += sum(bool(infos[i].get("arrived")) for i in np.flatnonzero(dones))
+        collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
+        obs = nxt
+    log(f"demonstrations: {steps * env.num_envs} transitions, teacher arrived {arrived}, collided {collided}")
+    return np.concatenate(xs), np.concatenate(ys), {"arrived": arrived, "collided": collided}
+
+
+def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None]) -> list[float]:
+    """MSE of the actor's deterministic (tanh-squashed) action against the teacher's labels."""
+    import torch
+
+    actor = model.actor
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(int(seed))
+    xt, yt = torch.as_tensor(x), torch.as_tensor(np.clip(y, -0.995, 0.995))
+    losses = []
+    actor.train()
+    for ep in range(int(epochs)):
+        perm = torch.randperm(len(xt), generator=g)
+        total = 0.0
+        for k in range(0, len(xt), batch):
+            idx = perm[k: k + batch]
+            pred = actor(xt[idx], deterministic=True)
+            loss = torch.nn.functional.mse_loss(pred, yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(idx)
+        losses.append(total / len(xt))
+        log(f"behaviour cloning epoch {ep + 1}/{epochs}: mse {losses[-1]:.4f}")
+    actor.train(False)
+    return losses
+
+
+# ------------------------------------------------------------------------------ evaluation
+def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray], args: SacArgs, preset, encoder,
+                        seeds=None, ticks: int | None = None) -> dict[str, Any]:
+    """Held-out worlds: deterministic actions; counts finished target episodes by outcome.
+
+    ``predict(obs (n, D)) -> actions (n, 2)``.  Target episodes cut by the end of the world
+    are left out (``unfinished``).  ``success_rate`` = arrived / finished.
+    """
+    seeds = tuple(args.eval_seeds if seeds is None else seeds)
+    ticks = int(ticks or args.eval_ticks)
+    out = {"arrived": 0, "collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
+    for s in seeds:
+        env = make_env(args, preset, encoder, seed=s, world_ticks=ticks)
+        obs = env.reset()
+        ret = np.zeros(env.num_envs)
+        for _ in range(ticks):
+            obs, rew, dones, infos = env.step(predict(obs))
+            ret += rew
+            for i in np.flatnonzero(dones):
+                info = infos[i]
+                if info.get("arrived"):
+                    out["arrived"] += 1
+                    out["ticks_to_arrive"].append(info["ticks"])
+                elif info.get("collided"):
+                    out["collided"] += 1
+                elif info.get("ticks", 0) >= args.target_timeout:
+                    out["timeout"] += 1
+                else:
+                    out["unfinished"] += 1
+                out["return"].append(float(ret[i]))
+                ret[i] = 0.0
+    fin = out["arrived"] + out["collided"] + out["timeout"]
+    return {
+        "seeds": list(seeds), "ticks": ticks, "finished": fin, "arrived": out["arrived"], "collided": out["collided"],
+        "timeout": out["timeout"], "unfinished": out["unfinished"],
+        "success_rate": out["arrived"] / fin if fin else 0.0, "collision_rate": out["collided"] / fin if fin else 0.0,
+        "mean_ticks_to_arrive": float(np.mean(out["ticks_to_arrive"])) if out["ticks_to_arrive"] else None,
+        "mean_return": float(np.mean(out["return"])) if out["return"] else 0.0,
+    }
+
+
+def evaluate_exploration(predict, args: SacArgs, preset, encoder, seeds=None) -> dict[str, Any]:
+    """Held-out worlds: one exploration episode each; final coverage and T80 (s)."""
+    seeds = tuple(EXPL_EVAL_SEEDS if seeds is None else seeds)
+    cov, t80, ret = [], [], []
+    for s in seeds:
+        env = make_env(args, preset, encoder, seed=s)
+        obs = env.reset()
+        total = 0.0
+        while True:
+            obs, rew, dones, infos = env.step(predict(obs))
+            total += float(np.mean(rew))
+            if dones[0]:
+                cov.append(float(infos[0]["coverage"]))
+                t80.append(infos[0]["ticks"] * preset.world.dt if infos[0]["is_success"] else None)
+                break
+        ret.append(total)
+    return {"seeds": list(seeds), "coverage": cov, "t80_s": t80, "mean_return": float(np.mean(ret)),
+            "success_rate": float(np.mean([c >= preset.episode.stop_coverage for c in cov]))}
+
+
+# ------------------------------------------------------------------------------ outputs
+def paths_for(out: str | Path) -> dict[str, Path]:
+    out = Path(out)
+    stem = out.with_suffix("")
+    ck = Path(str(stem) + ".ckpt")
+    return {"weights": out, "meta": Path(str(stem) + ".json"), "curve": Path(str(stem) + ".curve.png"),
+            "ckpt": ck, "last": ck / "last.zip", "state": ck / "state.json", "buffer": ck / "buffer.pkl"}
+
+
+def plot_curve(path: Path, history: list[dict], train_log: list[dict], task: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    if history:
+        x = [h["timesteps"] for h in history]
+        if task == "navigation":
+            ax[0].plot(x, [h["eval"]["success_rate"] for h in history], "o-", label="arrived (held-out)")
+            ax[0].plot(x, [h["eval"]["collision_rate"] for h in history], "s-", label="collided (held-out)")
+        else:
+            ax[0].plot(x, [np.mean(h["eval"]["coverage"]) for h in history], "o-", label="final coverage (held-out)")
+        ax[0].set_ylim(-0.02, 1.02)
+        ax[0].legend()
+    ax[0].set_xlabel("transitions")
+    ax[0].set_title(f"{task}: evaluation")
+    if train_log:
+        ax[1].plot([t["timesteps"] for t in train_log], [t["value"] for t in train_log], ".-")
+    ax[1].set_xlabel("transitions")
+    ax[1].set_title("training: arrived fraction (last 100)" if task == "navigation" else "training: mean macro reward")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _versions() -> dict[str, str]:
+    import gymnasium
+    import stable_baselines3
+    import torch
+
+    return {"python": platform.python_version(), "torch": torch.__version__, "stable_baselines3": stable_baselines3.__version__,
+            "gymnasium": gymnasium.__version__, "numpy": np.__version__}
+
+
+# ------------------------------------------------------------------------------ training
+def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train (or resume) one policy; returns the metadata written beside the weights."""
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    torch.set_num_threads(max(1, int(args.threads)))
+    t_start = time.time()
+    preset = _preset(args)
+    encoder, ae_source = _encoder(args, preset)
+    p = paths_for(args.out)
+    p["ckpt"].mkdir(parents=True, exist_ok=True)
+    use_teacher = args.task == "navigation" and args.bc_steps > 0
+    env = make_env(args, preset, encoder, seed=args.seed, teacher=use_teacher)
+    state: dict[str, Any] = {"timesteps": 0, "history": [], "train_log": [], "bc": None, "best": None, "wall_s": 0.0}
+    if args.resume:
+        if not p["last"].exists() or not p["state"].exists():
+            raise FileNotFoundError(f"nothing to resume: no checkpoint at {p['last']} (start without --resume)")
+        state = json.loads(p["state"].read_text())
+        state["wall_s_before"] = float(state.get("wall_s", 0.0))
+        if state.get("task") != args.task or state.get("preset") != preset.name:
+            raise ValueError(f"checkpoint {p['last']} is for {state.get('task')}/{state.get('preset')}, not {args.task}/{preset.name}")
+        model = SAC.load(p["last"], env=env, device="cpu")
+        arch, buf = state["net_arch"], model.buffer_size
+        if p["buffer"].exists():
+            model.load_replay_buffer(p["buffer"])
+        model.learning_starts = min(model.learning_starts, model.num_timesteps + args.batch_size)
+        log(f"resumed at {model.num_timesteps} transitions from {p['last']}")
+    else:
+        model, arch, buf = make_model(args, env, preset)
+        state.update(task=args.task, preset=preset.name, net_arch=arch, buffer_size=buf)
+        if use_teacher:
+            from .envs import NavEnvConfig  # noqa: F401 - teacher runs inside the env
+
+            x, y, stats = collect_demonstrations(model, env, args.bc_steps, args.bc_noise, np.random.default_rng(args.seed), log)
+            losses = behaviour_clone(model, x, y, args.bc_epochs, args.batch_size, args.seed, log)
+            del x, y
+            state["bc"] = {"teacher": "agents.planning.navigation.PathNavigator", "env_steps": args.bc_steps,
+                           "transitions": args.bc_steps * env.num_envs, "noise": args.bc_noise, "epochs": args.bc_epochs,
+                           "mse": losses, "teacher_outcomes": stats}
+            env.reset()  # the learner starts on fresh worlds after the demonstrations
+    model.set_random_seed(args.seed)
+
+    def predict(obs: np.ndarray) -> np.ndarray:
+        return model.predict(obs, deterministic=True)[0]
+
+    def evaluate() -> dict[str, Any]:
+        if args.task == "navigation":
+            return evaluate_navigation(predict, args, preset, encoder)
+        return evaluate_exploration(predict, args, preset, encoder)
+
+    def score(ev: dict) -> float:
+        if args.task == "navigation":
+            return ev["success_rate"] - 2.0 * ev["collision_rate"]
+        return float(np.mean(ev["coverage"]))
+
+    def write_outputs(final: bool = False) -> dict[str, Any]:
+        state["wall_s"] = state.get("wall_s_before", 0.0) + time.time() - t_start
+        state["timesteps"] = int(model.num_timesteps)
+        model.save(p["last"])
+        if args.save_buffer:
+            model.save_replay_buffer(p["buffer"])
+        p["state"].write_text(json.dumps(state, indent=1, default=float))
+        if not p["weights"].exists() or state.get("best") is None:
+            model.save(p["weights"])
+        plot_curve(p["curve"], state["history"], state["train_log"], args.task)
+        meta = {
+            "format": "swarm-sac/1", "task": args.task, "preset": preset.name,
+            "obs_dim": int(env.observation_space.shape[0]), "action_dim": 2,
+            "latent_dim": int(encoder.latent_dim), "max_neighbours": int(preset.mind.max_neighbours),
+            "net_arch": arch, "activation": "LeakyReLU", "buffer_size": int(buf),
+            "timesteps": int(model.num_timesteps), "n_agents": args.n_agents, "seed": args.seed,
+            "autoencoder": ae_source,
+            "tricks": {"behaviour_cloning": state.get("bc"), "robots_per_world": args.n_agents,
+                       "batched_encoder": True, "target_max_px": args.target_max_px if args.task == "navigation" else None},
+            "navigator": (args.nav_policy or "classical PathNavigator") if args.task == "exploration" else None,
+            "best": state.get("best"), "evaluations": state["history"], "wall_s": state["wall_s"],
+            "finished": final, "args": {f.name: getattr(args, f.name) if f.name != "preset" else preset.name for f in fields(args)},
+            "versions": _versions(), "weights": str(p["weights"]),
+        }
+        p["meta"].write_text(json.dumps(meta, indent=1, default=float))
+        return meta
+
+    class Callback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_eval = (state["timesteps"] // args.eval_every + 1) * args.eval_every
+            self.outcomes: list[float] = []
+            self.bar = None
+
+        def _on_training_start(self) -> None:
+            if args.progress:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=args.steps, initial=min(self.model.num_timesteps, args.steps), unit="tr",
+                                desc=f"{args.task} SAC", mininterval=5.0)
+
+        def _on_step(self) -> bool:
+            n = self.training_env.num_envs
+            if self.bar is not None:
+                self.bar.update(n)
+            for info, done, r in zip(self.locals["infos"], self.locals["dones"], self.locals["rewards"]):
+                if args.task == "navigation" and done and "arrived" in info:
+                    self.outcomes.append(float(info["arrived"]))
+                elif args.task == "exploration":
+                    self.outcomes.append(float(r))
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += args.eval_every
+                self.checkpoint()
+            if args.max_minutes is not None and time.time() - t_start > 60.0 * args.max_minutes:
+                log(f"wall-time limit of {args.max_minutes} min reached at {self.num_timesteps} transitions")
+                return False
+            return True
+
+        def checkpoint(self) -> None:
+            ev = evaluate()
+            t = int(self.model.num_timesteps)
+            state["history"].append({"timesteps": t, "wall_s": time.time() - t_start, "eval": ev})
+            if self.outcomes:
+                state["train_log"].append({"timesteps": t, "value": float(np.mean(self.outcomes[-100:]))})
+            sc = score(ev)
+            if state.get("best") is None or sc > state["best"]["score"]:
+                state["best"] = {"timesteps": t, "score": sc, "eval": ev}
+                self.model.save(p["weights"])
+            log(f"[{t} transitions, {time.time() - t_start:.0f} s] eval: " + json.dumps(
+                {k: v for k, v in ev.items() if k not in ("seeds",)}, default=float))
+            write_outputs()
+
+        def _on_training_end(self) -> None:
+            if self.bar is not None:
+                self.bar.close()
+
+    cb = Callback()
+    if not args.resume and state["timesteps"] == 0 and state.get("history") == []:
+        # evaluation of the starting point (after behaviour cloning, if any)
+        model.num_timesteps = 0
+        cb.model = model
+        cb.checkpoint()
+    remaining = max(0, args.steps - int(model.num_timesteps))
+    if remaining:
+        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, progress_bar=False)
+    if not state["history"] or state["history"][-1]["timesteps"] != model.num_timesteps:
+        cb.model = model
+        cb.checkpoint()
+    meta = write_outputs(final=True)
+    env.close()
+    return meta
+
+
+# ------------------------------------------------------------------------------ CLI
+def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
+    d = SacArgs()
+    p.add_argument("--preset", default="small", help="config preset (small | paper)")
+    p.add_argument("--steps", type=int, default=d.steps, help="transitions to train (robot-steps)")
+    p.add_argument("--out", required=True, help="weights file (.zip); metadata, curve, checkpoints beside it")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-agents", type=int, default=d.n_agents if task == "navigation" else 5)
+    p.add_argument("--net-arch", type=lambda s: [int(v) for v in s.split(",")], default=None,
+                   help="hidden layers, e.g. 1024,512,512,128 (default: paper nets for paper, 256,256 for small)")
+    p.add_argument("--buffer-gib", type=float, default=d.buffer_gib)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--gradient-steps", type=int, default=d.gradient_steps)
+    p.add_argument("--eval-every", type=int, default=d.eval_every if task == "navigation" else 500)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this wall time")
+    p.add_argument("--resume", action="store_true", help="continue from <out stem>.ckpt/last.zip")
+    p.add_argument("--save-buffer", action="store_true", help="checkpoint the replay buffer too (large)")
+    p.add_argument("--autoencoder", default="preset", help="preset | random | PATH.pt")
+    p.add_argument("--no-progress", action="store_true")
+    if task == "navigation":
+        p.add_argument("--bc-steps", type=int, default=0, help="teacher VecEnv steps for a behaviour-cloning warm start")
+        p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
+        p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
+    else:
+        p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
+        p.add_argument("--max-ticks", type=int, default=None, help="tick limit per exploration episode")
+
+
+def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
+    a = SacArgs(task=task, preset=ns.preset, out=ns.out, steps=ns.steps, seed=ns.seed, n_agents=ns.n_agents,
+                net_arch=ns.net_arch, buffer_gib=ns.buffer_gib, batch_size=ns.batch_size, gradient_steps=ns.gradient_steps,
+                eval_every=ns.eval_every, max_minutes=ns.max_minutes, resume=ns.resume, save_buffer=ns.save_buffer,
+                autoencoder=ns.autoencoder, progress=not ns.no_progress)
+    if task == "navigation":
+        a.bc_steps, a.bc_epochs = ns.bc_steps, ns.bc_epochs
+        a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
+    else:
+        a.nav_policy, a.expl_max_ticks = ns.nav_policy, ns.max_ticks
+    return a
+
+
+def _run(task: str) -> Callable[[argparse.Namespace], int]:
+    def run(ns: argparse.Namespace) -> int:
+        from sim.config import get_preset
+
+        get_preset(ns.preset)  # ValueError naming the presets
+        meta = train(args_from_namespace(ns, task), log=lambda s: print(s, flush=True))
+        best = meta.get("best") or {}
+        print(f"wrote {meta['weights']} ({meta['timesteps']} transitions); best evaluation: "
+              f"{json.dumps(best.get('eval', {}), default=float)}")
+        return 0
+
+    return run
+
+
+def register_sac_commands(train_sub: argparse._SubParsersAction) -> None:
+    """Add ``swarm train navigation`` and ``swarm train exploration`` (argparse only, no torch)."""
+    for task, help_ in (("navigation", "train the navigation SAC policy (paper Sec. 6.2)"),
+                        ("exploration", "train the exploration SAC policy over a frozen navigator (paper Sec. 6.3)")):
+        p = train_sub.add_parser(task, help=help_, description=help_ + "; writes PATH, PATH stem .json/.curve.png/.ckpt")
+        _add_arguments(p, task)
+        p.set_defaults(func=_run(task))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m policies.train_sac")
+    sub = parser.add_subparsers(dest="task", required=True)
+    register_sac_commands(sub)
+    ns = parser.parse_args(argv)
+    return ns.func(ns)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
