@@ -95,17 +95,24 @@ def predict_positions(pos: np.ndarray, vel: np.ndarray, dt: float, steps: int) -
     return np.asarray(pos, dtype=np.float64)[:, None, :] + np.asarray(vel, dtype=np.float64)[:, None, :] * (dt * t)[None, :, None]
 
 
-def _collides(points: np.ndarray, forbidden: np.ndarray, robot_radius: float) -> np.ndarray:
+def _collides(points: np.ndarray, forbidden: np.ndarray, robot_radius: float, moving: np.ndarray) -> np.ndarray:
     """points (n, T, 2) -> (n, T) bool: obstacle (forbidden cell / off-map) or two robots'
-    points at the same t closer than ``2 * robot_radius`` (a robot never collides with itself)."""
+    points at the same t closer than ``2 * robot_radius`` (a robot never collides with itself).
+    Only robots that move (``moving`` (n,) bool) can collide: "its current velocity leads to"
+    the collision, so a robot at rest that another one approaches is not the one penalised."""
     n, steps, _ = points.shape
     obst = kinematics.in_forbidden(forbidden, points.reshape(-1, 2)).reshape(n, steps)
     if n < 2:
-        return obst
+        return obst & moving[:, None]
     d = points[:, None, :, :] - points[None, :, :, :]          # (n, n, T, 2)
     close = (d[..., 0] ** 2 + d[..., 1] ** 2) < (2.0 * robot_radius) ** 2
     close[np.arange(n), np.arange(n), :] = False
-    return obst | close.any(axis=1)
+    return (obst | close.any(axis=1)) & moving[:, None]
+
+
+def _moving(vel: np.ndarray) -> np.ndarray:
+    vel = np.asarray(vel, dtype=np.float64)
+    return np.hypot(vel[..., 0], vel[..., 1]) > 0.0
 
 
 def collision_now(pos: np.ndarray, vel: np.ndarray, forbidden: np.ndarray, dt: float,
@@ -115,15 +122,16 @@ def collision_now(pos: np.ndarray, vel: np.ndarray, forbidden: np.ndarray, dt: f
     :func:`sim.kinematics.forbidden_grid` of the ground map, i.e. within ``collision_radius``
     of an obstacle, or off the map) "or another robot (if its current velocity leads to being
     within less than twice the collision radius distance of another robot)" (both robots
-    extrapolated one step)."""
-    return _collides(predict_positions(pos, vel, dt, 1), forbidden, robot_radius)[:, 0]
+    extrapolated one step).  A robot at rest never collides by this test (its velocity leads
+    nowhere); the world's own hits are added by the environment."""
+    return _collides(predict_positions(pos, vel, dt, 1), forbidden, robot_radius, _moving(vel))[:, 0]
 
 
 def time_to_collision(pos: np.ndarray, vel: np.ndarray, forbidden: np.ndarray, dt: float,
                       robot_radius: float, window: int = PRED_WINDOW) -> np.ndarray:
     """First step ``t`` in 1..window at which the constant-velocity prediction collides (as
     :func:`collision_now`, at every future step); 0 where no collision is predicted. (n,) int64."""
-    hit = _collides(predict_positions(pos, vel, dt, window), forbidden, robot_radius)
+    hit = _collides(predict_positions(pos, vel, dt, window), forbidden, robot_radius, _moving(vel))
     first = np.argmax(hit, axis=1) + 1
     return np.where(hit.any(axis=1), first, 0).astype(np.int64)
 

@@ -201,3 +201,20 @@ def test_cli_bad_arguments_are_one_line_usage_errors(capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("swarm train: error:") and "\n" not in err
+
+
+def test_partial_pool_plugs_into_training_and_evaluation(tmp_path, monkeypatch):
+    from agents import bitmaps
+    from policies.train_autoencoder import evaluate_weights
+
+    monkeypatch.setenv("SWARM_CACHE_DIR", str(tmp_path / "cache"))
+    rng = np.random.default_rng(0)
+    exp = blobs(10, 32, rng)
+    obs = exp & blobs(10, 32, rng)
+    np.savez(tmp_path / "pool.npz", obstacles=bitmaps.pack(obs), explored=bitmaps.pack(exp))
+    meta = train(_tiny_args(tmp_path, epochs=1, partial_pool=str(tmp_path / "pool.npz")), log=lambda s: None)
+    assert meta["data"]["partial_maps"] == "pool"
+    pool = PackedPairPool.load(tmp_path / "pool.npz", 32)
+    m = evaluate_weights(tmp_path / "ae.pt", partials=pool)
+    assert set(m) == {"full", "partial_obstacles", "partial_explored"}
+    assert m["full"]["count"] == 4  # the split recorded in ae.pt.json
