@@ -21,7 +21,7 @@ demo: setup
 	$(BIN)/swarm run --runtime $(or $(RUNTIME),embedded) --planner utility --agents 5 --preset small --difficulty 0.3 --seed 1 --out $(OUT)
 
 test: setup
-	$(BIN)/python -m pytest -q -m "not soak" --timeout=600
+	$(BIN)/python -m pytest -m "not soak" --timeout=600
 
 bench: setup
 	$(BIN)/python bench/mapgen.py

@@ -39,7 +39,9 @@ The block (the paper does not state it; ours):
 
 Performance: the model converts itself to ``channels_last`` (measured ~1.7x faster on this
 kind of CPU); :meth:`MapAutoencoder.encode` / :meth:`MapAutoencoder.decode` run under
-``torch.inference_mode``.
+``torch.inference_mode`` on a fused graph: each eval-mode BatchNorm is folded into the
+preceding conv's weights and bias on the fly (a few small tensor ops per call, so it can
+never go stale after training) and activations run in place.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sim.config import AutoencoderConfig
@@ -151,6 +154,47 @@ class MapAutoencoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decode_logits(self.encode_tensor(x))
 
+    # ------------------------------------------------------- fused inference graph
+    @staticmethod
+    def _folded(blk: nn.Sequential, transposed: bool) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """(weight, bias, has_activation) of a block with its eval-mode BatchNorm folded in."""
+        conv = blk[0]
+        w, b = conv.weight, conv.bias
+        out_dim = 1 if transposed else 0
+        cout = w.shape[out_dim]
+        if b is None:
+            b = torch.zeros(cout, dtype=w.dtype)
+        if len(blk) > 1:
+            bn = blk[1]
+            scale = torch.rsqrt(bn.running_var + bn.eps)
+            shift = -bn.running_mean * scale
+            if bn.affine:
+                scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
+            shape = [1] * w.ndim
+            shape[out_dim] = cout
+            w = w * scale.reshape(shape)
+            b = b * scale + shift
+        return w, b, len(blk) > 2
+
+    def _encode_fused(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.contiguous(memory_format=torch.channels_last)
+        for blk in self.encoder:
+            w, b, act = self._folded(blk, transposed=False)
+            h = F.conv2d(h, w, b, stride=2, padding=1)
+            if act:
+                F.leaky_relu_(h, LEAK)
+        return torch.tanh(h.flatten(1))
+
+    def _decode_fused(self, z: torch.Tensor) -> torch.Tensor:
+        s = self.bottleneck_side
+        h = z.reshape(z.shape[0], self.channels[-1], s, s).contiguous(memory_format=torch.channels_last)
+        for blk in self.decoder:
+            w, b, act = self._folded(blk, transposed=True)
+            h = F.conv_transpose2d(h, w, b, stride=2, padding=1)
+            if act:
+                F.leaky_relu_(h, LEAK)
+        return torch.sigmoid_(h)
+
     # ---------------------------------------------------------------- inference API
     def _as_images(self, maps: Any) -> torch.Tensor:
         x = torch.as_tensor(np.asarray(maps) if not isinstance(maps, torch.Tensor) else maps)
@@ -173,7 +217,7 @@ class MapAutoencoder(nn.Module):
         self.eval()
         try:
             with torch.inference_mode():
-                out = [self.encode_tensor(x[i : i + batch_size]) for i in range(0, x.shape[0], batch_size)]
+                out = [self._encode_fused(x[i : i + batch_size]) for i in range(0, x.shape[0], batch_size)]
         finally:
             self.train(was_training)
         if not out:
@@ -192,7 +236,7 @@ class MapAutoencoder(nn.Module):
         self.eval()
         try:
             with torch.inference_mode():
-                out = [torch.sigmoid(self.decode_logits(z[i : i + batch_size])) for i in range(0, z.shape[0], batch_size)]
+                out = [self._decode_fused(z[i : i + batch_size]) for i in range(0, z.shape[0], batch_size)]
         finally:
             self.train(was_training)
         s = self.input_size

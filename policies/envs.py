@@ -179,6 +179,8 @@ def _new_grid(preset: Preset, rng: np.random.Generator, difficulty: tuple[float,
 class _TeamVecEnv(VecEnv):
     """Shared plumbing: the world episode, the ticker, VecEnv boilerplate."""
 
+    render_mode = None
+
     def __init__(self, preset: Preset, encoder, n_agents: int, seed: int, codec: MapCodec | None,
                  obs_bounds: tuple[np.ndarray, np.ndarray]) -> None:
         self.preset = preset

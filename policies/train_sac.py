@@ -83,6 +83,8 @@ class SacArgs:
     bc_epochs: int = 8
     bc_noise: float = 0.3
     """Std of the Gaussian noise added to the executed teacher action."""
+    difficulty: tuple[float, float] = (0.1, 0.4)
+    """Map difficulty range of the training / evaluation worlds (paper Table 1)."""
     target_max_px: float | None = 100.0
     """Navigation targets at most this far (None: anywhere reachable). Ours, for the small budget."""
     target_timeout: int = 600
@@ -145,7 +147,8 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
     n = int(n_agents or args.n_agents)
     if args.task == "navigation":
         cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
-                           target_max_px=args.target_max_px, teacher=teacher)
+                           target_max_px=args.target_max_px, teacher=teacher,
+                           difficulty=tuple(args.difficulty))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
         nav = None
@@ -153,7 +156,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
             from .controllers import LearnedNavigator
 
             nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder)
-        return ExplorationVecEnv(preset, encoder, ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks), seed=seed, navigator=nav)
+        return ExplorationVecEnv(preset, encoder, ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty)), seed=seed, navigator=nav)
     raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
 
 
@@ -221,7 +224,7 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
         losses.append(total / len(xt))
         log(f"behaviour cloning epoch {ep + 1}/{epochs}: mse {losses[-1]:.4f}")
     actor.train(False)
@@ -271,7 +274,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray], args: SacAr
 
 def evaluate_exploration(predict, args: SacArgs, preset, encoder, seeds=None) -> dict[str, Any]:
     """Held-out worlds: one exploration episode each; final coverage and T80 (s)."""
-    seeds = tuple(EXPL_EVAL_SEEDS if seeds is None else seeds)
+    seeds = tuple(args.eval_seeds if seeds is None else seeds)
     cov, t80, ret = [], [], []
     for s in seeds:
         env = make_env(args, preset, encoder, seed=s)
@@ -499,6 +502,9 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--gradient-steps", type=int, default=d.gradient_steps)
     p.add_argument("--eval-every", type=int, default=d.eval_every if task == "navigation" else 500)
+    p.add_argument("--eval-seeds", type=lambda s: tuple(int(v) for v in s.split(",")), default=None,
+                   help="held-out evaluation seeds, comma-separated")
+    p.add_argument("--eval-ticks", type=int, default=d.eval_ticks, help="ticks per navigation evaluation world")
     p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this wall time")
     p.add_argument("--resume", action="store_true", help="continue from <out stem>.ckpt/last.zip")
     p.add_argument("--save-buffer", action="store_true", help="checkpoint the replay buffer too (large)")
@@ -507,6 +513,7 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     if task == "navigation":
         p.add_argument("--bc-steps", type=int, default=0, help="teacher VecEnv steps for a behaviour-cloning warm start")
         p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
+        p.add_argument("--bc-noise", type=float, default=d.bc_noise)
         p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
     else:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
@@ -517,9 +524,13 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     a = SacArgs(task=task, preset=ns.preset, out=ns.out, steps=ns.steps, seed=ns.seed, n_agents=ns.n_agents,
                 net_arch=ns.net_arch, buffer_gib=ns.buffer_gib, batch_size=ns.batch_size, gradient_steps=ns.gradient_steps,
                 eval_every=ns.eval_every, max_minutes=ns.max_minutes, resume=ns.resume, save_buffer=ns.save_buffer,
-                autoencoder=ns.autoencoder, progress=not ns.no_progress)
+                autoencoder=ns.autoencoder, progress=not ns.no_progress, eval_ticks=ns.eval_ticks)
+    if ns.eval_seeds:
+        a.eval_seeds = ns.eval_seeds
+    elif task == "exploration":
+        a.eval_seeds = EXPL_EVAL_SEEDS
     if task == "navigation":
-        a.bc_steps, a.bc_epochs = ns.bc_steps, ns.bc_epochs
+        a.bc_steps, a.bc_epochs, a.bc_noise = ns.bc_steps, ns.bc_epochs, ns.bc_noise
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
     else:
         a.nav_policy, a.expl_max_ticks = ns.nav_policy, ns.max_ticks
@@ -530,8 +541,14 @@ def _run(task: str) -> Callable[[argparse.Namespace], int]:
     def run(ns: argparse.Namespace) -> int:
         from sim.config import get_preset
 
-        get_preset(ns.preset)  # ValueError naming the presets
-        meta = train(args_from_namespace(ns, task), log=lambda s: print(s, flush=True))
+        import sys
+
+        try:
+            get_preset(ns.preset)  # ValueError naming the presets
+            meta = train(args_from_namespace(ns, task), log=lambda s: print(s, flush=True))
+        except (FileNotFoundError, ValueError) as exc:  # missing AE weights, bad checkpoint, bad preset
+            print(f"swarm train {task}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+            return 2
         best = meta.get("best") or {}
         print(f"wrote {meta['weights']} ({meta['timesteps']} transitions); best evaluation: "
               f"{json.dumps(best.get('eval', {}), default=float)}")

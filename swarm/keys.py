@@ -221,3 +221,28 @@ class Keys:
         if parsed.kind != kind or parsed.robot is None:
             raise KeyExprError(f"key {key!r} is a {parsed.kind} key, expected {kind}")
         return parsed.robot
+
+
+# ---- control keys of the nodes (appended by the nodes' engineer) ----------------------------
+# ``ctl/world`` sim -> radio (true positions of a tick), ``ctl/ready`` service -> sim
+# (readiness before tick 0), ``ctl/progress`` sim -> watchers, ``ctl/faults`` anyone -> radio,
+# ``ctl/faults/state`` the radio's queryable (current faults), ``ctl/run`` run control.
+CTL_WORLD = "world"
+CTL_READY = "ready"
+CTL_PROGRESS = "progress"
+CTL_FAULTS = "faults"
+CTL_FAULTS_STATE = ("faults", "state")
+CTL_RUN = "run"
+__all__ += ["CTL_WORLD", "CTL_READY", "CTL_PROGRESS", "CTL_FAULTS", "CTL_FAULTS_STATE", "CTL_RUN"]
+
+
+def _ctl_property(*parts: str) -> property:
+    return property(lambda self: self.ctl(*parts), doc=f"``ctl/{'/'.join(parts)}``")
+
+
+Keys.world = _ctl_property(CTL_WORLD)  # type: ignore[attr-defined]
+Keys.ready = _ctl_property(CTL_READY)  # type: ignore[attr-defined]
+Keys.progress = _ctl_property(CTL_PROGRESS)  # type: ignore[attr-defined]
+Keys.faults = _ctl_property(CTL_FAULTS)  # type: ignore[attr-defined]
+Keys.faults_state = _ctl_property(*CTL_FAULTS_STATE)  # type: ignore[attr-defined]
+Keys.run = _ctl_property(CTL_RUN)  # type: ignore[attr-defined]

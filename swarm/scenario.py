@@ -14,7 +14,7 @@ from sim.config import Preset, get_preset
 
 __all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS"]
 
-PLANNERS = ("frontier", "utility", "learned")
+PLANNERS = ("frontier", "utility", "learned", "random")
 CODECS = ("lossless", "latent")
 
 
@@ -134,6 +134,13 @@ def make_controller(sc: Scenario):
         from agents.planning.controller import make_controller as make_classical
 
         return make_classical(sc.planner, sc.preset.world, sc.preset.episode)
+    if sc.planner == "random":
+        # the cheapest controller (middleware benchmarks, load tests): no planning at all
+        from agents.simple import RandomWaypointController
+
+        w = sc.preset.world
+        return RandomWaypointController((w.size, w.size), macro_step=sc.preset.episode.macro_step,
+                                        speed=w.max_velocity, dt=w.dt)
     if sc.planner == "learned":
         try:
             from policies.controllers import load_learned_controller

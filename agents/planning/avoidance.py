@@ -1,21 +1,26 @@
-"""Choosing a velocity command that is safe near obstacles and other robots (one robot).
+"""Choosing velocity commands that are safe near obstacles and other robots (batched).
 
-The navigator proposes ``v_des`` (follow the path).  This module checks it, and if needed
-alternatives around it, against:
+The navigator proposes ``v_des`` per robot (follow the path).  This module checks it, and
+if needed alternatives around it, against:
 
 - **obstacles (hard)**: the world forbids cells within the collision radius of an obstacle
   cell; a command is admissible only if one tick of it followed by a full brake
-  (:func:`agents.planning.local.braking_positions`) stays out of such cells.  Since the
-  robot senses 30 px around it and brakes within 10 px, an admissible command always exists
-  once one did (braking);
-- **robots (soft + hard)**: others are extrapolated at constant velocity; a command that
-  leads, while held for ``horizon`` ticks, closer than ``comfort`` px to one of them is
-  penalised (more for the robot that gives way: the higher id), and one whose next position
-  comes within ``2 * collision_radius + margin`` while closing in is inadmissible.
+  (:func:`agents.planning.local.braking_positions`) stays out of such cells.  The robot
+  senses 30 px around it and brakes within 10 px, so once a command was admissible one
+  stays admissible (braking);
+- **robots (soft + hard)**: a command that, held for ``horizon`` ticks against the others
+  going on at constant velocity, brings the robot closer than ``comfort`` px to one of them
+  is penalised (more for the robot that gives way: the higher id); one whose tick + brake
+  comes within ``2 * collision_radius + robot_margin`` of another robot's brake trajectory
+  (every robot running this controller brakes when it must) is inadmissible.
 
 Among admissible candidates the cheapest wins: deviation from ``v_des`` plus the robot
 penalty, plus a slight preference for turning to the same side (both robots of a head-on
 encounter turn to their own right, so they pass instead of mirroring each other).
+
+Rows are independent: every reduction runs over a candidate's own samples or, for the
+robot penalty, is a sum in fixed column order, so a robot alone and the same robot in a
+batch get bit-identical commands.
 """
 
 from __future__ import annotations
@@ -25,14 +30,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .local import LocalClearance, braking_positions
+from .local import BatchClearance, braking_positions
 
-__all__ = ["AvoidParams", "held_positions", "select_velocity"]
+__all__ = ["AvoidParams", "Others", "held_positions", "candidates", "nearest_others", "select_velocities"]
+
+_ANGLES = (30, -30, 60, -60, 90, -90, 135, -135, 180)
+_FAR = 1e9
 
 
 @dataclass(frozen=True)
 class AvoidParams:
-    """Physics and tuning (px, px/s, px/s^2, s, ticks)."""
+    """Physics and tuning (px, px/s, px/s^2, ticks)."""
 
     max_velocity: float = 10.0
     max_acceleration: float = 5.0
@@ -45,92 +53,164 @@ class AvoidParams:
     keep_weight: float = 1.0
     side_bias: float = 0.02
     near_robots: float = 30.0
+    max_others: int = 6
+    """Only the nearest this many robots within ``near_robots`` are considered."""
+
+
+@dataclass
+class Others:
+    """Other robots as each batch row knows them: ``pos``/``vel`` (n, m, 2) now-estimates,
+    ``valid`` (n, m) bool, ``gives_way`` (n, m) bool (this row yields to that robot)."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    valid: np.ndarray
+    gives_way: np.ndarray
 
 
 def held_positions(pos: np.ndarray, vel: np.ndarray, v_cmd: np.ndarray, amax: float, dt: float, horizon: int) -> np.ndarray:
-    """Positions (k, horizon, 2) while each command ``v_cmd`` (k, 2) is held.
+    """Positions (n, k, horizon, 2) while each command ``v_cmd`` (n, k, 2) is held.
 
     Under the world's rule (acceleration ``(v_cmd - v) / dt`` clipped to ``amax``) the
     velocity walks the straight segment from ``vel`` to ``v_cmd`` at ``amax * dt`` per tick;
     with ``|v_cmd| <= vmax`` the segment stays in the speed disk, so no clipping occurs.
     """
-    diff = np.asarray(v_cmd, dtype=np.float64).reshape(-1, 2) - vel[None, :]
-    gap = np.hypot(diff[:, 0], diff[:, 1])
-    unit = diff / np.where(gap > 0, gap, 1.0)[:, None]
+    diff = v_cmd - vel[:, None, :]
+    gap = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
+    unit = diff / np.where(gap > 0, gap, 1.0)[..., None]
     k = np.arange(1, horizon + 1, dtype=np.float64)
-    walked = np.minimum(amax * dt * k[None, :], gap[:, None])  # (k, H)
-    v = vel[None, None, :] + unit[:, None, :] * walked[:, :, None]
-    return pos[None, None, :] + np.cumsum(v, axis=1) * dt
+    walked = np.minimum(amax * dt * k, gap[..., None])  # (n, k, H)
+    v = vel[:, None, None, :] + unit[:, :, None, :] * walked[..., None]
+    return pos[:, None, None, :] + np.cumsum(v, axis=2) * dt
 
 
-def _candidates(v_des: np.ndarray, away: np.ndarray, vmax: float) -> np.ndarray:
-    speed = float(np.hypot(*v_des))
-    base = v_des / speed if speed > 1e-9 else (away if np.any(away) else np.array([1.0, 0.0]))
-    s = max(speed, 3.0)
+def candidates(v_des: np.ndarray, away: np.ndarray, vmax: float) -> np.ndarray:
+    """Candidate commands (n, k, 2): ``v_des``, half of it, turns of it by +-30..180
+    degrees at full and half speed (at least 3 px/s), 3 px/s away from obstacles, zero."""
+    speed = np.sqrt(v_des[:, 0] * v_des[:, 0] + v_des[:, 1] * v_des[:, 1])
+    fallback = np.where(np.any(away != 0, axis=1)[:, None], away, np.array([1.0, 0.0]))
+    base = np.where((speed > 1e-9)[:, None], v_des / np.where(speed > 1e-9, speed, 1.0)[:, None], fallback)
+    s = np.minimum(np.maximum(speed, 3.0), vmax)[:, None]
     out = [v_des, 0.5 * v_des]
-    for ang in (30, -30, 60, -60, 90, -90, 135, -135, 180):
-        a = math.radians(ang)
-        rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-        d = rot @ base
-        out.append(min(s, vmax) * d)
-        out.append(0.5 * min(s, vmax) * d)
+    for ang in _ANGLES:
+        c, si = math.cos(math.radians(ang)), math.sin(math.radians(ang))
+        d = np.stack([c * base[:, 0] - si * base[:, 1], si * base[:, 0] + c * base[:, 1]], axis=1)
+        out.append(s * d)
+        out.append(0.5 * s * d)
     out.append(min(3.0, vmax) * away)
-    out.append(np.zeros(2))
-    return np.array(out)
+    out.append(np.zeros_like(v_des))
+    return np.stack(out, axis=1)
 
 
-def select_velocity(
+def nearest_others(pos: np.ndarray, others: Others, radius: float, keep: int) -> Others:
+    """Per row, the ``keep`` nearest valid others within ``radius`` (n, keep), nearest first
+    (ties in column order), padded with invalid entries."""
+    n, m = others.valid.shape
+    if m < keep:
+        pad = keep - m
+        others = Others(
+            np.concatenate([others.pos, np.full((n, pad, 2), _FAR)], axis=1),
+            np.concatenate([others.vel, np.zeros((n, pad, 2))], axis=1),
+            np.concatenate([others.valid, np.zeros((n, pad), bool)], axis=1),
+            np.concatenate([others.gives_way, np.zeros((n, pad), bool)], axis=1),
+        )
+    ex = others.pos[..., 0] - pos[:, None, 0]
+    ey = others.pos[..., 1] - pos[:, None, 1]
+    d = np.sqrt(ex * ex + ey * ey)
+    valid = others.valid & (d <= radius)
+    order = np.argsort(np.where(valid, d, np.inf), axis=1, kind="stable")[:, :keep]
+    rows = np.arange(n)[:, None]
+    sel = valid[rows, order]
+    return Others(others.pos[rows, order], others.vel[rows, order], sel, others.gives_way[rows, order] & sel)
+
+
+def _evaluate(
+    cands: np.ndarray, pos: np.ndarray, vel: np.ndarray, v_des: np.ndarray, clear: BatchClearance,
+    others: Others, p: AvoidParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row and candidate (n, k): admissible for obstacles, for robots, the cost, and
+    the closest approach (px) of the brake trajectories to any other robot."""
+    brake_h = int(math.ceil(p.max_velocity / (p.max_acceleration * p.dt))) + 2
+    traj = braking_positions(pos, vel, cands, p.max_velocity, p.max_acceleration, p.dt, brake_h)
+    ok_obst = np.all(clear.at(traj) > p.collision_radius, axis=2)
+    dv = cands - v_des[:, None, :]
+    cost = (dv[..., 0] * dv[..., 0] + dv[..., 1] * dv[..., 1]) / p.max_velocity**2
+    # Same-side preference: positive cross product = turned one way in every frame.
+    cross = v_des[:, None, 0] * cands[..., 1] - v_des[:, None, 1] * cands[..., 0]
+    cost = cost + p.side_bias * (cross < 0)
+    ok_robot = np.ones(cost.shape, dtype=bool)
+    closest = np.full(cost.shape, np.inf)
+    cols = np.flatnonzero(others.valid.any(axis=0))
+    if cols.size == 0:
+        return ok_obst, ok_robot, cost, closest
+    held = held_positions(pos, vel, cands, p.max_acceleration, p.dt, p.horizon)  # (n, k, H, 2)
+    t = np.arange(1, p.horizon + 1, dtype=np.float64) * p.dt
+    kb = np.arange(1, brake_h + 1, dtype=np.float64)
+    lo = 2.0 * p.collision_radius
+    need = lo + p.robot_margin
+    for j in cols:  # fixed column order: the sum does not depend on the batch
+        valid = others.valid[:, j, None]
+        q = others.pos[:, j, :]
+        qv = others.vel[:, j, :]
+        # Soft: the command held against the other going on at constant velocity.
+        pred = q[:, None, :] + qv[:, None, :] * t[None, :, None]  # (n, H, 2)
+        dx = held[..., 0] - pred[:, None, :, 0]
+        dy = held[..., 1] - pred[:, None, :, 1]
+        gap = np.sqrt(dx * dx + dy * dy)  # (n, k, H)
+        pen = np.clip((p.comfort - gap.min(axis=2)) / (p.comfort - lo), 0.0, None) ** 2
+        weight = np.where(others.gives_way[:, j], p.give_way_weight, p.keep_weight)
+        cost = cost + np.where(valid, pen * weight[:, None], 0.0)
+        # Hard: our brake trajectories against each other (the other brakes too, as this
+        # controller would): never closer than `need`, or than now if already closer.
+        qs = np.sqrt(qv[:, 0] * qv[:, 0] + qv[:, 1] * qv[:, 1])
+        qu = qv / np.where(qs > 0, qs, 1.0)[:, None]
+        q_trav = np.cumsum(np.maximum(qs[:, None] - p.max_acceleration * p.dt * kb[None, :], 0.0), axis=1) * p.dt
+        q_brake = q[:, None, :] + qu[:, None, :] * q_trav[..., None]  # (n, Hb, 2)
+        bx = traj[..., 0] - q_brake[:, None, :, 0]
+        by = traj[..., 1] - q_brake[:, None, :, 1]
+        bgap = np.sqrt(bx * bx + by * by).min(axis=2)  # (n, k)
+        ex, ey = pos[:, 0] - q[:, 0], pos[:, 1] - q[:, 1]
+        now = np.sqrt(ex * ex + ey * ey)
+        ok_robot &= ~valid | (bgap >= np.minimum(need, now - 1e-6)[:, None])
+        closest = np.where(valid, np.minimum(closest, bgap), closest)
+    return ok_obst, ok_robot, cost, closest
+
+
+def select_velocities(
     pos: np.ndarray,
     vel: np.ndarray,
     v_des: np.ndarray,
-    local: LocalClearance,
-    others_pos: np.ndarray,
-    others_vel: np.ndarray,
-    gives_way: np.ndarray,
+    clear: BatchClearance,
+    others: Others,
     params: AvoidParams,
 ) -> np.ndarray:
-    """The velocity command (2,) to use instead of ``v_des`` (2,) px/s.
+    """Velocity commands (n, 2) px/s to use instead of ``v_des`` (n, 2).
 
-    ``others_pos``/``others_vel``: (m, 2) other robots' positions (now) and velocities;
-    ``gives_way``: (m,) bool, True where this robot yields to that one.
+    ``pos``/``vel``: (n, 2); ``clear``: the batch's obstacle clearance; ``others``: the
+    other robots each row knows of (now-estimates).
     """
     p = params
-    d_other = np.hypot(*(others_pos - pos[None, :]).T) if others_pos.size else np.zeros(0)
-    near = d_other <= p.near_robots
-    others_pos, others_vel, gives_way = others_pos[near], others_vel[near], gives_way[near]
-    if local.empty and others_pos.shape[0] == 0:
-        return v_des
-    brake_h = int(math.ceil(p.max_velocity / (p.max_acceleration * p.dt))) + 2
-    if others_pos.shape[0] == 0:
-        traj = braking_positions(pos, vel, v_des[None, :], p.max_velocity, p.max_acceleration, p.dt, brake_h)
-        if np.all(local.at(traj) > p.collision_radius):
-            return v_des
-    away = local.gradient_away(pos)
-    cands = _candidates(v_des, away, p.max_velocity)
-    traj = braking_positions(pos, vel, cands, p.max_velocity, p.max_acceleration, p.dt, brake_h)
-    admissible = np.all(local.at(traj) > p.collision_radius, axis=1)
-    cost = ((cands - v_des[None, :]) ** 2).sum(1) / p.max_velocity**2
-    # Same-side preference: positive cross product = turned one way in every frame.
-    cross = v_des[0] * cands[:, 1] - v_des[1] * cands[:, 0]
-    cost += p.side_bias * (cross < 0)
-    if others_pos.shape[0]:
-        held = held_positions(pos, vel, cands, p.max_acceleration, p.dt, p.horizon)  # (k, H, 2)
-        k = np.arange(1, p.horizon + 1, dtype=np.float64)[:, None, None]
-        pred = others_pos[None, :, :] + others_vel[None, :, :] * (k * p.dt)  # (H, m, 2)
-        gap = np.hypot(*(held[:, :, None, :] - pred[None, :, :, :]).transpose(3, 0, 1, 2))  # (k, H, m)
-        closest = gap.min(axis=1)  # (k, m)
-        lo = 2.0 * p.collision_radius
-        pen = np.clip((p.comfort - closest) / (p.comfort - lo), 0.0, None) ** 2
-        weight = np.where(gives_way, p.give_way_weight, p.keep_weight)
-        cost += (pen * weight[None, :]).sum(1)
-        now = np.hypot(*(pos[None, :] - others_pos).T)  # (m,)
-        nxt = gap[:, 0, :]
-        need = lo + p.robot_margin
-        admissible_r = np.all((nxt >= need) | (nxt >= now[None, :]), axis=1)
-        both = admissible & admissible_r
-        if both.any():
-            admissible = both
-    if not admissible.any():
-        return np.zeros(2)
-    cost = np.where(admissible, cost, np.inf)
-    return cands[int(np.argmin(cost))]
+    others = nearest_others(pos, others, p.near_robots, p.max_others)
+    valid = others.valid
+    out = v_des.copy()
+    busy = ~clear.empty | valid.any(axis=1)
+    if not busy.any():
+        return out
+    ok_obst, ok_robot, cost, _ = _evaluate(v_des[:, None, :], pos, vel, v_des, clear, others, p)
+    need = busy & ~(ok_obst[:, 0] & ok_robot[:, 0] & (cost[:, 0] <= 0.0))
+    rows = np.flatnonzero(need)
+    if rows.size == 0:
+        return out
+    sub = Others(others.pos[rows], others.vel[rows], valid[rows], others.gives_way[rows])
+    sub_clear = clear.select(rows)
+    cands = candidates(v_des[rows], sub_clear.away(pos[rows]), p.max_velocity)
+    ok_obst, ok_robot, cost, closest = _evaluate(cands, pos[rows], vel[rows], v_des[rows], sub_clear, sub, p)
+    both = ok_obst & ok_robot
+    has_both = both.any(axis=1)
+    admissible = np.where(has_both[:, None], both, ok_obst)
+    # No command keeps both promises: keep off the obstacles and as far from robots as we can.
+    score = np.where(has_both[:, None], cost, -closest)
+    pick = np.argmin(np.where(admissible, score, np.inf), axis=1)
+    chosen = cands[np.arange(rows.size), pick]
+    out[rows] = np.where(admissible.any(axis=1)[:, None], chosen, 0.0)
+    return out

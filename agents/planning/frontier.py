@@ -47,6 +47,13 @@ class FrontierParams:
     connectivity: int = 8
     search_margin: int = 64
     """The path search is confined to the explored cells' bounding box plus this margin."""
+    local_radius: float = 96.0
+    """Searches first look at targets within this box half-side (px) around the robot; a
+    nearest target found there is the global one when its path cost is below the distance
+    to the box's inner edges (paths leaving the box are longer than that)."""
+    search_nodes: int = 16384
+    """Searches that need costs to many targets settle at most this many blocks first (the
+    nearest ones; ~9 ms of Dijkstra here), and search everything only if that found none."""
 
     @classmethod
     def from_world(cls, world: WorldConfig, **overrides: Any) -> "FrontierParams":
@@ -156,6 +163,31 @@ class FrontierPlannerBase:
         window = (max(int(r_lo) // s, 0), min(int(r_hi) // s + 1, hc), max(int(c_lo) // s, 0), min(int(c_hi) // s + 1, wc))
         return Scene(explored, obstacles, grid, fr, cell_ok, window)
 
+    def local_window(self, scene: Scene, pos: np.ndarray) -> tuple[tuple[int, int, int, int], float]:
+        """Block box of ``local_radius`` around ``pos`` inside the scene's window, and the
+        distance (px) from ``pos`` to the nearest side of it that is not the window's."""
+        g = scene.grid
+        s = g.scale
+        r0, r1, c0, c1 = scene.window
+        k = int(np.ceil(self.params.local_radius / s))
+        b = g.block_of(pos)
+        box = (max(int(b[0]) - k, r0), min(int(b[0]) + k + 1, r1), max(int(b[1]) - k, c0), min(int(b[1]) + k + 1, c1))
+        sides = []
+        if box[0] > r0:
+            sides.append(pos[1] - box[0] * s)
+        if box[1] < r1:
+            sides.append(box[1] * s - pos[1])
+        if box[2] > c0:
+            sides.append(pos[0] - box[2] * s)
+        if box[3] < c1:
+            sides.append(box[3] * s - pos[0])
+        return box, float(min(sides)) if sides else np.inf
+
+    @staticmethod
+    def in_box(blocks: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """(k,) bool: blocks (k, 2) inside ``box``."""
+        return (blocks[:, 0] >= box[0]) & (blocks[:, 0] < box[1]) & (blocks[:, 1] >= box[2]) & (blocks[:, 1] < box[3])
+
     def tiers(self, scene: Scene, targets: np.ndarray, snapped: np.ndarray, pos: np.ndarray, banned: np.ndarray) -> np.ndarray:
         """Tier (1..3, 0 = unusable) of each segment's snapped target, (S,) int64."""
         p = self.params
@@ -196,8 +228,9 @@ class FrontierPlannerBase:
 class NearestFrontierPlanner(FrontierPlannerBase):
     """Yamauchi-style baseline: the frontier target with the smallest path cost.
 
-    The Dijkstra search stops at the first tier-1 target it reaches (typically a small
-    part of the map); only when none is reachable does it search everything reachable.
+    The Dijkstra search stops at the first tier-1 target it reaches, first inside the local
+    box (exact when that target is nearer than the box's edge), then over the explored
+    area; only when none is reachable does it search everything reachable.
     """
 
     def choose_one(self, view: MindView, i: int) -> np.ndarray:
@@ -208,6 +241,14 @@ class NearestFrontierPlanner(FrontierPlannerBase):
         banned = self.banned_mask(targets, rid, tick)
         tier = self.tiers(sc, targets, snapped, pos, banned)
         first = np.flatnonzero(tier == 1)
+        box, edge = self.local_window(sc, pos)
+        near = first[self.in_box(sc.grid.block_of(targets[first]), box)] if first.size else first
+        if near.size:
+            cost = CostField(sc.grid, pos, sc.grid.block_of(targets[near]), find_all_ends=False, window=box)
+            c = cost.cost_at(targets[near])
+            k = int(np.argmin(c))
+            if c[k] <= edge:
+                return targets[near[k]].copy()
         if first.size:
             ends = sc.grid.block_of(targets[first])
             cost = CostField(sc.grid, pos, ends, find_all_ends=False, window=sc.window)

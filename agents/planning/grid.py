@@ -256,8 +256,9 @@ class CostField:
     obstacle) the search starts from the nearest free block within ``escape`` px.
     ``ends``: optional (k, 2) blocks; with ``find_all_ends=False`` the search stops at the
     first one reached.  ``window``: optional ``(r0, r1, c0, c1)`` block box the search is
-    confined to (the start must lie inside it).  ``escape``: px.  ``ok`` is False when no
-    free start exists.
+    confined to (the start must lie inside it).  ``max_nodes``: stop once this many blocks
+    are settled (the cheapest ones: a bounded Dijkstra).  ``escape``: px.  ``ok`` is False
+    when no free start exists.
     """
 
     def __init__(
@@ -267,6 +268,7 @@ class CostField:
         ends: np.ndarray | None = None,
         find_all_ends: bool = True,
         window: tuple[int, int, int, int] | None = None,
+        max_nodes: int | None = None,
         escape: float = 12.0,
     ) -> None:
         self.grid = grid
@@ -277,6 +279,7 @@ class CostField:
         start_block = grid.nearest_free(grid.block_of(self.start_pos), int(np.ceil(escape / grid.scale)))
         inside = start_block is not None and r0 <= start_block[0] < r1 and c0 <= start_block[1] < c1
         self.ok = bool(inside)
+        self.bounded = False
         self.start_block = start_block
         self.cum = np.full((hc, wc), np.inf)
         if not self.ok:
@@ -288,7 +291,12 @@ class CostField:
             e = np.asarray(ends, dtype=np.int64).reshape(-1, 2)
             e = e[(e[:, 0] >= r0) & (e[:, 0] < r1) & (e[:, 1] >= c0) & (e[:, 1] < c1)]
             local_ends = [(int(a) - r0, int(b) - c0) for a, b in e]
-        cum, _ = self._mcp.find_costs(starts, local_ends if local_ends else None, find_all_ends=find_all_ends)
+        area = (r1 - r0) * (c1 - c0)
+        coverage = 1.0 if max_nodes is None else min(1.0, max(int(max_nodes), 1) / max(area, 1))
+        self.bounded = coverage < 1.0
+        cum, _ = self._mcp.find_costs(
+            starts, local_ends if local_ends else None, find_all_ends=find_all_ends, max_coverage=coverage
+        )
         # MCP counts block steps; one block step is `scale` px.  The escape hop is added.
         hop = float(np.hypot(*(grid.centre_of(start_block) - self.start_pos)))
         self.cum[r0:r1, c0:c1] = cum * grid.scale + hop

@@ -6,8 +6,9 @@ the map.  :class:`LocalClearance` gives, for cells near the robot, the distance 
 the cell's centre to the nearest obstacle centre the robot knows of (its fused map), so
 "forbidden" is ``clearance <= collision_radius`` exactly as in the world.
 
-Everything here is for one robot and a window of ``2 * half + 1`` cells around it; queries
-farther than ``half - d`` from the centre are only right for distances up to ``d``.
+A window covers ``2 * half + 1`` cells around one robot; queries farther than ``half - d``
+from its centre are only right for distances up to ``d``.  :class:`BatchClearance` stacks
+the windows of a batch so that checks of many candidate motions are one array lookup.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from scipy import ndimage
 
 from .. import bitmaps
 
-__all__ = ["LocalClearance", "segment_cells", "braking_positions"]
+__all__ = ["LocalClearance", "ClearanceCache", "BatchClearance", "segment_cells", "braking_positions"]
 
 
 class LocalClearance:
@@ -30,6 +31,7 @@ class LocalClearance:
     def __init__(self, packed: np.ndarray, shape: tuple[int, int], centre: np.ndarray, half: int) -> None:
         h, w = shape
         row, col = int(np.floor(centre[1])), int(np.floor(centre[0]))
+        self.centre = np.array([col + 0.5, row + 0.5])
         self.origin = np.array([row - half, col - half], dtype=np.int64)
         side = 2 * half + 1
         obst = np.ones((side, side), dtype=bool)
@@ -45,12 +47,13 @@ class LocalClearance:
 
     @property
     def distance(self) -> np.ndarray:
-        """(P, P) float64: centre distance (px) of each window cell to the nearest obstacle."""
+        """(P + 2, P + 2) float64: centre distance (px) of each window cell to the nearest
+        obstacle, with a ring of inf around the window (outside it nothing is known)."""
         if self._dist is None:
-            if self.empty:
-                self._dist = np.full(self.obstacles.shape, np.inf)
-            else:
-                self._dist = ndimage.distance_transform_edt(~self.obstacles)
+            side = self.obstacles.shape[0]
+            self._dist = np.full((side + 2, side + 2), np.inf)
+            if not self.empty:
+                self._dist[1:-1, 1:-1] = ndimage.distance_transform_edt(~self.obstacles)
         return self._dist
 
     def at_cells(self, cells: np.ndarray) -> np.ndarray:
@@ -58,31 +61,98 @@ class LocalClearance:
         cells = np.asarray(cells, dtype=np.int64)
         if self.empty:
             return np.full(cells.shape[:-1], np.inf)
-        rc = cells - self.origin
-        side = self.obstacles.shape[0]
-        inside = np.all((rc >= 0) & (rc < side), axis=-1)
-        out = np.full(cells.shape[:-1], np.inf)
-        out[inside] = self.distance[rc[inside][:, 0], rc[inside][:, 1]]
-        return out
+        rc = np.clip(cells - self.origin + 1, 0, self.obstacles.shape[0] + 1)
+        return self.distance[rc[..., 0], rc[..., 1]]
 
     def at(self, pos: np.ndarray) -> np.ndarray:
         """Clearance (px) of the cells holding positions (..., 2) ``(x, y)``."""
         pos = np.asarray(pos, dtype=np.float64)
         return self.at_cells(np.floor(pos[..., ::-1]).astype(np.int64))
 
-    def gradient_away(self, pos: np.ndarray) -> np.ndarray:
-        """Unit vector (2,) ``(x, y)`` pointing away from the nearest known obstacle cell
-        (zero when none is in the window)."""
-        if self.empty:
-            return np.zeros(2)
-        rr, cc = np.nonzero(self.obstacles)
-        ox = cc + self.origin[1] + 0.5
-        oy = rr + self.origin[0] + 0.5
-        d2 = (ox - pos[0]) ** 2 + (oy - pos[1]) ** 2
-        k = int(np.argmin(d2))
-        v = np.asarray(pos, dtype=np.float64) - np.array([ox[k], oy[k]])
-        n = float(np.hypot(*v))
-        return v / n if n > 0 else np.zeros(2)
+class ClearanceCache:
+    """Per-robot :class:`LocalClearance` windows, reused while they give the same answers.
+
+    Queries are thresholds up to ``reach`` px on cells up to ``zone - reach`` cells from the
+    robot.  A window of half-side ``zone + reuse`` is reused while the robot stays within
+    ``reuse`` cells of its centre and the obstacle bits within ``zone`` of the robot are
+    unchanged: obstacles added farther away cannot bring a queried cell within ``reach``.
+    (Without this every tick would pay an EDT: new obstacles keep appearing at the sensing
+    edge, inside any window that is big enough.)
+    """
+
+    def __init__(self, zone: int, reuse: int) -> None:
+        self.zone = int(zone)
+        self.reuse = int(reuse)
+        self._windows: dict[int, LocalClearance] = {}
+
+    def clear(self) -> None:
+        self._windows = {}
+
+    def get(self, robot_id: int, packed: np.ndarray, shape: tuple[int, int], pos: np.ndarray) -> LocalClearance:
+        """The window for robot ``robot_id`` at ``pos`` (2,) ``(x, y)``."""
+        win = self._windows.get(int(robot_id))
+        row, col = int(np.floor(pos[1])), int(np.floor(pos[0]))
+        if win is not None and abs(col + 0.5 - win.centre[0]) <= self.reuse and abs(row + 0.5 - win.centre[1]) <= self.reuse:
+            h, w = shape
+            z = self.zone
+            r0, r1 = max(row - z, 0), min(row + z + 1, h)
+            c0, c1 = max(col - z, 0), min(col + z + 1, w)
+            if r0 >= r1 or c0 >= c1:
+                return win
+            now = bitmaps.unpack_region(packed, slice(r0, r1), c0, c1)
+            o = win.origin
+            if np.array_equal(now, win.obstacles[r0 - o[0] : r1 - o[0], c0 - o[1] : c1 - o[1]]):
+                return win
+        win = LocalClearance(packed, shape, pos, self.zone + self.reuse)
+        self._windows[int(robot_id)] = win
+        return win
+
+
+class BatchClearance:
+    """The windows of a batch of robots, stacked: lookups for all robots at once.
+
+    All windows must have the same side.  ``dist``: (n, P + 2, P + 2) float64;
+    ``origin``: (n, 2) int64 cell of each window's first inner cell.
+    """
+
+    def __init__(self, windows: list[LocalClearance]) -> None:
+        self.dist = np.stack([w.distance for w in windows])
+        self.origin = np.stack([w.origin for w in windows]) - 1
+        self.empty = np.array([w.empty for w in windows], dtype=bool)
+
+    def select(self, rows: np.ndarray) -> "BatchClearance":
+        """The sub-batch of ``rows`` (k,) int."""
+        out = BatchClearance.__new__(BatchClearance)
+        out.dist, out.origin, out.empty = self.dist[rows], self.origin[rows], self.empty[rows]
+        return out
+
+    def at(self, pos: np.ndarray) -> np.ndarray:
+        """Clearance (n, ...) of the cells holding positions (n, ..., 2) ``(x, y)``."""
+        pos = np.asarray(pos, dtype=np.float64)
+        n = pos.shape[0]
+        extra = (1,) * (pos.ndim - 2)
+        o = self.origin.reshape((n,) + extra + (2,))
+        top = self.dist.shape[1] - 1
+        r = np.clip(np.floor(pos[..., 1]).astype(np.int64) - o[..., 0], 0, top)
+        c = np.clip(np.floor(pos[..., 0]).astype(np.int64) - o[..., 1], 0, top)
+        idx = np.arange(n).reshape((n,) + extra)
+        return self.dist[idx, r, c]
+
+    def away(self, pos: np.ndarray) -> np.ndarray:
+        """Unit vectors (n, 2) ``(x, y)`` up the clearance field at positions (n, 2)
+        (zero where it is flat or unknown)."""
+        n = pos.shape[0]
+        top = self.dist.shape[1] - 1
+        r = np.clip(np.floor(pos[:, 1]).astype(np.int64) - self.origin[:, 0], 1, top - 1)
+        c = np.clip(np.floor(pos[:, 0]).astype(np.int64) - self.origin[:, 1], 1, top - 1)
+        idx = np.arange(n)
+        with np.errstate(invalid="ignore"):  # inf - inf where nothing is known: flat
+            gx = self.dist[idx, r, c + 1] - self.dist[idx, r, c - 1]
+            gy = self.dist[idx, r + 1, c] - self.dist[idx, r - 1, c]
+        g = np.stack([gx, gy], axis=1)
+        g = np.where(np.isfinite(g), g, 0.0)
+        norm = np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1])
+        return g / np.where(norm > 0, norm, 1.0)[:, None]
 
 
 def segment_cells(start: np.ndarray, ends: np.ndarray, step: float = 0.5) -> np.ndarray:
@@ -103,23 +173,24 @@ def segment_cells(start: np.ndarray, ends: np.ndarray, step: float = 0.5) -> np.
 def braking_positions(
     pos: np.ndarray, vel: np.ndarray, v_cmd: np.ndarray, vmax: float, amax: float, dt: float, horizon: int
 ) -> np.ndarray:
-    """Positions (k, horizon, 2) of the world's kinematics if each candidate velocity
-    command ``v_cmd`` (k, 2) is tracked for one tick and the robot then brakes at ``amax``.
+    """Positions (n, k, horizon, 2) of the world's kinematics if each candidate command
+    ``v_cmd`` (n, k, 2) is tracked for one tick and the robot then brakes at ``amax``.
+    ``pos``/``vel``: (n, 2).
 
     Mirrors ``sim.kinematics.step``: ``a = clip((v_cmd - v) / dt, amax)``,
     ``v' = clip(v + a dt, vmax)``, ``p' = p + v' dt``; braking keeps the direction.
     """
-    v_cmd = np.asarray(v_cmd, dtype=np.float64).reshape(-1, 2)
-    a = (v_cmd - vel[None, :]) / dt
-    na = np.hypot(a[:, 0], a[:, 1])[:, None]
+    v0 = vel[:, None, :]
+    a = (v_cmd - v0) / dt
+    na = np.sqrt(a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])[..., None]
     a = np.where(na > amax, a * (amax / np.where(na > 0, na, 1.0)), a)
-    v1 = vel[None, :] + a * dt
-    n1 = np.hypot(v1[:, 0], v1[:, 1])[:, None]
+    v1 = v0 + a * dt
+    n1 = np.sqrt(v1[..., 0] * v1[..., 0] + v1[..., 1] * v1[..., 1])[..., None]
     v1 = np.where(n1 > vmax, v1 * (vmax / np.where(n1 > 0, n1, 1.0)), v1)
-    speed = np.hypot(v1[:, 0], v1[:, 1])
-    unit = v1 / np.where(speed > 0, speed, 1.0)[:, None]
+    speed = np.minimum(n1[..., 0], vmax)
+    unit = v1 / np.where(speed > 0, speed, 1.0)[..., None]
     k = np.arange(horizon, dtype=np.float64)
     # Speed after the first tick is |v1|, then it drops by amax*dt per tick until zero.
-    speeds = np.maximum(speed[:, None] - amax * dt * k[None, :], 0.0)
-    travelled = np.cumsum(speeds, axis=1) * dt
-    return pos[None, None, :] + unit[:, None, :] * travelled[:, :, None]
+    speeds = np.maximum(speed[..., None] - amax * dt * k, 0.0)
+    travelled = np.cumsum(speeds, axis=-1) * dt
+    return pos[:, None, None, :] + unit[:, :, None, :] * travelled[..., None]

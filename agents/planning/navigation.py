@@ -30,11 +30,14 @@ import numpy as np
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .grid import CostField, GridParams, PlanGrid, build_plan_grid
-from .avoidance import AvoidParams, select_velocity
-from .local import LocalClearance, segment_cells
+from .grid import CostField, GridParams, build_plan_grid
+from .avoidance import AvoidParams, Others, select_velocities
+from .local import BatchClearance, ClearanceCache, LocalClearance
+from .path import Polyline, shortcut_path
 
-__all__ = ["NavParams", "PathNavigator", "shortcut_path", "robots_around"]
+__all__ = ["NavParams", "PathNavigator"]
+
+_LOOK_FRACTIONS = np.array([1.0, 0.5, 0.25, 0.0])
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,9 @@ class NavParams:
     peer_window: int = 10
     robot_margin: float = 1.0
     window_half: int = 20
+    """Obstacle clearance is looked up up to this far (cells) from the robot."""
+    window_reuse: int = 10
+    """A clearance window is reused until the robot moves this far (cells) from its centre."""
 
     @classmethod
     def from_world(cls, world: WorldConfig, **overrides: Any) -> "NavParams":
@@ -82,70 +88,19 @@ class NavParams:
 
 @dataclass
 class _Track:
-    """One robot's current path to its waypoint (polyline vertices and arc lengths)."""
+    """One robot's waypoint, its current path and its progress bookkeeping."""
 
     target: np.ndarray
     started: int
-    path: np.ndarray | None = None
-    arc: np.ndarray | None = None
-    seg: int = 0
-    s: float = 0.0
+    line: Polyline | None = None
     planned: int = -(10**9)
     failed: bool = False
     best: float = math.inf
     best_tick: int = 0
 
 
-def shortcut_path(path: np.ndarray, grid: PlanGrid, max_skip: int = 64) -> np.ndarray:
-    """Greedy line-of-sight shortening of a block path (K, 2) ``(x, y)``: from each kept
-    vertex jump to the farthest later vertex (within ``max_skip``) whose straight segment
-    stays in free blocks (sampled every quarter block)."""
-    if path.shape[0] <= 2:
-        return path
-    keep = [0]
-    a, last = 0, path.shape[0] - 1
-    step = 0.25 * grid.scale
-    while a < last:
-        cand = np.arange(a + 1, min(a + max_skip, last) + 1)
-        cells = segment_cells(path[a], path[cand], step)  # (k, S, 2) fine cells
-        blocks = np.clip(cells // grid.scale, 0, np.array(grid.blocked.shape) - 1)
-        free = ~grid.blocked[blocks[..., 0], blocks[..., 1]].any(axis=1)
-        ok = np.flatnonzero(free)
-        a = int(cand[ok[-1]]) if ok.size else a + 1
-        keep.append(a)
-    return path[keep]
-
-
-def robots_around(view: MindView, i: int, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Other robots batch row ``i`` knows of: ids (m,), reported positions (m, 2) and
-    velocities (m, 2), and the age (m,) in ticks of each report.  Sources: radio memory
-    heard within ``window`` ticks, and this tick's real neighbours not in that memory."""
-    me = int(view.ids[i])
-    peers = view.peers
-    last = peers.last_tick[i]
-    fresh = (last >= 0) & (view.tick - last <= window)
-    if 0 <= me < fresh.size:
-        fresh[me] = False
-    ids = np.flatnonzero(fresh)
-    pos = peers.position[i, ids]
-    vel = peers.velocity[i, ids]
-    ages = (view.tick - last[ids]).astype(np.float64)
-    nb = view.neighbours
-    known = set(ids.tolist()) | {me}
-    extra = [j for j in range(nb.ids.shape[1]) if nb.ids[i, j] >= 0 and int(nb.ids[i, j]) not in known]
-    if extra:
-        ids = np.concatenate([ids, nb.ids[i, extra]])
-        pos = np.concatenate([pos, nb.position[i, extra]])
-        vel = np.concatenate([vel, nb.velocity[i, extra]])
-        ages = np.concatenate([ages, np.ones(len(extra))])
-    return ids, pos, vel, ages
-
-
 class PathNavigator:
-    """Grid-path follower with robot avoidance (see the module docstring).
-
-    ``dt`` for extrapolating peers is the physics tick; everything else is in ``params``.
-    """
+    """Grid-path follower with robot avoidance (see the module docstring)."""
 
     def __init__(self, params: NavParams | None = None) -> None:
         self.params = params or NavParams()
@@ -156,11 +111,16 @@ class PathNavigator:
             robot_margin=p.robot_margin,
         )
         self._tracks: dict[int, _Track] = {}
+        self._windows = ClearanceCache(p.window_half + int(math.ceil(p.grid.inflation)) + 1, p.window_reuse)
+        self.plans = 0
+        """Path searches run since the last reset (all robots)."""
 
     # ------------------------------------------------------------------ protocol
     def reset(self, ids: np.ndarray, rng: np.random.Generator | int | None = None) -> None:
         """Forget every path (``rng`` is unused: the navigator is deterministic)."""
         self._tracks = {}
+        self._windows.clear()
+        self.plans = 0
 
     def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Accelerations (n, 2) px/s^2 and stuck flags (n,) bool for every batch row."""
@@ -168,171 +128,142 @@ class PathNavigator:
         targets = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
         new_target = np.asarray(new_target, dtype=bool).reshape(-1)
         n = view.n
-        accel = np.zeros((n, 2))
+        looks = np.zeros((n, 4, 2))
+        speed = np.zeros(n)
         stuck = np.zeros(n, dtype=bool)
+        windows = []
         for i in range(n):
-            v_des, stuck[i] = self._one(view, i, targets[i], bool(new_target[i]))
-            accel[i] = (v_des - view.vel[i]) / p.dt
-        return accel, stuck
+            looks[i], speed[i], stuck[i], win = self._prepare(view, i, targets[i], bool(new_target[i]))
+            windows.append(win)
+        clear = BatchClearance(windows)
+        v_des = self._desired(view.pos, looks, speed, clear)
+        v_cmd = select_velocities(view.pos, view.vel, v_des, clear, self._others(view), self._avoid)
+        return (v_cmd - view.vel) / p.dt, stuck
 
     def path_of(self, robot_id: int) -> np.ndarray | None:
         """The current path (K, 2) ``(x, y)`` px of robot ``robot_id`` (None if none)."""
         tr = self._tracks.get(int(robot_id))
-        return None if tr is None or tr.path is None else tr.path.copy()
+        return None if tr is None or tr.line is None else tr.line.vertices.copy()
 
     # ------------------------------------------------------------------ one robot
-    def _one(self, view: MindView, i: int, target: np.ndarray, new: bool) -> tuple[np.ndarray, bool]:
+    def _prepare(self, view: MindView, i: int, target: np.ndarray, new: bool) -> tuple[np.ndarray, float, bool, LocalClearance]:
+        """Path bookkeeping of batch row ``i``: (re)plans, progress, stuck flag; returns the
+        lookahead points (4, 2) (farthest first, the last on the path at the robot), the
+        profile's speed (px/s), stuck, and the robot's clearance window."""
         p = self.params
         rid, tick = int(view.ids[i]), int(view.tick)
-        pos, vel = view.pos[i], view.vel[i]
+        pos = view.pos[i]
         tr = self._tracks.get(rid)
         if tr is None or new or not np.array_equal(tr.target, target):
             tr = _Track(target=target.copy(), started=tick, best_tick=tick)
             self._tracks[rid] = tr
-        local = LocalClearance(view.fused_obs[i], view.shape, pos, p.window_half)
-        replan = tr.path is None and not tr.failed
-        replan |= tick - tr.planned >= p.replan_every
-        if not replan and tr.path is not None and (tick + rid) % p.check_every == 0:
-            if self._blocked_ahead(tr, pos, local):
+        local = self._windows.get(rid, view.fused_obs[i], view.shape, pos)
+        replan = (tr.line is None and not tr.failed) or tick - tr.planned >= p.replan_every
+        off_path = tr.line.advance(pos) if tr.line is not None else 0.0
+        if not replan and tr.line is not None and (tick + rid) % p.check_every == 0:
+            if self._blocked_ahead(tr.line, pos, local):
                 replan, tr.best, tr.best_tick = True, math.inf, tick
-            elif self._deviation(tr, pos) > p.max_deviation:
+            elif off_path > p.max_deviation:
                 replan = True
         if replan:
             self._plan(view, i, tr)
-        if tr.path is None:
-            return self._choose_velocity(view, i, np.zeros(2), local), True
-        self._advance(tr, pos)
-        remaining = float(tr.arc[-1] - tr.s + self._deviation(tr, pos))
-        v_des = self._track_velocity(tr, pos, vel, local, remaining)
-        v_des = self._choose_velocity(view, i, v_des, local)
+            off_path = tr.line.advance(pos) if tr.line is not None else 0.0
+        if tr.line is None:
+            return np.repeat(pos[None, :], 4, axis=0), 0.0, True, local
+        line = tr.line
+        remaining = line.length - line.s + off_path
+        looks = line.points_at(line.s + p.lookahead * _LOOK_FRACTIONS)
+        brake = p.brake_share * p.max_acceleration
+        horizon = p.max_velocity**2 / (2.0 * brake) + p.lookahead
+        speed = min(
+            p.max_velocity,
+            math.sqrt(2.0 * brake * max(remaining - 0.5 * p.goal_tolerance, 0.0)),
+            2.0 * remaining,
+            line.speed_limit(brake, horizon, 0.5 * p.lookahead, p.goal_tolerance),
+        )
         if remaining < tr.best - p.progress_eps:
             tr.best, tr.best_tick = remaining, tick
         at_goal = remaining <= p.goal_tolerance
         stuck = not at_goal and (tick - tr.best_tick >= p.stuck_ticks or tick - tr.started >= p.max_ticks_per_target)
-        return v_des, stuck
+        return looks, speed, stuck, local
 
     def _plan(self, view: MindView, i: int, tr: _Track) -> None:
+        """Search a path to ``tr.target`` (first in the start/goal box, then everywhere)."""
         p = self.params
+        self.plans += 1
         tr.planned = int(view.tick)
+        tr.line, tr.failed = None, True
         grid = build_plan_grid(view.map("fused_obs", i), p.grid)
         goal_block = grid.nearest_free(grid.block_of(tr.target), int(math.ceil(p.goal_snap / grid.scale)))
-        tr.path, tr.arc, tr.seg, tr.s = None, None, 0, 0.0
-        tr.failed = True
         if goal_block is None:
             return
         start_block = grid.block_of(view.pos[i])
         m = int(math.ceil(p.search_margin / grid.scale))
         hc, wc = grid.blocked.shape
-        box = (
-            max(min(start_block[0], goal_block[0]) - m, 0), min(max(start_block[0], goal_block[0]) + m + 1, hc),
-            max(min(start_block[1], goal_block[1]) - m, 0), min(max(start_block[1], goal_block[1]) + m + 1, wc),
-        )
-        field_ = CostField(grid, view.pos[i], goal_block[None, :], find_all_ends=False, window=box)
-        reached = field_.ok and np.isfinite(field_.cum[goal_block[0], goal_block[1]])
-        if not reached and box != (0, hc, 0, wc):
-            field_ = CostField(grid, view.pos[i], goal_block[None, :], find_all_ends=False)
-            reached = field_.ok and np.isfinite(field_.cum[goal_block[0], goal_block[1]])
+        lo, hi = np.minimum(start_block, goal_block) - m, np.maximum(start_block, goal_block) + m + 1
+        box = (max(int(lo[0]), 0), min(int(hi[0]), hc), max(int(lo[1]), 0), min(int(hi[1]), wc))
+        ends = goal_block[None, :]
+        cost = CostField(grid, view.pos[i], ends, find_all_ends=False, window=box)
+        reached = cost.ok and np.isfinite(cost.cum[goal_block[0], goal_block[1]])
+        if not reached and cost.ok and box != (0, hc, 0, wc):
+            cost = CostField(grid, view.pos[i], ends, find_all_ends=False)
+            reached = cost.ok and np.isfinite(cost.cum[goal_block[0], goal_block[1]])
         if not reached:
             return
-        in_goal_block = np.array_equal(grid.block_of(tr.target), goal_block)
-        goal = tr.target if in_goal_block else grid.centre_of(goal_block)
-        raw = field_.path_to(goal_block, goal)
-        path = shortcut_path(raw, grid)
-        tr.path = path
-        tr.arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
+        goal = tr.target if np.array_equal(grid.block_of(tr.target), goal_block) else grid.centre_of(goal_block)
+        path = shortcut_path(cost.path_to(goal_block, goal), grid)
+        tr.line = Polyline(path, p.max_velocity, p.turn_speed, p.min_speed)
         tr.failed = False
 
-    # ------------------------------------------------------------------ geometry
-    @staticmethod
-    def _project(tr: _Track, pos: np.ndarray, first: int, last: int) -> tuple[int, float, np.ndarray]:
-        """Closest point to ``pos`` on segments ``first..last``: (segment, arc, point)."""
-        a = tr.path[first : last + 1]
-        b = tr.path[first + 1 : last + 2]
-        d = b - a
-        ll = np.maximum((d**2).sum(1), 1e-12)
-        t = np.clip(((pos - a) * d).sum(1) / ll, 0.0, 1.0)
-        q = a + d * t[:, None]
-        k = int(np.argmin(((q - pos) ** 2).sum(1)))
-        return first + k, float(tr.arc[first + k] + t[k] * math.sqrt(ll[k])), q[k]
-
-    def _advance(self, tr: _Track, pos: np.ndarray) -> None:
-        nseg = tr.path.shape[0] - 1
-        if nseg <= 0:
-            tr.seg, tr.s = 0, 0.0
-            return
-        seg, s, _ = self._project(tr, pos, tr.seg, min(tr.seg + 2, nseg - 1))
-        if s >= tr.s:
-            tr.seg, tr.s = seg, s
-
-    def _deviation(self, tr: _Track, pos: np.ndarray) -> float:
-        if tr.path is None or tr.path.shape[0] < 2:
-            return float(np.hypot(*(tr.target - pos))) if tr.path is None else float(np.hypot(*(tr.path[0] - pos)))
-        nseg = tr.path.shape[0] - 1
-        _, _, q = self._project(tr, pos, tr.seg, min(tr.seg + 2, nseg - 1))
-        return float(np.hypot(*(q - pos)))
-
-    def _point_at(self, tr: _Track, s: float) -> np.ndarray:
-        s = min(max(s, 0.0), float(tr.arc[-1]))
-        k = int(np.clip(np.searchsorted(tr.arc, s, side="right") - 1, 0, tr.path.shape[0] - 2)) if tr.path.shape[0] > 1 else 0
-        if tr.path.shape[0] == 1:
-            return tr.path[0].copy()
-        seg_len = tr.arc[k + 1] - tr.arc[k]
-        t = 0.0 if seg_len <= 0 else (s - tr.arc[k]) / seg_len
-        return tr.path[k] + (tr.path[k + 1] - tr.path[k]) * min(max(t, 0.0), 1.0)
-
-    def _blocked_ahead(self, tr: _Track, pos: np.ndarray, local: LocalClearance) -> bool:
-        """Does the path within the window now pass through a forbidden-ish cell?"""
+    def _blocked_ahead(self, line: Polyline, pos: np.ndarray, local: LocalClearance) -> bool:
+        """Does the path inside the clearance window now run next to a known obstacle?"""
         if local.empty:
             return False
         p = self.params
         reach = p.window_half - p.grid.inflation - 1
-        ends = [self._point_at(tr, tr.s + d) for d in np.arange(0.0, reach, 1.0)]
-        pts = np.array(ends)
-        near = np.hypot(*(pts - pos).T) <= reach
-        return bool(np.any(local.at(pts[near]) <= p.grid.collision_radius + 0.5))
+        pts = line.points_at(line.s + np.arange(0.0, reach, 1.0))
+        pts = pts[np.hypot(*(pts - pos).T) <= reach]
+        return bool(np.any(local.at(pts) <= p.grid.collision_radius + 0.5))
 
-    # ------------------------------------------------------------------ velocity
-    def _turn_speed(self, angle: float) -> float:
+    def _desired(self, pos: np.ndarray, looks: np.ndarray, speed: np.ndarray, clear: BatchClearance) -> np.ndarray:
+        """Desired velocities (n, 2): toward the farthest lookahead point (of ``looks``
+        (n, 4, 2)) that the straight line from the robot reaches without passing a cell
+        within ``collision_radius + 0.5`` of a known obstacle, at ``speed`` (n,)."""
         p = self.params
-        if angle <= 1e-6:
-            return p.max_velocity
-        if angle <= math.pi / 2:
-            return min(p.max_velocity, max(p.min_speed, p.turn_speed / math.sin(angle)))
-        return p.min_speed + (p.turn_speed - p.min_speed) * (math.pi - angle) / (math.pi / 2)
+        samples = int(math.ceil(p.lookahead / 0.5)) + 1
+        t = np.linspace(0.0, 1.0, samples)
+        seg = pos[:, None, None, :] + (looks[:, :3, None, :] - pos[:, None, None, :]) * t[None, None, :, None]
+        visible = clear.at(seg).min(axis=2) > p.grid.collision_radius + 0.5  # (n, 3)
+        first = np.where(visible.any(axis=1), np.argmax(visible, axis=1), 3)
+        look = looks[np.arange(pos.shape[0]), first]
+        d = look - pos
+        dist = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+        scale = np.where(dist > 1e-9, speed / np.where(dist > 1e-9, dist, 1.0), 0.0)
+        return d * scale[:, None]
 
-    def _track_velocity(self, tr: _Track, pos: np.ndarray, vel: np.ndarray, local: LocalClearance, remaining: float) -> np.ndarray:
+    def _others(self, view: MindView) -> Others:
+        """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
+        (column r = robot r) then this tick's real neighbours not in that memory,
+        extrapolated to now at their reported velocity."""
         p = self.params
-        look = None
-        for frac in (1.0, 0.5, 0.25):
-            cand = self._point_at(tr, tr.s + p.lookahead * frac)
-            if local.empty or np.all(local.at_cells(segment_cells(pos, cand[None, :])[0]) > p.grid.collision_radius + 0.5):
-                look = cand
-                break
-        if look is None:
-            look = self._point_at(tr, tr.s)
-        to_look = look - pos
-        dist = float(np.hypot(*to_look))
-        if dist < 1e-9:
-            return np.zeros(2)
-        brake = p.brake_share * p.max_acceleration
-        speed = min(p.max_velocity, math.sqrt(2.0 * brake * max(remaining - 0.5 * p.goal_tolerance, 0.0)), 2.0 * remaining)
-        # Corners ahead: arrive at each with a speed that leaves at most turn_speed sideways.
-        path, arc = tr.path, tr.arc
-        horizon = p.max_velocity**2 / (2.0 * brake) + p.lookahead
-        k = tr.seg + 1
-        while k < path.shape[0] - 1 and arc[k] - tr.s <= horizon:
-            u0, u1 = path[k] - path[k - 1], path[k + 1] - path[k]
-            n0, n1 = float(np.hypot(*u0)), float(np.hypot(*u1))
-            if n0 > 1e-9 and n1 > 1e-9:
-                cosang = float(np.clip(np.dot(u0, u1) / (n0 * n1), -1.0, 1.0))
-                vt = self._turn_speed(math.acos(cosang))
-                ahead = max(arc[k] - tr.s - 0.5 * p.lookahead, 0.0)
-                speed = min(speed, math.sqrt(vt * vt + 2.0 * brake * ahead))
-            k += 1
-        return to_look / dist * speed
-
-    def _choose_velocity(self, view: MindView, i: int, v_des: np.ndarray, local: LocalClearance) -> np.ndarray:
-        p = self.params
-        ids, q, vq, ages = robots_around(view, i, p.peer_window)
-        now = q + vq * (ages * p.dt)[:, None]
-        return select_velocity(view.pos[i], view.vel[i], v_des, local, now, vq, ids < int(view.ids[i]), self._avoid)
+        n = view.n
+        peers, nb = view.peers, view.neighbours
+        age = view.tick - peers.last_tick  # (n, R)
+        fresh = (peers.last_tick >= 0) & (age <= p.peer_window)
+        team = fresh.shape[1]
+        own = (view.ids[:, None] == np.arange(team)[None, :])
+        fresh &= ~own
+        nb_ids = nb.ids
+        in_memory = np.zeros(nb_ids.shape, dtype=bool)
+        real = nb_ids >= 0
+        rows, cols = np.nonzero(real)
+        ok = nb_ids[rows, cols] < team
+        in_memory[rows[ok], cols[ok]] = fresh[rows[ok], nb_ids[rows[ok], cols[ok]]]
+        nb_valid = real & ~in_memory & (nb_ids != view.ids[:, None])
+        pos = np.concatenate([peers.position + peers.velocity * (age * p.dt)[..., None], nb.position + nb.velocity * p.dt], axis=1)
+        vel = np.concatenate([peers.velocity, nb.velocity], axis=1)
+        valid = np.concatenate([fresh, nb_valid], axis=1)
+        ids = np.concatenate([np.broadcast_to(np.arange(team), (n, team)), nb_ids], axis=1)
+        gives_way = ids < view.ids[:, None]
+        pos = np.where(valid[..., None], pos, 1e9)
+        return Others(pos, np.where(valid[..., None], vel, 0.0), valid, gives_way & valid)

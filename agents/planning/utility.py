@@ -8,6 +8,9 @@ targets around them: ``U_t <- U_t - sum_j P(|t - t_j|)`` with ``P(d) = max(0, 1 
 (Burgard's P(d), with ``r = claim_radius``, Rs by default).  The robot picks
 ``argmax U_t - beta_u * V_t``.
 
+Candidates are first the targets within ``local_radius`` of the robot (a bounded search:
+Burgard's choice among the nearby frontiers), all of them only when none is usable there.
+
 Here "taken" means the targets of robots this robot heard from over the radio within
 ``claim_window`` ticks (radio memory and this tick's neighbours).  Burgard assigns
 sequentially; robots here choose at the same ticks, so two robots aiming at the same spot
@@ -138,15 +141,24 @@ class UtilityPlanner(FrontierPlannerBase):
     def choose_one(self, view: MindView, i: int) -> np.ndarray:
         sc = self.scene(view, i)
         pos = np.asarray(view.pos[i], dtype=np.float64)
-        field_ = CostField(sc.grid, pos, window=sc.window)
-        if not field_.ok:
-            return pos.copy()
-        blocks = sc.frontiers.cells // sc.grid.scale
-        reach = sc.cell_ok & np.isfinite(field_.cum[blocks[:, 0], blocks[:, 1]])
-        snapped, targets = self.snapped_targets(sc, reach)
-        banned = self.banned_mask(targets, int(view.ids[i]), int(view.tick))
-        tier = self.tiers(sc, targets, snapped, pos, banned)
-        usable = tier > 0
+        box, _ = self.local_window(sc, pos)
+        # Stages: near the robot, then the explored area (both bounded), then everything.
+        stages = [(box, self.params.search_nodes), (sc.window, self.params.search_nodes), (sc.window, None)]
+        for k, (window, nodes) in enumerate(stages):
+            if k and window == stages[k - 1][0] and not field_.bounded:
+                continue  # the previous stage already searched all of this
+            field_ = CostField(sc.grid, pos, window=window, max_nodes=nodes)
+            if not field_.ok:
+                return pos.copy()
+            blocks = sc.frontiers.cells // sc.grid.scale
+            reach = sc.cell_ok & np.isfinite(field_.cum[blocks[:, 0], blocks[:, 1]])
+            snapped, targets = self.snapped_targets(sc, reach)
+            banned = self.banned_mask(targets, int(view.ids[i]), int(view.tick))
+            tier = self.tiers(sc, targets, snapped, pos, banned)
+            usable = tier > 0
+            # A partial search that found only second-rate targets may miss first-rate ones.
+            if usable.any() and tier[usable].min() == 1:
+                break
         if not usable.any():
             return self.fallback(view, i, sc, field_)
         best_tier = int(tier[usable].min())

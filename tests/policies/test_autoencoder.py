@@ -56,9 +56,12 @@ def test_paper_preset_layer_shapes_and_latent():
     shapes = []
     hooks = [blk.register_forward_hook(lambda m, i, o: shapes.append(tuple(o.shape[1:]))) for blk in model.encoder]
     x = np.random.default_rng(0).random((2, 512, 512)) > 0.8
-    z = model.encode(x)
+    with torch.no_grad():
+        zt = model.encode_tensor(torch.from_numpy(x).float()[:, None])  # the module graph
     for h in hooks:
         h.remove()
+    z = model.encode(x)  # the fused inference graph: the same latent
+    np.testing.assert_allclose(z, zt.numpy(), atol=1e-4)
     assert shapes == [(16, 256, 256), (32, 128, 128), (64, 64, 64), (128, 32, 32), (128, 16, 16), (128, 8, 8), (128, 4, 4)]
     assert z.shape == (2, 2048) and z.dtype == np.float32
     assert np.all(np.abs(z) < 1.0)

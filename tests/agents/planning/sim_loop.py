@@ -66,9 +66,10 @@ def make_view(
 
 def run_loop(
     grid: np.ndarray, starts: np.ndarray, controller, steps: int, cfg: WorldConfig | None = None,
-    shared: bool = True, stop_coverage: float = 1.01, seed: int = 0,
+    shared: bool = True, stop_coverage: float = 1.01, seed: int = 0, on_tick=None,
 ) -> LoopResult:
-    """Run ``controller`` (reset with ids 0..n-1) for ``steps`` ticks or to ``stop_coverage``."""
+    """Run ``controller`` (reset with ids 0..n-1) for ``steps`` ticks or to ``stop_coverage``;
+    ``on_tick(view, accel, targets)`` sees every tick."""
     cfg = cfg or WorldConfig(size=grid.shape[0])
     n = starts.shape[0]
     h, w = grid.shape
@@ -95,6 +96,8 @@ def run_loop(
             break
         view = make_view(tick, state.pos.copy(), state.vel.copy(), obs, exp, fo, fe, peers)
         accel, targets = controller.act(view)
+        if on_tick is not None:
+            on_tick(view, np.array(accel), np.array(targets))
         if shared:
             # What each robot sent at this tick arrives at the next one.
             for i in range(n):
@@ -109,4 +112,69 @@ def run_loop(
         coverage=coverage, obstacle_collisions=int(state.obstacle_collisions.sum()),
         robot_collisions=int(state.robot_collisions.sum()), distance=state.distance.copy(),
         positions=state.pos.copy(), targets=np.asarray(targets).copy(), ticks=tick + 1,
+    )
+
+
+@dataclass
+class DriveResult:
+    positions: np.ndarray  # (T + 1, n, 2)
+    stuck: np.ndarray  # (T, n) bool
+    accel: np.ndarray  # (T, n, 2)
+    obstacle_collisions: int
+    robot_collisions: int
+    views: list
+
+
+def drive(
+    grid: np.ndarray, starts: np.ndarray, targets: np.ndarray, navigator, steps: int,
+    cfg: WorldConfig | None = None, known: bool = True, record: bool = False,
+) -> DriveResult:
+    """Navigator alone toward fixed ``targets`` (n, 2); the map is fully known when
+    ``known``, else revealed by sensing.  Peers hear each other one tick late."""
+    cfg = cfg or WorldConfig(size=grid.shape[0])
+    n = starts.shape[0]
+    h, w = grid.shape
+    state = kinematics.RobotState.at_rest(starts)
+    forbidden = kinematics.forbidden_grid(grid, cfg.collision_radius)
+    obs = np.broadcast_to(grid, (n, h, w)).copy() if known else np.zeros((n, h, w), bool)
+    exp = np.ones((n, h, w), bool) if known else np.zeros((n, h, w), bool)
+    peers = PeerMemory.empty(n, n)
+    navigator.reset(np.arange(n), 0)
+    pos_hist, stuck_hist, acc_hist, views = [state.pos.copy()], [], [], []
+    for tick in range(steps):
+        if not known:
+            origin, sensed, seen = sensing.sense(grid, state.pos, cfg.sensing_radius)
+            exp |= sensing.scatter_patches((h, w), origin, sensed)
+            obs |= sensing.scatter_patches((h, w), origin, seen)
+        view = make_view(tick, state.pos.copy(), state.vel.copy(), obs, exp, obs, exp, peers)
+        if record:
+            views.append(view)
+        accel, stuck = navigator.accelerate(view, targets, np.full(n, tick == 0))
+        for i in range(n):
+            for j in range(n):
+                if i != j:
+                    peers.last_tick[i, j] = tick
+                    peers.position[i, j] = state.pos[j]
+                    peers.velocity[i, j] = state.vel[j]
+                    peers.target[i, j] = targets[j]
+        peers = PeerMemory(peers.last_tick.copy(), peers.position.copy(), peers.velocity.copy(), peers.target.copy())
+        state = kinematics.step(state, accel, grid, cfg, forbidden).state
+        pos_hist.append(state.pos.copy())
+        stuck_hist.append(np.asarray(stuck).copy())
+        acc_hist.append(np.asarray(accel).copy())
+    return DriveResult(
+        np.array(pos_hist), np.array(stuck_hist), np.array(acc_hist),
+        int(state.obstacle_collisions.sum()), int(state.robot_collisions.sum()), views,
+    )
+
+
+def row_view(view: MindView, i: int) -> MindView:
+    """Batch row ``i`` of ``view`` as a view of one robot (what an agent process sees)."""
+    nb = view.neighbours
+    return MindView(
+        tick=view.tick, ids=view.ids[i : i + 1], pos=view.pos[i : i + 1], vel=view.vel[i : i + 1], shape=view.shape,
+        fused_obs=view.fused_obs[i : i + 1], fused_exp=view.fused_exp[i : i + 1],
+        self_obs=view.self_obs[i : i + 1], self_exp=view.self_exp[i : i + 1],
+        neighbours=NeighbourSet(nb.ids[i : i + 1], nb.position[i : i + 1], nb.velocity[i : i + 1], nb.target[i : i + 1]),
+        peers=PeerMemory(view.peers.last_tick[i : i + 1], view.peers.position[i : i + 1], view.peers.velocity[i : i + 1], view.peers.target[i : i + 1]),
     )

@@ -1,0 +1,78 @@
+"""``swarm sim``, ``swarm radio``, ``swarm agent --id K``: the processes of the distributed runtime.
+
+Each reads ``RUN_DIR/scenario.json`` (every process builds the same scenario), the run id
+(``--run-id``, default from ``RUN_DIR/endpoints.json``) and the zenoh flags.  ``swarm run
+--runtime distributed`` starts them for you; start one by hand to debug it (``--hold K``
+prints the exact command).  See ``docs/distributed.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+from pathlib import Path
+
+from .args import nonneg_int
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from .nodes.common import add_node_args
+
+    p = sub.add_parser("sim", help="distributed runtime: the world and the clock (zenoh hub)",
+                       description="The world and the clock: senses, waits for setpoints, integrates.")
+    add_node_args(p)
+    p.add_argument("--keys", default=None, metavar="DIR", help="signing keys of every robot (default RUN_DIR/keys)")
+    p.add_argument("--frame-every", type=nonneg_int, default=0, help="ticks between animation snapshots (0: none)")
+    p.set_defaults(func=_main_sim)
+
+    p = sub.add_parser("radio", help="distributed runtime: the radio medium",
+                       description="The radio medium: range, loss, latency, noise, partitions per link.")
+    add_node_args(p)
+    p.set_defaults(func=_main_radio)
+
+    p = sub.add_parser("agent", help="distributed runtime: one robot (mind + controller)",
+                       description="One robot: its mind and controller, talking MAVLink to the sim.")
+    p.add_argument("--id", type=nonneg_int, required=True, dest="robot", help="robot id K (0..N-1)")
+    add_node_args(p)
+    p.add_argument("--keys", default=None, metavar="DIR", help="directory of robot-K.key (default RUN_DIR/keys)")
+    p.add_argument("--record", action="store_true",
+                   help="record this robot's inputs per tick to RUN_DIR/nodes/agent-K.rec (replay offline)")
+    p.add_argument("--snapshot-every", type=nonneg_int, default=0, help="ticks between map snapshots (animation)")
+    p.set_defaults(func=_main_agent)
+
+
+def _run(coro) -> int:
+    try:
+        return int(asyncio.run(coro) or 0)
+    except KeyboardInterrupt:  # pragma: no cover - the node handles SIGINT itself
+        return 130
+
+
+def _main_sim(args: argparse.Namespace) -> int:
+    from .nodes.common import options_from, setup_logging
+    from .nodes.sim_node import run_sim
+
+    opts = options_from(args)
+    log = setup_logging("sim", args.verbose)
+    return _run(run_sim(opts, Path(args.keys) if args.keys else None, frame_every=args.frame_every, log=log))
+
+
+def _main_radio(args: argparse.Namespace) -> int:
+    from .nodes.common import options_from, setup_logging
+    from .nodes.radio_node import run_radio
+
+    opts = options_from(args)
+    log = setup_logging("radio", args.verbose)
+    return _run(run_radio(opts, log=log))
+
+
+def _main_agent(args: argparse.Namespace) -> int:
+    from .nodes.agent_node import run_agent
+    from .nodes.common import options_from, setup_logging
+
+    opts = options_from(args)
+    log = setup_logging(f"agent{args.robot}", args.verbose)
+    return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
+                          snapshot_every=args.snapshot_every, log=log))

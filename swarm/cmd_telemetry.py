@@ -1,0 +1,155 @@
+"""``swarm telemetry``: publish a running swarm to MQTT and/or a MAVLink ground station.
+
+    swarm telemetry --mqtt 127.0.0.1:1883 --run-id RUN [--connect tcp/127.0.0.1:7447 ...]
+    swarm telemetry --mavlink-udp 127.0.0.1:14550 --run-id RUN --connect ...
+
+Per-robot pose (``swarm/RUN/robot/ID/pose``), link statistics (``.../link``), coverage and a
+retained swarm summary (``swarm/RUN/summary``); with ``--mavlink-udp`` every robot's MAVLink
+downlink goes to a ground station as one vehicle per robot (system id = robot id + 1).
+``--endpoints DIR/endpoints.json`` (written by ``swarm run --runtime distributed``) supplies the
+run id and the endpoints to connect to.  Ends cleanly on SIGINT / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from .gcs import host_port_arg
+
+__all__ = ["register", "main", "config_from_args"]
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from .transport import add_transport_args
+
+    p = sub.add_parser("telemetry", help="bridge a running swarm to MQTT / a MAVLink ground station",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mqtt", type=host_port_arg, default=None, metavar="HOST:PORT",
+                   help="MQTT broker to publish to (aiomqtt)")
+    p.add_argument("--mavlink-udp", type=host_port_arg, default=None, metavar="HOST:PORT",
+                   help="forward every robot's MAVLink downlink to this UDP endpoint (a ground station)")
+    p.add_argument("--run-id", default=None, help="the run to watch (keys swarm/RUN/...)")
+    p.add_argument("--endpoints", default=None, metavar="FILE",
+                   help="a run's endpoints.json: run id and zenoh endpoints to connect to")
+    p.add_argument("--prefix", default="swarm", help="MQTT topic prefix (default: swarm)")
+    p.add_argument("--period", type=_positive_float, default=0.1, help="seconds between pose updates (default 0.1)")
+    p.add_argument("--stats-period", type=_positive_float, default=1.0,
+                   help="seconds between link-statistics / summary updates (default 1)")
+    p.add_argument("--no-radio-stats", action="store_true",
+                   help="do not subscribe to the radio's share traffic (saves copying every share message)")
+    p.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
+    p.add_argument("--client-id", default=None, help="MQTT client id (default: swarm-telemetry-RUN-PID)")
+    p.add_argument("--exit-on-stop", action="store_true",
+                   help="end (after a last flush) when the run stops (the sim's ctl/run stop)")
+    p.add_argument("--supervised", action="store_true", help="exit when the parent process (the launcher) dies")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_transport_args(p)
+    p.set_defaults(func=main)
+
+
+def _read_endpoints(path: str) -> dict:
+    from .cli import UsageError
+
+    f = Path(path)
+    if f.is_dir():
+        f = f / "endpoints.json"
+    try:
+        data = json.loads(f.read_text())
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"cannot read endpoints file {f}: {exc}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"endpoints file {f} is not a JSON object")
+    return data
+
+
+def _endpoint_list(data: dict) -> list[str]:
+    """Endpoints to connect to, from the launcher's endpoints.json (a few spellings accepted)."""
+    for key in ("connect", "endpoints", "listen"):
+        v = data.get(key)
+        if isinstance(v, str):
+            return [v]
+        if isinstance(v, list) and all(isinstance(e, str) for e in v):
+            return list(v)
+        if isinstance(v, dict):  # {"sim": "tcp/...", "radio": [...]} or similar
+            out: list[str] = []
+            for e in v.values():
+                out += [e] if isinstance(e, str) else [x for x in e if isinstance(x, str)] if isinstance(e, list) else []
+            if out:
+                return out
+    zenoh = data.get("zenoh")
+    return _endpoint_list(zenoh) if isinstance(zenoh, dict) else []
+
+
+def config_from_args(args: argparse.Namespace):
+    from .cli import UsageError
+    from .telemetry import TelemetryConfig
+    from .transport import TransportError, settings_from
+
+    run_id, connect = args.run_id, None
+    if args.endpoints:
+        data = _read_endpoints(args.endpoints)
+        run_id = run_id or data.get("run_id") or data.get("run")
+        if not getattr(args, "connect", None):
+            connect = tuple(_endpoint_list(data)) or None
+    if not run_id:
+        raise UsageError("give --run-id ID (or --endpoints DIR/endpoints.json)")
+    try:
+        transport = settings_from(args, connect=connect) if connect else settings_from(args)
+        return TelemetryConfig(run_id=run_id, mqtt=args.mqtt, mavlink_udp=args.mavlink_udp, prefix=args.prefix,
+                               period=args.period, stats_period=args.stats_period,
+                               radio_stats=not args.no_radio_stats, duration=args.duration,
+                               client_id=args.client_id, transport=transport,
+                               exit_on_stop=args.exit_on_stop, supervised=args.supervised)
+    except (ValueError, TransportError) as exc:
+        raise UsageError(str(exc)) from None
+
+
+def main(args: argparse.Namespace) -> int:
+    from .cli import UsageError
+    from .telemetry import run_telemetry
+    from .transport import TransportError
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = config_from_args(args)
+
+    async def go() -> dict:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, stop.set)
+            except (NotImplementedError, RuntimeError):  # pragma: no cover - not the main thread
+                pass
+        return await run_telemetry(cfg, stop)
+
+    targets = ", ".join(t for t in (f"mqtt {cfg.mqtt}" if cfg.mqtt else "",
+                                    f"mavlink udp {cfg.mavlink_udp}" if cfg.mavlink_udp else "") if t)
+    print(f"swarm telemetry: run {cfg.run_id} -> {targets}", file=sys.stderr, flush=True)
+    try:
+        stats = asyncio.run(go())
+    except TransportError as exc:
+        raise UsageError(str(exc)) from None
+    rej = stats["rejects"]
+    rej_text = ", ".join(f"{k} {v}" for k, v in sorted(rej.items())) or "none"
+    gcs = stats.get("gcs")
+    gcs_text = f", {gcs['sent']} UDP frames to {gcs['target']}" if gcs else ""
+    print(f"swarm telemetry: stopped: {stats['frames']} frames from {len(stats['robots'])} robots, "
+          f"rejected: {rej_text}, {stats['mqtt_published']} MQTT messages{gcs_text}", file=sys.stderr, flush=True)
+    return 0

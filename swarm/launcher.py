@@ -1,0 +1,433 @@
+"""``swarm run --runtime distributed``: start the sim, the radio and N agents as OS processes,
+supervise them, show progress, stop them cleanly, and assemble the run's outputs.
+
+Each process is ``python -m swarm.cli {sim|radio|agent --id K} --run-dir DIR --run-id ID ...``
+(:func:`node_commands`; ``compose.yaml`` uses the same commands), in its own process group,
+with its log in ``DIR/logs/<name>.log``.  The sim listens on a fixed loopback port (the hub,
+``DIR/endpoints.json``); every other process connects to it (zenoh peers do not forward for
+each other; gossip connects the rest directly).  ``--connect ENDPOINT`` is passed to every
+process too, so an outside zenoh client (a router, a watcher) can join the run.
+
+``--hold K`` starts everything but robot K and prints the exact command to start it by hand
+(e.g. under a debugger; also in ``DIR/hold.json``): the world waits for it before tick 0 and,
+unless ``--deadline`` is given, at every tick.
+
+Ctrl-C or the end: SIGTERM to every process group (each node writes what it has), SIGKILL
+after ``--grace`` seconds.  The outputs are those of the embedded run: the metrics of
+:meth:`agents.team.EmbeddedTeam.summary` rebuilt from the sim's per-tick record, the radio's
+bytes per tick and the agents' final maps (accuracy = the collective fused obstacle map against
+the ground truth within the collective fused exploration), plus a ``distributed`` section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import secrets
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .scenario import Scenario
+
+__all__ = ["add_distributed_args", "run_distributed", "node_commands", "distributed_options", "collect_results",
+           "ProcessGroup", "DistributedRunError"]
+
+log = logging.getLogger("swarm.launcher")
+
+
+class DistributedRunError(RuntimeError):
+    """The distributed run could not complete (a process failed, a timeout)."""
+
+
+def add_distributed_args(p: argparse.ArgumentParser) -> None:
+    from .nodes.common import CLOCKS
+    from .transport import add_transport_args
+
+    g = p.add_argument_group("distributed runtime (--runtime distributed)")
+    g.add_argument("--clock", choices=CLOCKS, default="lockstep",
+                   help="lockstep (bit-for-bit the embedded run) or realtime (dt of wall time per tick)")
+    g.add_argument("--deadline", type=float, default=None, metavar="S",
+                   help="lockstep per-tick deadline for setpoints, 0 = none (default 10; none with --hold)")
+    g.add_argument("--hold", type=int, default=None, metavar="K",
+                   help="start everything but robot K and print the command to start it by hand")
+    g.add_argument("--run-id", default=None, help="zenoh run id (default: random)")
+    g.add_argument("--record", action="store_true", help="every agent records its inputs (DIR/nodes/agent-K.rec)")
+    g.add_argument("--grace", type=float, default=5.0, metavar="S", help="SIGTERM -> SIGKILL grace period")
+    g.add_argument("--run-timeout", type=float, default=None, metavar="S", help="give up after S seconds of wall time")
+    g.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
+                   help="how long the nodes wait for each other before tick 0")
+    add_transport_args(p)
+
+
+def distributed_options(**kw) -> argparse.Namespace:
+    """The options of :func:`add_distributed_args` with their defaults (for tests, benches)."""
+    base = dict(clock="lockstep", deadline=None, hold=None, run_id=None, record=False, grace=5.0, run_timeout=None,
+                startup_timeout=120.0, zenoh_mode=None, connect=None, listen=None, zenoh_config=None, watch=0,
+                progress=False)
+    unknown = set(kw) - set(base)
+    if unknown:
+        raise TypeError(f"unknown options {sorted(unknown)}")
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str], connect=(), *, mode: Optional[str] = None,
+                  clock: str = "lockstep", deadline: Optional[float] = None, startup_timeout: Optional[float] = 120.0,
+                  record: bool = False, frame_every: int = 0, watch: int = 0, supervised: bool = True,
+                  python: Optional[str] = None, zenoh_config: Optional[str] = None) -> dict[str, list[str]]:
+    """The command of every process of a run: ``{"sim": [...], "radio": [...], "agent-0": [...], ...}``.
+
+    ``hub``: the endpoint the sim listens on and the others connect to (None in client mode,
+    where every process connects to ``connect``, e.g. a router).
+    """
+    py = python or sys.executable
+    base = [py, "-m", "swarm.cli"]
+    common = ["--run-dir", str(run_dir), "--run-id", run_id, "--clock", clock,
+              "--deadline", "0" if deadline is None else f"{deadline:g}",
+              "--startup-timeout", "0" if startup_timeout is None else f"{startup_timeout:g}"]
+    if mode:
+        common += ["--zenoh-mode", mode]
+    if zenoh_config:
+        common += ["--zenoh-config", zenoh_config]
+    if supervised:
+        common += ["--supervised"]
+    extra: list[str] = []
+    for ep in connect:
+        extra += ["--connect", ep]
+    to_hub = ["--connect", hub] if hub else []
+    cmds = {"sim": base + ["sim"] + common + (["--listen", hub] if hub else []) + extra
+            + (["--frame-every", str(frame_every)] if frame_every else [])}
+    cmds["radio"] = base + ["radio"] + common + to_hub + extra
+    for r in range(n_agents):
+        cmd = base + ["agent", "--id", str(r)] + common + to_hub + extra
+        if record:
+            cmd.append("--record")
+        if frame_every and r == watch:
+            cmd += ["--snapshot-every", str(frame_every)]
+        cmds[f"agent-{r}"] = cmd
+    return cmds
+
+
+class ProcessGroup:
+    """Child processes, each in its own process group, logs in ``logs/``; always cleaned up."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = Path(run_dir)
+        self.logs = self.run_dir / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.cmds: dict[str, list[str]] = {}
+        self.reported: set[str] = set()
+
+    def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        logf = open(self.logs / f"{name}.log", "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        try:
+            proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, env=env)
+        finally:
+            logf.close()
+        self.procs[name] = proc
+        self.cmds[name] = cmd
+        self._write_index()
+        return proc
+
+    def _write_index(self) -> None:
+        from .nodes.common import write_json
+
+        write_json(self.run_dir / "processes.json", {
+            name: {"pid": p.pid, "cmd": self.cmds[name], "log": str(self.logs / f"{name}.log")}
+            for name, p in self.procs.items()})
+
+    def returncodes(self) -> dict[str, Optional[int]]:
+        return {name: p.poll() for name, p in self.procs.items()}
+
+    def running(self) -> list[str]:
+        return [name for name, p in self.procs.items() if p.poll() is None]
+
+    def wait(self, names: list[str], timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if all(self.procs[n].poll() is not None for n in names):
+                return True
+            time.sleep(0.05)
+        return all(self.procs[n].poll() is not None for n in names)
+
+    def stop(self, grace: float = 5.0, names: Optional[list[str]] = None) -> None:
+        """SIGTERM each process group, SIGKILL what is left after ``grace`` seconds."""
+        names = [n for n in (names or list(self.procs)) if self.procs[n].poll() is None]
+        for n in names:
+            _signal_group(self.procs[n], signal.SIGTERM)
+        if not self.wait(names, grace):
+            for n in names:
+                if self.procs[n].poll() is None:
+                    log.warning("%s did not stop after SIGTERM: SIGKILL", n)
+                _signal_group(self.procs[n], signal.SIGKILL)
+            self.wait(names, 5.0)
+        for n in names:  # whatever the process left in its group (it has no children; be sure)
+            _signal_group(self.procs[n], signal.SIGKILL)
+            try:
+                self.procs[n].wait(timeout=1.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover
+                pass
+
+    def tail(self, name: str, lines: int = 5) -> str:
+        try:
+            text = (self.logs / f"{name}.log").read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return " | ".join(text[-lines:])
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _ensure_keys(out: Path, n: int) -> Path:
+    from .keystore import key_path, load_key, write_keys
+
+    keys = out / "keys"
+    try:
+        for r in range(n):
+            load_key(key_path(keys, r))
+    except Exception:
+        write_keys(keys, n, overwrite=True)
+    return keys
+
+
+def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_every: int = 0):
+    """Run ``sc`` over processes; returns (grid, metrics, coverage curve, frames) like the
+    embedded run (see the module docstring)."""
+    from .cli import UsageError
+    from .nodes.common import DEFAULT_DEADLINE_S, write_json
+    from .transport import tcp_endpoint, free_tcp_port
+
+    opt = lambda name, default=None: getattr(args, name, default)  # noqa: E731
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = sc.n_agents
+    hold = opt("hold")
+    if hold is not None and not 0 <= hold < n:
+        raise UsageError(f"--hold {hold} names no robot (robots are 0..{n - 1})")
+    watch = int(opt("watch", 0) or 0)
+    run_id = opt("run_id") or f"run-{secrets.token_hex(4)}"
+    from .keys import Keys
+
+    try:
+        Keys(run_id)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    deadline = opt("deadline")
+    if deadline is None:
+        deadline = None if hold is not None else DEFAULT_DEADLINE_S
+    elif deadline == 0:
+        deadline = None
+    startup_timeout = None if hold is not None else opt("startup_timeout", 120.0)
+    mode = opt("zenoh_mode")
+    connect = list(opt("connect") or [])
+    listen = list(opt("listen") or [])
+    if mode == "client":
+        if not connect:
+            raise UsageError("--zenoh-mode client needs --connect ROUTER")
+        hub = None
+    else:
+        hub = listen[0] if listen else tcp_endpoint(free_tcp_port())
+    # clean outputs of an earlier run in the same directory
+    for stale in list((out / "nodes").glob("*")) if (out / "nodes").is_dir() else []:
+        stale.unlink()
+    (out / "faults.jsonl").unlink(missing_ok=True)
+    (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
+    _ensure_keys(out, n)
+    cmds = node_commands(out, run_id, n, hub, connect, mode=mode, clock=opt("clock", "lockstep"), deadline=deadline,
+                         startup_timeout=startup_timeout, record=bool(opt("record")), frame_every=frame_every,
+                         watch=watch, zenoh_config=opt("zenoh_config"))
+    watch_eps = ([hub] if hub else []) + connect
+    write_json(out / "endpoints.json", {
+        "run_id": run_id, "key_prefix": f"swarm/{run_id}/", "hub": hub, "connect": watch_eps,
+        "mode": mode or "peer", "n_agents": n, "clock": opt("clock", "lockstep"), "deadline_s": deadline,
+        "join": f"connect a zenoh session to {' or '.join(watch_eps)} (peer or client mode) and use keys under swarm/{run_id}/",
+    })
+    group = ProcessGroup(out)
+    t0 = time.monotonic()
+    try:
+        group.start("sim", cmds["sim"])
+        group.start("radio", cmds["radio"])
+        for r in range(n):
+            if r != hold:
+                group.start(f"agent-{r}", cmds[f"agent-{r}"])
+        if hold is not None:
+            held = [c for c in cmds[f"agent-{hold}"] if c != "--supervised"]
+            text = shlex.join(held)
+            write_json(out / "hold.json", {"robot": hold, "command": held, "shell": text})
+            print(f"holding robot {hold}: the world waits for it. Start it with:\n  {text}", flush=True)
+        status = _supervise(group, sc, out, watch_eps, mode, opt, t0)
+    except BaseException:
+        group.stop(grace=float(opt("grace", 5.0)))
+        raise
+    group.stop(grace=float(opt("grace", 5.0)))
+    if status != "ok":
+        raise DistributedRunError(status)
+    result = collect_results(out, sc, frame_every=frame_every, watch=watch)
+    result[1]["distributed"]["processes"] = {k: v for k, v in group.returncodes().items()}
+    result[1]["distributed"]["run_id"] = run_id
+    result[1]["distributed"]["hub"] = hub
+    return result
+
+
+def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mode, opt, t0: float) -> str:
+    """Wait for the sim to finish; progress bar; report processes that die.  Returns "ok" or why not."""
+    timeout = opt("run_timeout")
+    show = bool(opt("progress", True))
+
+    async def main() -> str:
+        from tqdm import tqdm
+
+        from .keys import Keys
+        from .transport import Bridge, TransportSettings, open_session
+        from .wire import WireError, decode_progress
+
+        keys = Keys(json.loads((out / "endpoints.json").read_text())["run_id"])
+        limit = sc.preset.episode.max_steps
+        bar = tqdm(total=limit, desc=f"distributed {sc.planner} N={sc.n_agents}", unit="tick", disable=not show,
+                   leave=False)
+        settings = TransportSettings(mode="client" if mode == "client" else "peer", connect=tuple(eps),
+                                     listen=() if mode == "client" else None)
+        done_ticks = 0
+        finished = False
+        try:
+            with open_session(settings) as session, Bridge(session) as bridge:
+                inbox = bridge.subscribe(keys.progress, maxsize=1000)
+                while True:
+                    for item in inbox.drain_nowait():
+                        try:
+                            p = decode_progress(item.payload)
+                        except WireError:
+                            continue
+                        if p.tick > done_ticks:
+                            bar.update(p.tick - done_ticks)
+                            done_ticks = p.tick
+                            finished = finished or p.done
+                            if p.tick % 25 == 0 or p.done:
+                                lost = f", lost {list(p.lost)}" if p.lost else ""
+                                bar.set_postfix_str(f"explored {p.coverage:.1%}{lost}")
+                    rc = group.returncodes()
+                    for name, code in rc.items():
+                        if (code is not None and name != "sim" and name not in group.reported and rc["sim"] is None
+                                and not (finished and code == 0)):
+                            group.reported.add(name)
+                            log.warning("%s exited with code %s while the run goes on (see %s)", name, code,
+                                        group.logs / f"{name}.log")
+                            if show:
+                                bar.write(f"{name} exited with code {code}; the run goes on")
+                    if rc["sim"] is not None:
+                        return "ok" if rc["sim"] == 0 else (
+                            f"the sim exited with code {rc['sim']}: {group.tail('sim')} (logs in {group.logs})")
+                    if timeout is not None and time.monotonic() - t0 > timeout:
+                        return f"the run did not finish within {timeout:g} s (logs in {group.logs})"
+                    await asyncio.sleep(0.1)
+        finally:
+            bar.close()
+
+    status = asyncio.run(main())
+    if status == "ok":
+        # the sim told the others to stop; give them time to write their results
+        others = [nm for nm in group.procs if nm != "sim"]
+        group.wait(others, 15.0)
+    return status
+
+
+def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 0):
+    """(grid, metrics, curve, frames) from the files the nodes wrote into ``out/nodes``."""
+    from agents import bitmaps
+    from agents.team import Frame
+    from sim.metrics import EpisodeRecorder
+
+    from .nodes.common import read_json
+
+    nodes = Path(out) / "nodes"
+    if not (nodes / "sim.npz").is_file():
+        raise DistributedRunError(f"the sim wrote no results ({nodes}/sim.npz missing; see {out}/logs/sim.log)")
+    simz = dict(np.load(nodes / "sim.npz"))
+    simj = read_json(nodes / "sim.json") or {}
+    radj = read_json(nodes / "radio.json") or {}
+    grid = simz["grid"]
+    h, w = grid.shape
+    n = sc.n_agents
+    bytes_at: dict[int, int] = {}
+    if (nodes / "radio.npz").is_file():
+        radz = np.load(nodes / "radio.npz")
+        bytes_at = dict(zip(radz["tick"].tolist(), radz["bytes"].tolist()))
+    cfg = sc.preset
+    rec = EpisodeRecorder(n, cfg.world.dt, horizon_s=cfg.episode.max_steps * cfg.world.dt)
+    steps = len(simz["coverage"])
+    for k in range(steps):
+        rec.record(float(simz["coverage"][k]), simz["moved"][k], simz["obstacle_hit"][k], simz["robot_hit"][k],
+                   bytes_sent=int(bytes_at.get(k, 0)))
+    agents: dict[int, dict] = {}
+    agent_json: dict[int, dict] = {}
+    for r in range(n):
+        if (nodes / f"agent-{r}.npz").is_file():
+            agents[r] = dict(np.load(nodes / f"agent-{r}.npz"))
+            agent_json[r] = read_json(nodes / f"agent-{r}.json") or {}
+    wq = bitmaps.words_per_row(w)
+    fused_obs = np.zeros((h, wq), np.uint64)
+    fused_exp = np.zeros((h, wq), np.uint64)
+    for a in agents.values():
+        fused_obs |= a["fused_obs"][0]
+        fused_exp |= a["fused_exp"][0]
+    metrics = rec.summary(ground=grid, obstacles=bitmaps.unpack(fused_obs, w), explored=bitmaps.unpack(fused_exp, w),
+                          self_exp=bitmaps.unpack(simz["self_exp"], w))
+    metrics["rejected_messages"] = int(sum(sum(j.get("mind_rejected", {}).values()) for j in agent_json.values()))
+    metrics["radio"] = radj.get("totals", {})
+    metrics["rejected_commands"] = int(simj.get("rejected_commands", 0)) + int(
+        sum(j.get("nonfinite_setpoints", 0) for j in agent_json.values()))
+    metrics["distributed"] = {
+        "clock": simj.get("clock"), "stop_reason": simj.get("stop_reason"), "sim_status": simj.get("status"),
+        "ticks_per_s": simj.get("ticks_per_s"), "tick_ms_median": simj.get("tick_ms_median"),
+        "failsafe": simj.get("failsafe"), "failsafe_per_robot": simj.get("failsafe_per_robot"),
+        "lost_robots": simj.get("lost_robots", []), "events": simj.get("events", []),
+        "missing_maps": [r for r in range(n) if r not in agents],
+        "agent_status": {r: j.get("status") for r, j in agent_json.items()},
+        "radio_status": radj.get("status"),
+        "rejects": {"sim": simj.get("rejects", {}), "radio": radj.get("rejects", {}),
+                    **{f"agent-{r}": j.get("rejects", {}) for r, j in agent_json.items()}},
+        "wire_bytes_out": int(simj.get("bytes_out", 0)) + int(radj.get("bytes_out", 0))
+        + int(sum(j.get("bytes_out", 0) for j in agent_json.values())),
+        "faults_applied": len(radj.get("faults_applied", [])),
+    }
+    frames = []
+    if frame_every and len(simz.get("frame_tick", [])):
+        targets = {r: dict(zip(a["ticks"].tolist(), a["targets"])) for r, a in agents.items()}
+        wa = agents.get(watch)
+        snaps = dict(zip(wa["snap_ticks"].tolist(), wa["snaps"])) if wa is not None and "snaps" in wa else {}
+        zero = np.zeros((h, w), bool)
+
+        def tgt(k: int) -> np.ndarray:
+            out_t = np.array(simz["pos"][min(k, steps)], dtype=np.float64)
+            for r, t in targets.items():
+                if k in t:
+                    out_t[r] = t[k]
+            return out_t
+
+        for i, k in enumerate(simz["frame_tick"].tolist()):
+            s = snaps.get(k)
+            maps = tuple(bitmaps.unpack(s[j], w) for j in range(4)) if s is not None else (zero,) * 4
+            frames.append(Frame(k, bitmaps.unpack(simz["frame_union"][i], w), simz["frame_pos"][i], tgt(k), maps))
+        if wa is not None:
+            final = tuple(bitmaps.unpack(wa[name][0], w) for name in ("fused_obs", "fused_exp", "self_obs", "self_exp"))
+            last = int(wa["ticks"][-1]) if len(wa["ticks"]) else 0
+            frames.append(Frame(steps, bitmaps.unpack(fused_exp, w), simz["pos"][-1], tgt(last), final))
+    return grid, metrics, list(rec.curve), frames

@@ -1,0 +1,277 @@
+"""What every node shares: options, the run directory, one merged inbox, stop handling."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import zenoh
+
+from ..keys import Keys
+from ..scenario import Scenario
+from ..transport import AliveEvent, Bridge, Inbox, Received, TransportSettings, add_transport_args, open_session, settings_from
+
+__all__ = [
+    "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
+    "results_dir", "write_json", "read_json", "MergedInbox", "NodeShell", "setup_logging", "grid_shape",
+]
+
+CLOCKS = ("lockstep", "realtime")
+DEFAULT_DEADLINE_S = 10.0
+"""Per-tick deadline of lockstep mode (s): generous, a failsafe breaks bit-for-bit equality."""
+
+
+class _Stop:
+    def __repr__(self) -> str:
+        return "STOP"
+
+
+STOP = _Stop()
+"""Pushed into a node's inbox on SIGTERM / SIGINT or when its supervisor died."""
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    run_dir: Path
+    run_id: str
+    clock: str
+    deadline: Optional[float]  # None: wait forever
+    supervised: bool
+    transport: TransportSettings
+    startup_timeout: Optional[float]
+
+
+def add_node_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run-dir", required=True, metavar="DIR", help="run directory holding scenario.json")
+    p.add_argument("--run-id", default=None, help="zenoh run id (default: the one in DIR/endpoints.json)")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep",
+                   help="lockstep: wait for every live robot each tick; realtime: dt of wall time per tick")
+    p.add_argument("--deadline", type=float, default=DEFAULT_DEADLINE_S, metavar="S",
+                   help=f"lockstep per-tick deadline in seconds, 0 = wait forever (default {DEFAULT_DEADLINE_S:g})")
+    p.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
+                   help="how long to wait for the other processes before tick 0 (0 = forever)")
+    p.add_argument("--supervised", action="store_true", help="exit when the parent process (the launcher) dies")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_transport_args(p)
+
+
+def options_from(args: argparse.Namespace) -> NodeOptions:
+    from ..cli import UsageError
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "scenario.json").is_file():
+        raise UsageError(f"{run_dir}/scenario.json does not exist (the launcher writes it; see swarm run --help)")
+    run_id = args.run_id
+    if run_id is None:
+        ep = read_json(run_dir / "endpoints.json")
+        if not ep or "run_id" not in ep:
+            raise UsageError(f"no --run-id given and {run_dir}/endpoints.json names none")
+        run_id = ep["run_id"]
+    Keys(run_id)  # validates
+    if args.deadline < 0 or args.startup_timeout < 0:
+        raise UsageError("--deadline and --startup-timeout must be >= 0")
+    return NodeOptions(
+        run_dir=run_dir, run_id=run_id, clock=args.clock,
+        deadline=None if args.deadline == 0 else float(args.deadline),
+        supervised=bool(args.supervised), transport=settings_from(args),
+        startup_timeout=None if args.startup_timeout == 0 else float(args.startup_timeout),
+    )
+
+
+def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s")
+    return logging.getLogger(f"swarm.{name}")
+
+
+def load_scenario(run_dir: Path) -> Scenario:
+    return Scenario.from_dict(json.loads((Path(run_dir) / "scenario.json").read_text()))
+
+
+def grid_shape(sc: Scenario) -> tuple[int, int]:
+    """(H, W) of the run's map, without looking at it when it is generated (agents never see
+    the ground truth; a user map file is read for its shape only)."""
+    if sc.map_path:
+        from ..scenario import build_grid
+
+        return tuple(build_grid(sc).shape)  # type: ignore[return-value]
+    size = sc.preset.world.size
+    return (size, size)
+
+
+def results_dir(run_dir: Path) -> Path:
+    d = Path(run_dir) / "nodes"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write atomically (a reader never sees half a file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class MergedInbox(Inbox):
+    """One :class:`~swarm.transport.Inbox` fed by several subscriptions (data and liveliness),
+    so a node's loop awaits one queue and handles everything in arrival order."""
+
+    def __init__(self, bridge: Bridge, name: str = "") -> None:
+        super().__init__(bridge.loop, 0, name)
+        self.session = bridge.session
+        self._subs: list[Any] = []
+
+    def add(self, key_expr: str) -> None:
+        push = self._push
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            push(Received(str(sample.key_expr), sample.payload.to_bytes(), "put" if sample.kind == put_kind else "delete"))
+
+        self._subs.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def add_alive(self, key_expr: str, history: bool = True) -> None:
+        push = self._push
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_change(sample: zenoh.Sample) -> None:
+            push(AliveEvent(str(sample.key_expr), sample.kind == put_kind))
+
+        self._subs.append(self.session.liveliness().declare_subscriber(key_expr, on_change, history=history))
+
+    def inject(self, item: Any) -> None:
+        """Put ``item`` into the queue from the loop's thread (e.g. :data:`STOP`)."""
+        self.queue.put_nowait(item)
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:  # session already closed
+                pass
+        self._subs.clear()
+        super().close()
+
+
+class NodeShell:
+    """The asyncio side of a node: session, bridge, merged inbox, signals, supervisor watch.
+
+    Use ``async with NodeShell(opts, role) as shell:``; ``await shell.next(timeout)`` returns
+    the next inbox item, ``None`` on timeout, or :data:`STOP`.
+    """
+
+    def __init__(self, opts: NodeOptions, name: str, log: logging.Logger) -> None:
+        self.opts = opts
+        self.name = name
+        self.log = log
+        self.keys = Keys(opts.run_id)
+        self.stopping = False
+        self.bytes_out = 0
+        self.msgs_out = 0
+
+    async def __aenter__(self) -> "NodeShell":
+        loop = asyncio.get_running_loop()
+        self._session_cm = open_session(self.opts.transport)
+        self.session = self._session_cm.__enter__()
+        self.bridge = Bridge(self.session, loop)
+        self.inbox = MergedInbox(self.bridge, self.name)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, self._on_signal, sig)
+            except (NotImplementedError, RuntimeError):  # not the main thread
+                pass
+        self._watch = None
+        if self.opts.supervised:
+            self._watch = loop.create_task(self._watch_parent(os.getppid()))
+        return self
+
+    def _on_signal(self, sig: int) -> None:
+        self.log.info("got signal %d: stopping", sig)
+        self.stopping = True
+        self.inbox.inject(STOP)
+
+    async def _watch_parent(self, parent: int) -> None:
+        while True:
+            await asyncio.sleep(0.5)
+            if os.getppid() != parent:
+                self.log.warning("the launcher (pid %d) is gone: stopping", parent)
+                self.stopping = True
+                self.inbox.inject(STOP)
+                return
+
+    async def __aexit__(self, *exc: Any) -> None:
+        if self._watch is not None:
+            self._watch.cancel()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.remove_signal_handler(sig)
+            except (NotImplementedError, RuntimeError):
+                pass
+        self.inbox.close()
+        self.bridge.close()
+        self._session_cm.__exit__(None, None, None)
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish (counting messages and payload bytes this node put on the wire)."""
+        self.bytes_out += len(payload)
+        self.msgs_out += 1
+        self.bridge.put(key, payload)
+
+    async def next(self, timeout: Optional[float]) -> Any:
+        """Next item (fast path without a timer when one is queued), None on timeout."""
+        try:
+            return self.inbox.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+        if timeout is None:
+            return await self.inbox.get()
+        if timeout <= 0:
+            return None
+        try:
+            async with asyncio.timeout(timeout):  # a timer on this task (wait_for makes a task per call)
+                return await self.inbox.get()
+        except TimeoutError:
+            return None
+
+    async def wait_subscribers_forever(self, keys: list[str], what: str, timeout: Optional[float]) -> bool:
+        """Wait for subscribers of ``keys`` (logging every few seconds); False on timeout/stop."""
+        start = time.monotonic()
+        while True:
+            if await self.bridge.wait_subscribers(keys, timeout=2.0):
+                return True
+            if self.stopping:
+                return False
+            waited = time.monotonic() - start
+            if timeout is not None and waited >= timeout:
+                return False
+            self.log.info("still waiting for %s (%.0f s)", what, waited)

@@ -1,0 +1,472 @@
+"""``swarm sim``: the world and the clock of the distributed runtime (the zenoh hub).
+
+:class:`SimWorld` is the world part of :meth:`agents.team.EmbeddedTeam.step`, without minds:
+the same spawn stream, sensing, float32-rounded setpoints, kinematics and coverage (the union
+of what every robot sensed, kept per robot as packed self exploration maps exactly as
+:meth:`agents.mind.Minds.sense` keeps them), so a lockstep run reproduces the embedded one.
+
+The node (:func:`run_sim`), per tick k (``docs/distributed.md``):
+
+1. senses for every robot, publishes ``ctl/world`` (true positions of k, live robots), then per
+   live robot its ``robot/<id>/sensor`` frame (exact float64 state) and ``mavlink/down``
+   (LOCAL_POSITION_NED every tick, HEARTBEAT every 10 ticks, signed with the robot's key);
+2. lockstep: waits for every live robot's signed setpoint of tick k until the deadline; a
+   missing one is a failsafe (zero acceleration), counted per robot.  Real time: waits until
+   ``dt`` of wall time has passed and uses each robot's latest setpoint (a failsafe when it is
+   older than ``STALE_TICKS``);
+3. integrates; a robot whose liveliness token vanished is *lost*: stopped (zero velocity, zero
+   acceleration) for the rest of the run, counted and reported; it rejoins if its token returns;
+4. publishes ``ctl/progress``; stops at the preset's stop coverage or after ``max_steps``.
+
+At the end it publishes ``ctl/run`` stop (tick = ticks done) until the radio and the agents
+are gone, and writes ``nodes/sim.npz`` (trajectory per tick, coverage curve, collisions, frames)
+and ``nodes/sim.json`` (summary, counters, lost robots, failsafes, rejects).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from agents import bitmaps
+from agents.team import run_seeds
+from sim import kinematics, sensing
+
+from ..keys import KeyExprError
+from ..keystore import KeyStore, KeyStoreError
+from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
+from ..scenario import Scenario, build_grid
+from ..transport import AliveEvent, Received
+from ..wire import (
+    Progress, RejectCounter, RunCommand, WireError, decode_control, decode_ready, encode_control, encode_progress,
+    encode_sensor, encode_world,
+)
+from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+
+__all__ = ["SimWorld", "run_sim", "STALE_TICKS", "HEARTBEAT_EVERY"]
+
+STALE_TICKS = 10
+"""Real-time mode: a setpoint older than this many ticks is not used (failsafe)."""
+HEARTBEAT_EVERY = 10
+"""Ticks between MAVLink heartbeats (1 Hz at dt = 0.1 s)."""
+
+
+class SimWorld:
+    """The world of one run, stepped tick by tick; pure (no I/O), deterministic.
+
+    ``sense()`` then ``step(accel, live)`` per tick; the arrays of :meth:`arrays` hold the
+    trajectory and what :class:`sim.metrics.EpisodeRecorder` needs to summarise the episode.
+    """
+
+    def __init__(self, sc: Scenario, grid: Optional[np.ndarray] = None, frame_every: int = 0) -> None:
+        cfg = sc.preset
+        self.sc = sc
+        self.n = int(sc.n_agents)
+        self.grid = np.asarray(build_grid(sc) if grid is None else grid, dtype=bool)
+        self.forbidden = kinematics.forbidden_grid(self.grid, cfg.world.collision_radius)
+        streams = run_seeds(sc.seed)
+        pos = kinematics.spawn(self.n, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
+                               forbidden=self.forbidden)
+        self.state = kinematics.RobotState.at_rest(pos)
+        h, w = self.grid.shape
+        self.self_exp = np.zeros((self.n, h, bitmaps.words_per_row(w)), dtype=np.uint64)
+        self.tick = 0
+        self.coverage = 0.0
+        self.frame_every = int(frame_every)
+        self._patches: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None
+        self.rec: dict[str, list] = {name: [] for name in (
+            "pos", "vel", "accel", "moved", "obstacle_hit", "robot_hit", "rejected", "coverage", "live", "failsafe")}
+        self.frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
+        self.rec["pos"].append(self.state.pos.copy())
+        self.rec["vel"].append(self.state.vel.copy())
+
+    def sense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sensor windows of every robot at the current tick; updates the self exploration
+        maps and the coverage (what ``Minds.sense`` + ``EmbeddedTeam`` compute)."""
+        cfg = self.sc.preset.world
+        origin, sensed, obstacles = sensing.sense(self.grid, self.state.pos, cfg.sensing_radius, cfg.line_of_sight)
+        h, w = self.grid.shape
+        p = sensed.shape[-1]
+        for i in range(self.n):
+            r0, c0 = (int(v) for v in origin[i])
+            ra, rb = max(r0, 0), min(r0 + p, h)
+            ca, cb = max(c0, 0), min(c0 + p, w)
+            if ra >= rb or ca >= cb:
+                continue
+            bitmaps.or_region(self.self_exp[i], ra, ca, sensed[i, ra - r0: rb - r0, ca - c0: cb - c0])
+        union = np.bitwise_or.reduce(self.self_exp, axis=0)
+        self.coverage = float(bitmaps.popcount(union)) / self.grid.size
+        self._union = union
+        self._patches = (origin, sensed, obstacles)
+        return origin, sensed, obstacles
+
+    def step(self, accel: np.ndarray, live: np.ndarray, failsafe: Optional[np.ndarray] = None) -> kinematics.StepResult:
+        """Integrate one tick.  ``accel`` (N, 2) as received (float64 of float32); robots not
+        ``live`` are stopped (zero velocity and acceleration)."""
+        cfg = self.sc.preset.world
+        live = np.asarray(live, dtype=bool)
+        accel = np.asarray(accel, dtype=np.float64).reshape(self.n, 2).copy()
+        accel[~live] = 0.0
+        # what the embedded runtime does too: setpoints are float32 on the wire
+        accel = accel.astype(np.float32).astype(np.float64)
+        if (~live).any():
+            self.state.vel[~live] = 0.0
+        result = kinematics.step(self.state, accel, self.grid, cfg, self.forbidden)
+        self.state = result.state
+        r = self.rec
+        r["accel"].append(accel)
+        r["moved"].append(result.moved)
+        r["obstacle_hit"].append(result.obstacle_hit)
+        r["robot_hit"].append(result.robot_hit)
+        r["rejected"].append(result.rejected)
+        r["coverage"].append(self.coverage)
+        r["live"].append(live.copy())
+        r["failsafe"].append(np.zeros(self.n, bool) if failsafe is None else np.asarray(failsafe, bool).copy())
+        r["pos"].append(self.state.pos.copy())
+        r["vel"].append(self.state.vel.copy())
+        if self.frame_every and self.tick % self.frame_every == 0:
+            self.frames["tick"].append(self.tick)
+            self.frames["union"].append(self._union.copy())
+            self.frames["pos"].append(self.state.pos.copy())
+        self.tick += 1
+        return result
+
+    def done(self) -> Optional[str]:
+        ep = self.sc.preset.episode
+        if self.coverage >= ep.stop_coverage and self.tick > 0:
+            return "coverage"
+        if self.tick >= ep.max_steps:
+            return "max_steps"
+        return None
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n, r = self.n, self.rec
+
+        def stack(name: str, shape: tuple, dtype) -> np.ndarray:
+            return np.asarray(r[name], dtype=dtype) if r[name] else np.zeros((0,) + shape, dtype)
+
+        out = {
+            "pos": np.asarray(r["pos"], np.float64), "vel": np.asarray(r["vel"], np.float64),
+            "accel": stack("accel", (n, 2), np.float64), "moved": stack("moved", (n,), np.float64),
+            "obstacle_hit": stack("obstacle_hit", (n,), bool), "robot_hit": stack("robot_hit", (n,), bool),
+            "rejected": stack("rejected", (n,), bool), "coverage": np.asarray(r["coverage"], np.float64),
+            "live": stack("live", (n,), bool), "failsafe": stack("failsafe", (n,), bool),
+            "self_exp": self.self_exp, "grid": self.grid,
+            "frame_tick": np.asarray(self.frames["tick"], np.int64),
+        }
+        if self.frames["tick"]:
+            out["frame_union"] = np.asarray(self.frames["union"])
+            out["frame_pos"] = np.asarray(self.frames["pos"])
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the node
+
+
+class _Sim:
+    def __init__(self, opts: NodeOptions, shell: NodeShell, world: SimWorld, keystore: KeyStore, log) -> None:
+        self.opts, self.shell, self.world, self.log = opts, shell, world, log
+        self.k = shell.keys
+        n = world.n
+        self.n = n
+        self.rejects = RejectCounter("sim", log)
+        keys = keystore.keys(range(n))
+        self.parsers = [MavlinkParser(r, "robot", key=keys[r], counter=self.rejects) for r in range(n)]
+        self.encoders = [MavlinkEncoder(r, "sim", key=keys[r]) for r in range(n)]
+        self.up_key = {self.k.mavlink_up(r): r for r in range(n)}
+        self.sensor_key = [self.k.sensor(r) for r in range(n)]
+        self.down_key = [self.k.mavlink_down(r) for r in range(n)]
+        self.alive_robot = {self.k.alive(r): r for r in range(n)}
+        self.alive_service = {self.k.alive_service(s): s for s in ("radio", "telemetry", "launcher")}
+        self.alive = np.zeros(n, dtype=bool)      # token present now
+        self.live = np.zeros(n, dtype=bool)       # in the run (got frames) this tick
+        self.radio_alive = False
+        self.radio_ready: set[int] = set()
+        self.latest: list[Optional[Setpoint]] = [None] * n
+        self.failsafe = np.zeros(n, dtype=np.int64)
+        self.stale = np.zeros(n, dtype=np.int64)
+        self.future = np.zeros(n, dtype=np.int64)
+        self.heartbeats = np.zeros(n, dtype=np.int64)
+        self.events: list[dict] = []
+        self.stop_request: Optional[str] = None
+        self.started = False
+        self.tick_wall: list[float] = []
+
+    # -- inputs ---------------------------------------------------------------------------
+    def handle(self, item) -> None:
+        if item is STOP:
+            self.stop_request = self.stop_request or "terminated"
+            return
+        if isinstance(item, AliveEvent):
+            self._alive(item)
+            return
+        if not isinstance(item, Received):
+            return
+        r = self.up_key.get(item.key)
+        if r is not None:
+            for msg in self.parsers[r].parse(item.payload):
+                if isinstance(msg, Setpoint):
+                    last = self.latest[r]
+                    if last is None or msg.tick > last.tick:
+                        self.latest[r] = msg
+                    if msg.tick > self.world.tick:
+                        self.future[r] += 1
+                else:
+                    self.heartbeats[r] += 1
+            return
+        if item.key == self.k.ready:
+            with self.rejects.guard():
+                ready = decode_ready(item.payload)
+                if ready.role == "radio":
+                    self.radio_ready = set(ready.robots)
+            return
+        if item.key == self.k.run:
+            with self.rejects.guard():
+                cmd = decode_control(item.payload)
+                if isinstance(cmd, RunCommand) and cmd.op == "stop" and cmd.reason != "done":
+                    self.log.info("stop requested on ctl/run (%s)", cmd.reason or "no reason")
+                    self.stop_request = self.stop_request or f"stopped: {cmd.reason or 'ctl/run'}"
+            return
+        if item.key.startswith(self.k.prefix + "robot/"):
+            try:
+                parsed = self.k.parse(item.key)
+            except KeyExprError as exc:
+                self.rejects.reject(exc)
+                return
+            self.rejects.count("unknown_robot", f"robot {parsed.robot} on {item.key} (team of {self.n})")
+            return
+        # ctl/progress, ctl/world, ... are ours: ignore
+
+    def _alive(self, ev: AliveEvent) -> None:
+        r = self.alive_robot.get(ev.key)
+        if r is not None:
+            if ev.alive and not self.alive[r]:
+                self.alive[r] = True
+                if self.started:
+                    self.log.warning("robot %d is back (tick %d): it rejoins", r, self.world.tick)
+                    self.events.append({"tick": self.world.tick, "robot": r, "event": "rejoined", "wall": time.time()})
+            elif not ev.alive and self.alive[r]:
+                self.alive[r] = False
+                if self.started:
+                    self.log.warning("robot %d vanished at tick %d: treated as stopped", r, self.world.tick)
+                    self.events.append({"tick": self.world.tick, "robot": r, "event": "lost", "wall": time.time()})
+            return
+        role = self.alive_service.get(ev.key)
+        if role == "radio":
+            self.radio_alive = ev.alive
+            if not ev.alive:
+                self.radio_ready = set()
+                if self.started:
+                    self.log.warning("the radio vanished at tick %d", self.world.tick)
+                    self.events.append({"tick": self.world.tick, "role": "radio", "event": "lost", "wall": time.time()})
+
+    async def pump(self, timeout: Optional[float]) -> bool:
+        """Handle one inbox item (waiting at most ``timeout``); False on timeout."""
+        item = await self.shell.next(timeout)
+        if item is None:
+            return False
+        self.handle(item)
+        return True
+
+    # -- startup ----------------------------------------------------------------------------
+    async def startup(self) -> bool:
+        opts, n = self.opts, self.n
+        t0 = time.monotonic()
+        last_log = t0
+        need_subs = self.sensor_key + [self.k.world]
+        while self.stop_request is None:
+            everyone = self.alive.all() and self.radio_alive
+            if everyone and self.radio_ready >= set(range(n)):
+                if await self.shell.bridge.wait_subscribers(need_subs, timeout=0.5):
+                    self.log.info("everyone is here (%d robots, radio): tick 0 after %.2f s", n, time.monotonic() - t0)
+                    return True
+            now = time.monotonic()
+            if opts.startup_timeout is not None and now - t0 > opts.startup_timeout:
+                self.log.error("startup timed out after %.0f s: robots %s missing, radio %s", now - t0,
+                               np.flatnonzero(~self.alive).tolist(), "up" if self.radio_alive else "missing")
+                self.stop_request = "startup_timeout"
+                return False
+            if now - last_log > 5.0:
+                last_log = now
+                self.log.info("waiting for robots %s%s", np.flatnonzero(~self.alive).tolist(),
+                              "" if self.radio_alive else " and the radio")
+            await self.pump(0.05)
+        return False
+
+    # -- the loop ---------------------------------------------------------------------------
+    def publish_tick(self) -> None:
+        w = self.world
+        k = w.tick
+        origin, sensed, obstacles = w.sense()
+        self.live = self.alive.copy()
+        put = self.shell.put
+        pos, vel = w.state.pos, w.state.vel
+        put(self.k.world, encode_world(k, pos, self.live))
+        beat = k % HEARTBEAT_EVERY == 0
+        for r in np.flatnonzero(self.live):
+            put(self.sensor_key[r], encode_sensor(k, r, pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
+            enc = self.encoders[r]
+            # sign in the order of the payload: signing timestamps must increase along it
+            frame = enc.heartbeat(k) + enc.position(k, pos[r], vel[r]) if beat else enc.position(k, pos[r], vel[r])
+            put(self.down_key[r], frame)
+
+    async def collect_lockstep(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k = self.world.tick
+        deadline = None if self.opts.deadline is None else time.monotonic() + self.opts.deadline
+        latest, alive = self.latest, self.alive
+        need = [int(r) for r in np.flatnonzero(self.live)]
+        while self.stop_request is None:
+            need = [r for r in need if alive[r] and (latest[r] is None or latest[r].tick != k)]
+            if not need:
+                break
+            if deadline is None:
+                await self.pump(None)
+                continue
+            timeout = deadline - time.monotonic()
+            if timeout <= 0:
+                break
+            await self.pump(timeout)
+        return self._accel(lambda sp: sp is not None and sp.tick == k)
+
+    async def collect_realtime(self, until: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        while self.stop_request is None:
+            left = until - time.monotonic()
+            if left <= 0:
+                break
+            await self.pump(left)
+        k = self.world.tick
+        return self._accel(lambda sp: sp is not None and k - STALE_TICKS <= sp.tick <= k)
+
+    def _accel(self, usable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k = self.world.tick
+        accel = np.zeros((self.n, 2))
+        failsafe = np.zeros(self.n, dtype=bool)
+        for r in range(self.n):
+            if not (self.live[r] and self.alive[r]):
+                continue  # lost during the tick: stopped, not a failsafe
+            sp = self.latest[r]
+            if usable(sp):
+                accel[r] = sp.accel
+            else:
+                failsafe[r] = True
+                self.failsafe[r] += 1
+                if self.failsafe[r] == 1 or self.failsafe[r] % 100 == 0:
+                    self.log.warning("robot %d: no setpoint for tick %d (failsafe: zero acceleration; %d so far)",
+                                     r, k, self.failsafe[r])
+            if sp is not None and sp.tick < k and self.opts.clock == "lockstep":
+                self.stale[r] += 1
+        live = self.live & self.alive  # a robot that vanished during the tick is stopped now
+        return accel, live, failsafe
+
+    async def run(self) -> str:
+        w = self.world
+        realtime = self.opts.clock == "realtime"
+        dt = self.world.sc.preset.world.dt
+        self.started = True
+        self.cpu0 = sum(os.times()[:2])
+        reason = None
+        next_tick = time.monotonic()
+        t_start = time.monotonic()
+        while reason is None:
+            t0 = time.monotonic()
+            self.publish_tick()
+            if realtime:
+                next_tick += dt
+                accel, live, failsafe = await self.collect_realtime(next_tick)
+            else:
+                accel, live, failsafe = await self.collect_lockstep()
+            if self.stop_request is not None:
+                reason = self.stop_request
+                break
+            w.step(accel, live, failsafe)
+            self.tick_wall.append(time.monotonic() - t0)
+            reason = w.done()
+            self.shell.put(self.k.progress, encode_progress(Progress(
+                tick=w.tick, coverage=w.coverage, live=tuple(np.flatnonzero(live).tolist()),
+                lost=tuple(np.flatnonzero(~self.alive).tolist()), failsafe=int(self.failsafe.sum()),
+                done=reason is not None)))
+        self.wall_s = time.monotonic() - t_start
+        return reason
+
+    async def shutdown(self, reason: str) -> None:
+        """Tell everyone to stop (until their tokens are gone, at most a few seconds)."""
+        self.started = False  # tokens vanishing now are processes ending, not robots lost
+        stop = encode_control(RunCommand(op="stop", reason="done", tick=self.world.tick))
+        put = self.shell.put
+        t0 = time.monotonic()
+        last = -1.0
+        while time.monotonic() - t0 < 10.0:
+            if time.monotonic() - last > 0.5:
+                put(self.k.run, stop)
+                last = time.monotonic()
+            if not self.alive.any() and not self.radio_alive:
+                break
+            await self.pump(0.1)
+
+    def summary(self, reason: str) -> dict:
+        w = self.world
+        lost = sorted({e["robot"] for e in self.events if e.get("event") == "lost" and "robot" in e})
+        ticks = np.asarray(self.tick_wall)
+        return {
+            "status": "ok" if reason in ("coverage", "max_steps") else reason,
+            "stop_reason": reason, "steps": w.tick, "coverage": w.coverage, "clock": self.opts.clock,
+            "deadline_s": self.opts.deadline, "n_agents": self.n,
+            "failsafe_per_robot": self.failsafe.tolist(), "failsafe": int(self.failsafe.sum()),
+            "stale_setpoints_per_robot": self.stale.tolist(), "future_setpoints_per_robot": self.future.tolist(),
+            "heartbeats_per_robot": self.heartbeats.tolist(),
+            "lost_robots": lost, "alive_at_end": np.flatnonzero(self.alive).tolist(), "events": self.events,
+            "rejects": self.rejects.snapshot(), "mavlink_accepted": [p.accepted for p in self.parsers],
+            "rejected_commands": int(w.state.rejected_commands.sum()),
+            "wall_s": round(getattr(self, "wall_s", 0.0), 3),
+            "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
+            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": getattr(self, "cpu0", None),
+            "ticks_per_s": float(len(ticks) / ticks.sum()) if len(ticks) and ticks.sum() > 0 else None,
+            "tick_ms_median": float(np.median(ticks) * 1000) if len(ticks) else None,
+        }
+
+
+def write_results(run_dir: Path, world: SimWorld, summary: dict) -> None:
+    out = results_dir(run_dir)
+    tmp = out / "sim.tmp.npz"
+    np.savez_compressed(tmp, **world.arrays())
+    tmp.replace(out / "sim.npz")
+    write_json(out / "sim.json", summary)
+
+
+async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_every: int = 0, log=None) -> int:
+    import logging
+
+    log = log or logging.getLogger("swarm.sim")
+    sc = load_scenario(opts.run_dir)
+    world = SimWorld(sc, frame_every=frame_every)
+    try:
+        store = KeyStore(keys_dir or opts.run_dir / "keys")
+        store.keys(range(world.n))
+    except KeyStoreError as exc:
+        log.error("%s", exc)
+        return 2
+    async with NodeShell(opts, "sim", log) as shell:
+        sim = _Sim(opts, shell, world, store, log)
+        k = shell.keys
+        shell.inbox.add(k.all_mavlink_up)
+        shell.inbox.add(k.ready)
+        shell.inbox.add(k.run)
+        shell.inbox.add_alive(k.all_alive)
+        shell.bridge.declare_alive(k.alive_service("sim"))
+        for key in sim.sensor_key + sim.down_key + [k.world, k.progress, k.run]:
+            shell.bridge.publisher(key)
+        log.info("sim up: run %s, %d robots, %s, deadline %s, listening %s", opts.run_id, world.n, opts.clock,
+                 "none" if opts.deadline is None else f"{opts.deadline:g} s", list(opts.transport.listen or ()))
+        ok = await sim.startup()
+        reason = await sim.run() if ok else (sim.stop_request or "startup_failed")
+        log.info("stopping after %d ticks (%s), coverage %.1f%%", world.tick, reason, 100 * world.coverage)
+        summary = sim.summary(reason)
+        write_results(opts.run_dir, world, summary)
+        await sim.shutdown(reason)
+    return 0 if summary["status"] in ("ok", "terminated") or summary["status"].startswith("stopped") else 1

@@ -1,0 +1,183 @@
+"""Helpers for the tests and benchmarks of the distributed runtime (no pytest dependency).
+
+- :func:`embedded_reference`: the embedded run of a scenario, tick by tick, with what the
+  distributed run must reproduce (trajectory, every robot's final maps, targets, metrics);
+- :func:`load_run` / :func:`compare_with_reference`: the distributed run's files against it;
+- :class:`BackgroundRun`: :func:`swarm.launcher.run_distributed` in a thread (for ``--hold``
+  and runs that a test disturbs while they go on);
+- :func:`wait_for_progress`: an outside zenoh session following ``ctl/progress``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from ..scenario import Scenario, build_grid, make_codec, make_controller
+
+__all__ = ["embedded_reference", "load_run", "compare_with_reference", "BackgroundRun", "wait_for_progress",
+           "wait_for_file", "pids_alive", "small_scenario", "MAP_FIELDS"]
+
+MAP_FIELDS = ("self_obs", "self_exp", "fused_obs", "fused_exp", "peer_last_tick", "peer_position", "peer_velocity",
+              "peer_target")
+
+
+def small_scenario(n: int = 3, steps: int = 300, planner: str = "utility", seed: int = 1, difficulty: float = 0.3,
+                   **radio) -> Scenario:
+    from sim.config import get_preset
+
+    overrides: dict[str, dict] = {"episode": {"max_steps": steps}}
+    if radio:
+        overrides["radio"] = radio
+    preset = get_preset("small").with_overrides(**overrides)
+    return Scenario(preset=preset, difficulty=difficulty, seed=seed, n_agents=n, planner=planner)
+
+
+def embedded_reference(sc: Scenario, faults=None) -> dict[str, Any]:
+    """Run ``sc`` embedded (``faults``: :class:`sim.radio.LinkFaults` from tick 0)."""
+    from agents.team import EmbeddedTeam
+
+    team = EmbeddedTeam(build_grid(sc), sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed)
+    if faults is not None:
+        team.radio.set_faults(faults)
+    pos = [team.state.pos.copy()]
+    targets = []
+    while not team.done():
+        team.step()
+        pos.append(team.state.pos.copy())
+        targets.append(team.targets.copy())
+    return {"pos": np.asarray(pos), "targets": np.asarray(targets), "state": team.minds.state_dict(),
+            "metrics": team.summary(), "curve": list(team.recorder.curve), "team": team}
+
+
+def load_run(out: Path, n: int) -> dict[str, Any]:
+    nodes = Path(out) / "nodes"
+    run: dict[str, Any] = {"sim": dict(np.load(nodes / "sim.npz")), "sim_json": json.loads((nodes / "sim.json").read_text())}
+    run["radio_json"] = json.loads((nodes / "radio.json").read_text()) if (nodes / "radio.json").is_file() else None
+    run["agents"], run["agents_json"] = {}, {}
+    for r in range(n):
+        if (nodes / f"agent-{r}.npz").is_file():
+            run["agents"][r] = dict(np.load(nodes / f"agent-{r}.npz"))
+            run["agents_json"][r] = json.loads((nodes / f"agent-{r}.json").read_text())
+    return run
+
+
+def compare_with_reference(ref: dict[str, Any], run: dict[str, Any]) -> list[str]:
+    """Every difference between the embedded reference and a distributed run (empty: same)."""
+    diffs = []
+    if ref["pos"].shape != run["sim"]["pos"].shape:
+        return [f"trajectory shapes differ: {ref['pos'].shape} vs {run['sim']['pos'].shape}"]
+    bad = np.flatnonzero(~(ref["pos"] == run["sim"]["pos"]).all(axis=(1, 2)))
+    if bad.size:
+        diffs.append(f"trajectories differ from tick {int(bad[0])}")
+    n = ref["pos"].shape[1]
+    for r in range(n):
+        a = run["agents"].get(r)
+        if a is None:
+            diffs.append(f"robot {r} wrote no maps")
+            continue
+        for name in MAP_FIELDS:
+            if not np.array_equal(ref["state"][name][r], a[name][0]):
+                diffs.append(f"robot {r}: {name} differs")
+        if not np.array_equal(ref["targets"][:, r], a["targets"]):
+            diffs.append(f"robot {r}: targets differ")
+    return diffs
+
+
+class BackgroundRun:
+    """``run_distributed`` in a daemon thread; ``join()`` returns its result or raises its error."""
+
+    def __init__(self, sc: Scenario, out: Path, frame_every: int = 0, **options) -> None:
+        from ..launcher import distributed_options
+
+        self.sc, self.out = sc, Path(out)
+        self.args = distributed_options(**options)
+        self.result = None
+        self.error: Optional[BaseException] = None
+        self.thread = threading.Thread(target=self._run, args=(frame_every,), daemon=True)
+
+    def _run(self, frame_every: int) -> None:
+        from ..launcher import run_distributed
+
+        try:
+            self.result = run_distributed(self.sc, self.out, self.args, frame_every=frame_every)
+        except BaseException as exc:  # handed to join()
+            self.error = exc
+
+    def start(self) -> "BackgroundRun":
+        self.thread.start()
+        return self
+
+    def join(self, timeout: float):
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            raise TimeoutError(f"the distributed run in {self.out} did not finish within {timeout:g} s")
+        if self.error is not None:
+            raise self.error
+        return self.result
+
+
+def wait_for_file(path: Path, timeout: float) -> Path:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if Path(path).is_file():
+            return Path(path)
+        time.sleep(0.05)
+    raise TimeoutError(f"{path} did not appear within {timeout:g} s")
+
+
+def wait_for_progress(out: Path, tick: int, timeout: float, session=None) -> int:
+    """Block until the sim of the run in ``out`` reports ``tick`` ticks done; returns the tick."""
+    import asyncio
+
+    from ..keys import Keys
+    from ..transport import Bridge, TransportSettings, open_session
+    from ..wire import decode_progress
+
+    ep = json.loads(wait_for_file(Path(out) / "endpoints.json", timeout).read_text())
+    keys = Keys(ep["run_id"])
+
+    async def follow(sess) -> int:
+        with Bridge(sess) as bridge:
+            inbox = bridge.subscribe(keys.progress)
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                try:
+                    async with asyncio.timeout(max(0.01, end - time.monotonic())):
+                        item = await inbox.get()
+                except TimeoutError:
+                    break
+                p = decode_progress(item.payload)
+                if p.tick >= tick or p.done:
+                    return p.tick
+        raise TimeoutError(f"the run in {out} did not reach tick {tick} within {timeout:g} s")
+
+    if session is not None:
+        return asyncio.run(follow(session))
+    with open_session(TransportSettings(connect=tuple(ep["connect"]))) as sess:
+        return asyncio.run(follow(sess))
+
+
+def pids_alive(out: Path) -> list[int]:
+    """Pids from ``out/processes.json`` that still run (zombies count as gone)."""
+    try:
+        procs = json.loads((Path(out) / "processes.json").read_text())
+    except (OSError, ValueError):
+        return []
+    alive = []
+    for info in procs.values():
+        pid = int(info["pid"])
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                state = fh.read().rsplit(")", 1)[1].split()[0]
+            if state != "Z":
+                alive.append(pid)
+        except OSError:
+            pass
+    return alive

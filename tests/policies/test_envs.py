@@ -1,0 +1,105 @@
+"""The training environments: checkers, pooled VecEnv, same world/mind code, seeding."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from agents.codec import LosslessCodec
+from agents.simple import RandomWaypointController
+from agents.team import EmbeddedTeam
+from policies.autoencoder import MapAutoencoder
+from policies.envs import (ExplEnvConfig, ExplorationVecEnv, NavEnvConfig, NavigationVecEnv, SingleRobotEnv,
+                           TeamTicker, scale_action)
+from sim import mapgen
+from sim.config import get_preset
+
+torch.set_num_threads(1)
+warnings.filterwarnings("ignore", message=".*render_mode.*")
+PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
+                                            autoencoder={"input_size": 64, "blocks": 4},
+                                            episode={"max_steps": 150})
+
+
+@pytest.fixture(scope="module")
+def ae():
+    torch.manual_seed(0)
+    return MapAutoencoder(PRESET.autoencoder).eval()
+
+
+def test_scale_action_keeps_direction():
+    a = scale_action(np.array([[1.0, 1.0], [0.5, 0.0], [3.0, 0.0]]), 5.0)
+    np.testing.assert_allclose(a[0], [5 / np.sqrt(2), 5 / np.sqrt(2)])
+    np.testing.assert_allclose(a[1], [2.5, 0.0])
+    np.testing.assert_allclose(a[2], [5.0, 0.0])  # out-of-box values are clipped to the box first
+
+
+def test_ticker_reproduces_embedded_team_step():
+    """The env's split tick is EmbeddedTeam.step with the controller call cut out."""
+    grid = mapgen.generate_map(64, 0.3, np.random.default_rng(3), clearing_radius=12)
+    ref = EmbeddedTeam(grid, PRESET, 3, RandomWaypointController((64, 64)), LosslessCodec(), seed=5)
+    mine = EmbeddedTeam(grid, PRESET, 3, RandomWaypointController((64, 64)), LosslessCodec(), seed=5)
+    ticker = TeamTicker(mine)
+    for _ in range(60):
+        ref.step()
+        view = ticker.begin()
+        accel, targets = mine.controller.act(view)
+        ticker.end(accel, targets)
+    np.testing.assert_array_equal(ref.state.pos, mine.state.pos)
+    np.testing.assert_array_equal(ref.state.vel, mine.state.vel)
+    for k, v in ref.minds.state_dict().items():
+        np.testing.assert_array_equal(v, mine.minds.state_dict()[k])
+    assert ref.coverage == mine.coverage and ref.tick == mine.tick
+
+
+def test_navigation_vecenv_pools_robots_and_is_seeded(ae):
+    cfg = NavEnvConfig(n_agents=3, world_ticks=40, target_max_px=30)
+    env = NavigationVecEnv(PRESET, ae, cfg, seed=7)
+    assert env.num_envs == 3 and env.observation_space.shape == (2066,)
+    obs = env.reset()
+    assert obs.shape == (3, 2066) and env.observation_space.contains(obs[0])
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (45, 3, 2)).astype(np.float32)
+    seen_done = False
+    traj = []
+    for a in acts:
+        obs, rew, done, infos = env.step(a)
+        traj.append(obs.copy())
+        assert rew.shape == (3,) and done.shape == (3,)
+        for i in np.flatnonzero(done):
+            seen_done = True
+            assert "terminal_observation" in infos[i] and "TimeLimit.truncated" in infos[i]
+    assert seen_done  # the world ends after 40 ticks at the latest
+    env2 = NavigationVecEnv(PRESET, ae, cfg, seed=7)
+    env2.reset()
+    for a, o in zip(acts, traj):
+        np.testing.assert_array_equal(env2.step(a)[0], o)
+
+
+def _nav1(ae):
+    return lambda s: NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=1, world_ticks=60, target_max_px=30), seed=s)
+
+
+def _expl1(ae):
+    return lambda s: ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=1, max_ticks=150), seed=s)
+
+
+@pytest.mark.parametrize("which", ["nav", "expl"])
+def test_gymnasium_and_sb3_checkers(ae, which):
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = SingleRobotEnv(_nav1(ae) if which == "nav" else _expl1(ae), seed=1)
+    gym_check(env, skip_render_check=True)
+    sb3_check(env, warn=True)
+
+
+def test_exploration_macro_step_uses_classical_navigator_by_default(ae):
+    env = ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, max_ticks=150), seed=2)
+    obs = env.reset()
+    assert obs.shape == (2, 2064)
+    obs, rew, done, infos = env.step(np.zeros((2, 2), np.float32))
+    assert infos[0]["navigator"] == "classical PathNavigator"
+    assert env.team.tick in (50, 150) or done.all()
+    assert np.isfinite(rew).all()

@@ -1,0 +1,110 @@
+"""SAC training: determinism, a tiny trained policy beats a random one, weights loading errors."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from policies.train_sac import SacArgs, buffer_size_for, evaluate_navigation, net_arch_for, train
+from sim.config import get_preset
+
+torch.set_num_threads(1)
+warnings.filterwarnings("ignore", message=".*render_mode.*")
+PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
+                                            autoencoder={"input_size": 64, "blocks": 4})
+
+
+def _args(out, **kw):
+    base = dict(preset=PRESET, out=str(out), steps=240, n_agents=2, autoencoder="random", net_arch=[32, 32],
+                batch_size=32, learning_starts=40, eval_every=10**9, eval_ticks=40, eval_seeds=(11,),
+                world_ticks=60, target_max_px=30, progress=False, seed=3)
+    base.update(kw)
+    return SacArgs(**base)
+
+
+def test_networks_and_buffer_sizes():
+    assert net_arch_for("navigation", "paper") == [1024, 512, 512, 128]
+    assert net_arch_for("exploration", "paper") == [1024, 256, 64]
+    assert net_arch_for("navigation", "small") == [256, 256]
+    n = buffer_size_for(2066, 24.0)
+    assert 1.5e6 < n < 1.6e6  # 24 GiB of obs + next obs float32
+
+
+def test_same_seed_runs_give_identical_actions(tmp_path):
+    from stable_baselines3 import SAC
+
+    m1 = train(_args(tmp_path / "a" / "nav.zip"), log=lambda s: None)
+    m2 = train(_args(tmp_path / "b" / "nav.zip"), log=lambda s: None)
+    assert m1["timesteps"] == m2["timesteps"] == 240
+    p1 = SAC.load(tmp_path / "a" / "nav.ckpt" / "last.zip", device="cpu")
+    p2 = SAC.load(tmp_path / "b" / "nav.ckpt" / "last.zip", device="cpu")
+    obs = np.random.default_rng(0).uniform(0, 1, (16, 2066)).astype(np.float32)
+    np.testing.assert_array_equal(p1.predict(obs, deterministic=True)[0], p2.predict(obs, deterministic=True)[0])
+    meta = json.loads((tmp_path / "a" / "nav.json").read_text())
+    assert meta["format"] == "swarm-sac/1" and meta["obs_dim"] == 2066 and meta["net_arch"] == [32, 32]
+    assert (tmp_path / "a" / "nav.curve.png").exists()
+
+
+def test_resume_continues_the_step_count(tmp_path):
+    out = tmp_path / "nav.zip"
+    train(_args(out, steps=80), log=lambda s: None)
+    meta = train(_args(out, steps=160, resume=True), log=lambda s: None)
+    assert meta["timesteps"] == 160
+
+
+def test_tiny_trained_policy_beats_random(tmp_path):
+    """Trivial case: an obstacle-free 64 x 64 map, targets 20-30 px away; behaviour cloning of
+    the classical navigator plus a few SAC updates beats uniform random actions."""
+    args = _args(tmp_path / "nav.zip", difficulty=(0.0, 0.0), bc_steps=250, bc_epochs=30, steps=40, net_arch=[64, 64])
+    meta = train(args, log=lambda s: None)
+    from stable_baselines3 import SAC
+    from policies.autoencoder import MapAutoencoder
+
+    model = SAC.load(tmp_path / "nav.zip", device="cpu")
+    torch.manual_seed(args.seed)
+    enc = MapAutoencoder(PRESET.autoencoder).eval()
+    ev_args = _args(tmp_path / "x.zip", eval_ticks=250, eval_seeds=(21,), difficulty=(0.0, 0.0))
+    learned = evaluate_navigation(lambda o: model.predict(o, deterministic=True)[0], ev_args, PRESET, enc)
+    rng = np.random.default_rng(0)
+    rand = evaluate_navigation(lambda o: rng.uniform(-1, 1, (len(o), 2)).astype(np.float32), ev_args, PRESET, enc)
+    assert meta["tricks"]["behaviour_cloning"]["teacher"].endswith("PathNavigator")
+    assert learned["arrived"] > rand["arrived"] + 2, (learned, rand)
+    assert learned["success_rate"] > rand["success_rate"]
+
+
+def test_missing_and_mismatched_weights_are_clear_errors(tmp_path):
+    from policies.controllers import load_learned_controller, load_policy
+
+    with pytest.raises(FileNotFoundError, match="swarm train navigation --preset small"):
+        load_learned_controller("small", weights_dir=tmp_path)
+    out = tmp_path / "nav_small.zip"
+    train(_args(out, steps=40), log=lambda s: None)  # trained for the 64 px test preset, named "small"
+    meta = json.loads(out.with_suffix(".json").read_text())
+    meta["task"] = "exploration"
+    out.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="not 'navigation'"):
+        load_policy(out, "navigation", get_preset("small"))
+
+
+def test_learned_controller_runs_in_embedded_team(tmp_path):
+    """Both trained files load into the HierarchicalController and drive the embedded runtime."""
+    from agents.codec import LosslessCodec
+    from agents.team import EmbeddedTeam
+    from policies.autoencoder import MapAutoencoder
+    from policies.controllers import load_learned_controller
+    from sim import mapgen
+
+    train(_args(tmp_path / "nav_small.zip", steps=40), log=lambda s: None)
+    train(_args(tmp_path / "expl_small.zip", task="exploration", steps=4, learning_starts=2, batch_size=2,
+                expl_max_ticks=100, nav_policy=str(tmp_path / "nav_small.zip")), log=lambda s: None)
+    torch.manual_seed(3)
+    enc = MapAutoencoder(PRESET.autoencoder).eval()
+    ctrl = load_learned_controller(PRESET, weights_dir=tmp_path, encoder=enc)
+    grid = mapgen.generate_map(64, 0.2, np.random.default_rng(0), clearing_radius=12)
+    team = EmbeddedTeam(grid, PRESET, 2, ctrl, LosslessCodec(), seed=1)
+    for _ in range(5):
+        team.step()
+    assert np.isfinite(team.state.pos).all() and team.tick == 5
+    assert ctrl.choices >= 2  # the exploration policy chose a waypoint per robot

@@ -1,0 +1,45 @@
+"""THE central integration test: same seed and config, lossless radio, lockstep -> the embedded
+and the distributed runtimes give bit-for-bit the same trajectories and the same final maps of
+every robot (3 robots, small preset, 300 ticks), for the classical utility planner and for the
+cheapest controller; and a robot's recording replays offline to the same outputs."""
+
+import pytest
+
+pytest.importorskip("zenoh")
+
+from swarm.launcher import distributed_options, run_distributed  # noqa: E402
+from swarm.nodes.agent_node import verify_recording  # noqa: E402
+from swarm.nodes.testing import (  # noqa: E402
+    compare_with_reference, embedded_reference, load_run, pids_alive, small_scenario,
+)
+
+pytestmark = [pytest.mark.distributed, pytest.mark.timeout(150)]
+
+SAME_METRICS = ("t80_s", "t90_s", "coverage", "distance_px", "distance_px_per_robot", "steps", "duration_s",
+                "collisions", "collisions_obstacle", "collisions_robot", "accuracy", "bytes_sent",
+                "bytes_sent_per_robot_s", "curve_area", "overlap_ratio", "rejected_messages", "radio",
+                "rejected_commands")
+
+
+@pytest.mark.parametrize("planner,record", [("utility", False), ("random", True)])
+def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, record):
+    sc = small_scenario(n=3, steps=300, planner=planner)
+    out = tmp_path / "run"
+    grid, metrics, curve, frames = run_distributed(sc, out, distributed_options(record=record, run_timeout=120))
+    assert not pids_alive(out), "processes left behind"
+    ref = embedded_reference(sc)
+    run = load_run(out, 3)
+    assert compare_with_reference(ref, run) == []
+    assert run["sim_json"]["failsafe"] == 0 and run["sim_json"]["lost_robots"] == []
+    assert curve == ref["curve"]
+    assert set(ref["metrics"]) <= set(metrics)
+    for key in SAME_METRICS:
+        assert metrics[key] == ref["metrics"][key], key
+    assert metrics["radio"]["delivered"] > 0  # they did talk
+    assert metrics["distributed"]["missing_maps"] == []
+    if record:
+        replayed = verify_recording(out / "nodes" / "agent-1.rec")
+        assert replayed.ticks == list(range(300))
+        final = replayed.core.state_dict()
+        for name in ("self_obs", "fused_obs", "fused_exp", "peer_last_tick"):
+            assert (final[name] == run["agents"][1][name]).all(), name
