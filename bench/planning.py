@@ -6,6 +6,7 @@ The scene: an Algorithm-1 map (d = 0.3) of which about half is explored (sensor 
 around points of a random walk through free space), the fused maps equal to the ground
 truth on the explored cells.  Replans: robots at random explored free cells.  Navigator:
 N = 20 robots with targets from the frontier planner, moving under the real kinematics;
+closed loop: the whole controller for N = 20 from the spawn in the centre clearing;
 the explored map grows with what they sense; times are CPU time of this process (``time.process_time``: the machine is shared, wall
 time varies with the load of others); the reported tick time includes the path plans
 triggered by the new targets (first tick) and by newly seen obstacles.
@@ -52,8 +53,8 @@ def view_of(
 ) -> MindView:
     """Every robot with the same fused maps; peers heard last tick (a lossless radio)."""
     n = pos.shape[0]
-    obs = bitmaps.pack(np.broadcast_to(grid & explored, (n,) + grid.shape))
-    exp = bitmaps.pack(np.broadcast_to(explored, (n,) + grid.shape))
+    obs = np.broadcast_to(bitmaps.pack(grid & explored), (n,) + (grid.shape[0], bitmaps.words_per_row(grid.shape[1])))
+    exp = np.broadcast_to(bitmaps.pack(explored), obs.shape)
     nb = NeighbourSet(np.full((n, 3), -1, np.int64), np.zeros((n, 3, 2)), np.zeros((n, 3, 2)), np.zeros((n, 3, 2)))
     peers = PeerMemory.empty(n, n)
     if tick > 0:
@@ -115,6 +116,34 @@ def bench_navigator(size: int, ticks: int, n: int = 20) -> tuple[list[float], in
     return times, (int(state.obstacle_collisions.sum()), int(state.robot_collisions.sum()))
 
 
+def bench_closed_loop(size: int, name: str, ticks: int, n: int = 20) -> tuple[list[float], int, tuple[int, int], float]:
+    """The whole controller (planner + navigator) from the spawn, robots sharing one map
+    (a perfect radio).  Returns CPU ms per tick, choices, collisions, final coverage."""
+    cfg = WorldConfig(size=size)
+    grid = mapgen.generate_map(size, 0.3, np.random.default_rng(4))
+    state = kinematics.RobotState.at_rest(kinematics.spawn(n, grid, cfg, np.random.default_rng(5)))
+    forbidden = kinematics.forbidden_grid(grid, cfg.collision_radius)
+    ctl = make_controller(name, cfg, EpisodeConfig())
+    ctl.reset(np.arange(n), 0)
+    obs = np.zeros_like(grid)
+    exp = np.zeros_like(grid)
+    targets = state.pos.copy()
+    times = []
+    for k in range(ticks):
+        origin, sensed, seen = sensing.sense(grid, state.pos, cfg.sensing_radius)
+        exp |= sensing.scatter_patches(grid.shape, origin, sensed).any(0)
+        obs |= sensing.scatter_patches(grid.shape, origin, seen).any(0)
+        if exp.mean() >= 0.8:
+            break
+        view = view_of(grid, exp, state.pos.copy(), state.vel.copy(), k, targets)
+        t0 = time.process_time()
+        accel, targets = ctl.act(view)
+        times.append((time.process_time() - t0) * 1e3)
+        state = kinematics.step(state, accel, grid, cfg, forbidden).state
+    hits = (int(state.obstacle_collisions.sum()), int(state.robot_collisions.sum()))
+    return times, ctl.choices, hits, float(exp.mean())
+
+
 def summary(ms: list[float]) -> str:
     a = np.asarray(ms)
     return f"mean {a.mean():6.2f}  median {np.median(a):6.2f}  p90 {np.percentile(a, 90):6.2f}  max {a.max():6.2f}"
@@ -125,6 +154,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--ticks", type=int, default=100)
+    ap.add_argument("--loop-ticks", type=int, default=300)
     args = ap.parse_args()
     for size in args.sizes:
         for name, ms in bench_replans(size, args.repeats).items():
@@ -132,6 +162,13 @@ def main() -> None:
         ms, hits = bench_navigator(size, args.ticks)
         print(f"{size:4d}  navigator N=20 tick  ms: {summary(ms)}  (first tick plans 20 paths: {ms[0]:.1f} ms; collisions obstacle/robot {hits})")
         print(f"{size:4d}  navigator N=20 tick, steady (ticks 2+) ms: {summary(ms[1:])}")
+        for name in ("frontier", "utility"):
+            ms, choices, hits, cov = bench_closed_loop(size, name, args.loop_ticks)
+            print(
+                f"{size:4d}  controller {name:8s} N=20 tick ms: {summary(ms)}  "
+                f"({len(ms)} ticks from spawn, {choices / max(len(ms), 1):.2f} choices/tick, "
+                f"coverage {cov:.2f}, collisions obstacle/robot {hits})"
+            )
 
 
 if __name__ == "__main__":

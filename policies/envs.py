@@ -43,7 +43,7 @@ coordinates).  The episode ends for all robots at ``stop_coverage`` (terminated)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import gymnasium as gym
@@ -333,6 +333,7 @@ class NavigationVecEnv(_TeamVecEnv):
             for i in np.flatnonzero(dones):
                 infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": bool(truncated[i])},
                                 arrived=bool(arrived[i]), collided=bool(collided[i]), is_success=bool(arrived[i]),
+                                world_collision=bool(res.obstacle_hit[i] | res.robot_hit[i]),
                                 ticks=int(self.target_ticks[i]))
             if world_over:
                 self.ticker._pending = None

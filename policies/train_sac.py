@@ -30,11 +30,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
 import platform
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -82,7 +80,11 @@ class SacArgs:
     """Teacher VecEnv steps for the warm start (0: from scratch, the paper's path)."""
     bc_epochs: int = 8
     bc_noise: float = 0.3
-    """Std of the Gaussian noise added to the executed teacher action."""
+    """Std of the Gaussian noise added to the executed action during demonstrations."""
+    bc_rounds: int = 1
+    """Rounds of demonstrations (``bc_steps`` VecEnv steps each): round 1 executes the teacher,
+    later rounds execute the cloned actor and label its states with the teacher (DAgger),
+    retraining on everything collected so far."""
     difficulty: tuple[float, float] = (0.1, 0.4)
     """Map difficulty range of the training / evaluation worlds (paper Table 1)."""
     target_max_px: float | None = 100.0
@@ -185,14 +187,17 @@ def _next_obs(next_obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.
     return real
 
 
-def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.Generator, log: Callable[[str], None]):
-    """Run the teacher for ``steps`` VecEnv steps; fill the replay buffer; return (obs, labels)."""
+def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.Generator, log: Callable[[str], None],
+                           actor: Callable[[np.ndarray], np.ndarray] | None = None):
+    """Run ``steps`` VecEnv steps executing the teacher (or ``actor``, DAgger) plus noise; fill
+    the replay buffer; return (obs, teacher labels, outcome counts)."""
     obs = env.reset()
     xs, ys = [], []
     arrived = collided = 0
     for _ in range(int(steps)):
         label = env.teacher_action.copy()
-        act = np.clip(label + rng.normal(0.0, noise, label.shape), -1.0, 1.0).astype(np.float32)
+        base = label if actor is None else actor(obs)
+        act = np.clip(base + rng.normal(0.0, noise, label.shape), -1.0, 1.0).astype(np.float32)
         nxt, rew, dones, infos = env.step(act)
         model.replay_buffer.add(obs, _next_obs(nxt, dones, infos), act, rew, dones, infos)
         xs.append(obs.astype(np.float32))
@@ -200,7 +205,8 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
         arrived += sum(bool(infos[i].get("arrived")) for i in np.flatnonzero(dones))
         collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
         obs = nxt
-    log(f"demonstrations: {steps * env.num_envs} transitions, teacher arrived {arrived}, collided {collided}")
+    who = "teacher" if actor is None else "cloned actor (DAgger)"
+    log(f"demonstrations: {steps * env.num_envs} transitions, {who} arrived {arrived}, collided {collided}")
     return np.concatenate(xs), np.concatenate(ys), {"arrived": arrived, "collided": collided}
 
 
@@ -241,7 +247,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray], args: SacAr
     """
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
     ticks = int(ticks or args.eval_ticks)
-    out = {"arrived": 0, "collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
+    out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
     for s in seeds:
         env = make_env(args, preset, encoder, seed=s, world_ticks=ticks)
         obs = env.reset()
@@ -256,6 +262,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray], args: SacAr
                     out["ticks_to_arrive"].append(info["ticks"])
                 elif info.get("collided"):
                     out["collided"] += 1
+                    out["world_collided"] += int(bool(info.get("world_collision")))
                 elif info.get("ticks", 0) >= args.target_timeout:
                     out["timeout"] += 1
                 else:
@@ -265,8 +272,9 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray], args: SacAr
     fin = out["arrived"] + out["collided"] + out["timeout"]
     return {
         "seeds": list(seeds), "ticks": ticks, "finished": fin, "arrived": out["arrived"], "collided": out["collided"],
-        "timeout": out["timeout"], "unfinished": out["unfinished"],
+        "world_collided": out["world_collided"], "timeout": out["timeout"], "unfinished": out["unfinished"],
         "success_rate": out["arrived"] / fin if fin else 0.0, "collision_rate": out["collided"] / fin if fin else 0.0,
+        "world_collision_rate": out["world_collided"] / fin if fin else 0.0,
         "mean_ticks_to_arrive": float(np.mean(out["ticks_to_arrive"])) if out["ticks_to_arrive"] else None,
         "mean_return": float(np.mean(out["return"])) if out["return"] else 0.0,
     }
@@ -371,14 +379,22 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         model, arch, buf = make_model(args, env, preset)
         state.update(task=args.task, preset=preset.name, net_arch=arch, buffer_size=buf)
         if use_teacher:
-            from .envs import NavEnvConfig  # noqa: F401 - teacher runs inside the env
 
-            x, y, stats = collect_demonstrations(model, env, args.bc_steps, args.bc_noise, np.random.default_rng(args.seed), log)
+            rng = np.random.default_rng(args.seed)
+            x, y, first = collect_demonstrations(model, env, args.bc_steps, args.bc_noise, rng, log)
+            stats = [first]
             losses = behaviour_clone(model, x, y, args.bc_epochs, args.batch_size, args.seed, log)
+            for r in range(1, max(1, int(args.bc_rounds))):
+                actor = lambda o: model.predict(o, deterministic=True)[0]  # noqa: E731
+                x2, y2, st = collect_demonstrations(model, env, args.bc_steps, args.bc_noise, rng, log, actor=actor)
+                x, y = np.concatenate([x, x2]), np.concatenate([y, y2])
+                stats.append(st)
+                losses += behaviour_clone(model, x, y, args.bc_epochs, args.batch_size, args.seed + r, log)
             del x, y
             state["bc"] = {"teacher": "agents.planning.navigation.PathNavigator", "env_steps": args.bc_steps,
-                           "transitions": args.bc_steps * env.num_envs, "noise": args.bc_noise, "epochs": args.bc_epochs,
-                           "mse": losses, "teacher_outcomes": stats}
+                           "rounds": int(max(1, args.bc_rounds)), "dagger": args.bc_rounds > 1,
+                           "transitions": args.bc_steps * env.num_envs * max(1, args.bc_rounds), "noise": args.bc_noise,
+                           "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats}
             env.reset()  # the learner starts on fresh worlds after the demonstrations
     model.set_random_seed(args.seed)
 
@@ -514,6 +530,7 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
         p.add_argument("--bc-steps", type=int, default=0, help="teacher VecEnv steps for a behaviour-cloning warm start")
         p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
         p.add_argument("--bc-noise", type=float, default=d.bc_noise)
+        p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
         p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
     else:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
@@ -530,7 +547,7 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     elif task == "exploration":
         a.eval_seeds = EXPL_EVAL_SEEDS
     if task == "navigation":
-        a.bc_steps, a.bc_epochs, a.bc_noise = ns.bc_steps, ns.bc_epochs, ns.bc_noise
+        a.bc_steps, a.bc_epochs, a.bc_noise, a.bc_rounds = ns.bc_steps, ns.bc_epochs, ns.bc_noise, ns.bc_rounds
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
     else:
         a.nav_policy, a.expl_max_ticks = ns.nav_policy, ns.max_ticks

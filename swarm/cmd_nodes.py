@@ -43,11 +43,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_main_agent)
 
 
-def _run(coro) -> int:
+def _run(coro, name: str = "node") -> int:
+    """Run a node; with ``SWARM_PROFILE=DIR`` in the environment, under cProfile (DIR/<name>.prof)."""
+    import os
+
+    prof_dir = os.environ.get("SWARM_PROFILE")
+    profiler = None
+    if prof_dir:
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         return int(asyncio.run(coro) or 0)
     except KeyboardInterrupt:  # pragma: no cover - the node handles SIGINT itself
         return 130
+    finally:
+        if profiler is not None:
+            profiler.disable()
+            Path(prof_dir).mkdir(parents=True, exist_ok=True)
+            profiler.dump_stats(str(Path(prof_dir) / f"{name}.prof"))
 
 
 def _main_sim(args: argparse.Namespace) -> int:
@@ -56,7 +71,7 @@ def _main_sim(args: argparse.Namespace) -> int:
 
     opts = options_from(args)
     log = setup_logging("sim", args.verbose)
-    return _run(run_sim(opts, Path(args.keys) if args.keys else None, frame_every=args.frame_every, log=log))
+    return _run(run_sim(opts, Path(args.keys) if args.keys else None, frame_every=args.frame_every, log=log), "sim")
 
 
 def _main_radio(args: argparse.Namespace) -> int:
@@ -65,7 +80,7 @@ def _main_radio(args: argparse.Namespace) -> int:
 
     opts = options_from(args)
     log = setup_logging("radio", args.verbose)
-    return _run(run_radio(opts, log=log))
+    return _run(run_radio(opts, log=log), "radio")
 
 
 def _main_agent(args: argparse.Namespace) -> int:
@@ -75,4 +90,4 @@ def _main_agent(args: argparse.Namespace) -> int:
     opts = options_from(args)
     log = setup_logging(f"agent{args.robot}", args.verbose)
     return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
-                          snapshot_every=args.snapshot_every, log=log))
+                          snapshot_every=args.snapshot_every, log=log), f"agent-{args.robot}")

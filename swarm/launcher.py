@@ -45,6 +45,13 @@ __all__ = ["add_distributed_args", "run_distributed", "node_commands", "distribu
 log = logging.getLogger("swarm.launcher")
 
 
+NODE_ZENOH_RUNTIME = ("(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), "
+                      "app: (worker_threads: 1))")
+"""zenoh's thread pools of a node process (``ZENOH_RUNTIME``, unless set): every pool handed over to
+one worker thread.  With N + 2 processes on a few cores this saves ~10-15 % CPU per tick
+(fewer threads to wake per message); a node does little work on zenoh's threads."""
+
+
 class DistributedRunError(RuntimeError):
     """The distributed run could not complete (a process failed, a timeout)."""
 
@@ -67,6 +74,11 @@ def add_distributed_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
                    help="how long the nodes wait for each other before tick 0")
     add_transport_args(p)
+    try:  # --mqtt / --mavlink-udp: the launcher also starts `swarm telemetry`
+        from .telemetry import add_telemetry_run_args
+    except ImportError:  # pragma: no cover - telemetry not in this checkout
+        return
+    add_telemetry_run_args(p)
 
 
 def distributed_options(**kw) -> argparse.Namespace:
@@ -82,13 +94,16 @@ def distributed_options(**kw) -> argparse.Namespace:
 
 
 def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str], connect=(), *, mode: Optional[str] = None,
-                  clock: str = "lockstep", deadline: Optional[float] = None, startup_timeout: Optional[float] = 120.0,
-                  record: bool = False, frame_every: int = 0, watch: int = 0, supervised: bool = True,
-                  python: Optional[str] = None, zenoh_config: Optional[str] = None) -> dict[str, list[str]]:
+                  radio_hub: Optional[str] = None, clock: str = "lockstep", deadline: Optional[float] = None,
+                  startup_timeout: Optional[float] = 120.0, record: bool = False, frame_every: int = 0, watch: int = 0,
+                  supervised: bool = True, python: Optional[str] = None,
+                  zenoh_config: Optional[str] = None) -> dict[str, list[str]]:
     """The command of every process of a run: ``{"sim": [...], "radio": [...], "agent-0": [...], ...}``.
 
-    ``hub``: the endpoint the sim listens on and the others connect to (None in client mode,
-    where every process connects to ``connect``, e.g. a router).
+    ``hub``: the endpoint the sim listens on; ``radio_hub``: the one the radio listens on.  The
+    radio connects to the sim, every agent to both (explicit links, no gossip).  ``connect``:
+    more endpoints every process connects to (a router, an outside watcher).  In client mode
+    (``hub`` None) every process connects to ``connect`` only.
     """
     py = python or sys.executable
     base = [py, "-m", "swarm.cli"]
@@ -104,12 +119,13 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str],
     extra: list[str] = []
     for ep in connect:
         extra += ["--connect", ep]
-    to_hub = ["--connect", hub] if hub else []
     cmds = {"sim": base + ["sim"] + common + (["--listen", hub] if hub else []) + extra
             + (["--frame-every", str(frame_every)] if frame_every else [])}
-    cmds["radio"] = base + ["radio"] + common + to_hub + extra
+    cmds["radio"] = (base + ["radio"] + common + (["--listen", radio_hub] if radio_hub else [])
+                     + (["--connect", hub] if hub else []) + extra)
+    to_hubs = [a for ep in (hub, radio_hub) if ep for a in ("--connect", ep)]
     for r in range(n_agents):
-        cmd = base + ["agent", "--id", str(r)] + common + to_hub + extra
+        cmd = base + ["agent", "--id", str(r)] + common + to_hubs + extra
         if record:
             cmd.append("--record")
         if frame_every and r == watch:
@@ -132,6 +148,8 @@ class ProcessGroup:
     def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
         logf = open(self.logs / f"{name}.log", "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if not env.get("ZENOH_RUNTIME"):
+            env["ZENOH_RUNTIME"] = NODE_ZENOH_RUNTIME
         try:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     start_new_session=True, env=env)
@@ -196,6 +214,26 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
+def _telemetry_command(run_id: str, opt, hub, connect, mode) -> Optional[list[str]]:
+    if not (opt("mqtt") or opt("mavlink_udp")):
+        return None
+    from .telemetry import telemetry_command
+
+    return telemetry_command(run_id, mqtt=opt("mqtt"), mavlink_udp=opt("mavlink_udp"), hub=hub, connect=connect,
+                             mode=mode, zenoh_config=opt("zenoh_config"))
+
+
+def _wait_ready(group: ProcessGroup, role: str, flag: Path, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if flag.is_file():
+            return True
+        if group.procs[role].poll() is not None:
+            return False
+        time.sleep(0.02)
+    return False
+
+
 def _ensure_keys(out: Path, n: int) -> Path:
     from .keystore import key_path, load_key, write_keys
 
@@ -239,32 +277,56 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     mode = opt("zenoh_mode")
     connect = list(opt("connect") or [])
     listen = list(opt("listen") or [])
-    if mode == "client":
-        if not connect:
-            raise UsageError("--zenoh-mode client needs --connect ROUTER")
-        hub = None
-    else:
-        hub = listen[0] if listen else tcp_endpoint(free_tcp_port())
+    if mode == "client" and not connect:
+        raise UsageError("--zenoh-mode client needs --connect ROUTER")
     # clean outputs of an earlier run in the same directory
     for stale in list((out / "nodes").glob("*")) if (out / "nodes").is_dir() else []:
         stale.unlink()
-    (out / "faults.jsonl").unlink(missing_ok=True)
+    for name in ("faults.jsonl", "endpoints.json", "hold.json"):
+        (out / name).unlink(missing_ok=True)
     (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
     _ensure_keys(out, n)
-    cmds = node_commands(out, run_id, n, hub, connect, mode=mode, clock=opt("clock", "lockstep"), deadline=deadline,
-                         startup_timeout=startup_timeout, record=bool(opt("record")), frame_every=frame_every,
-                         watch=watch, zenoh_config=opt("zenoh_config"))
-    watch_eps = ([hub] if hub else []) + connect
-    write_json(out / "endpoints.json", {
-        "run_id": run_id, "key_prefix": f"swarm/{run_id}/", "hub": hub, "connect": watch_eps,
-        "mode": mode or "peer", "n_agents": n, "clock": opt("clock", "lockstep"), "deadline_s": deadline,
-        "join": f"connect a zenoh session to {' or '.join(watch_eps)} (peer or client mode) and use keys under swarm/{run_id}/",
-    })
+    clock = opt("clock", "lockstep")
     group = ProcessGroup(out)
     t0 = time.monotonic()
     try:
-        group.start("sim", cmds["sim"])
-        group.start("radio", cmds["radio"])
+        # the hubs first (the sim and the radio, at once): once they listen, the agents connect
+        def fresh(role: str) -> Optional[str]:
+            if mode == "client":
+                return None
+            return listen[0] if (listen and role == "sim") else tcp_endpoint(free_tcp_port())
+
+        eps = {"sim": fresh("sim"), "radio": fresh("radio")}
+        for attempt in range(4):
+            hub, radio_hub = eps["sim"], eps["radio"]
+            cmds = node_commands(out, run_id, n, hub, connect, mode=mode, radio_hub=radio_hub, clock=clock,
+                                 deadline=deadline, startup_timeout=startup_timeout, record=bool(opt("record")),
+                                 frame_every=frame_every, watch=watch, zenoh_config=opt("zenoh_config"))
+            for role in ("sim", "radio"):
+                group.start(role, cmds[role])
+            failed = [role for role in ("sim", "radio") if not _wait_ready(group, role, out / "nodes" / f"{role}.ready", 60.0)]
+            if not failed:
+                break
+            why = {role: group.tail(role, 3) for role in failed}
+            group.stop(grace=1.0, names=["sim", "radio"])
+            for role in failed:
+                if (listen and role == "sim") or mode == "client" or "Address already in use" not in why[role] or attempt == 3:
+                    raise DistributedRunError(f"the {role} did not start: {why[role]} (see {group.logs}/{role}.log)")
+                log.info("port %s of the %s was taken: trying another", eps[role], role)
+                eps[role] = fresh(role)
+            for role in ("sim", "radio"):
+                (out / "nodes" / f"{role}.ready").unlink(missing_ok=True)
+        watch_eps = [ep for ep in (hub, radio_hub) if ep] + connect
+        write_json(out / "endpoints.json", {
+            "run_id": run_id, "key_prefix": f"swarm/{run_id}/", "hub": hub, "radio": radio_hub, "connect": watch_eps,
+            "mode": mode or "peer", "n_agents": n, "clock": clock, "deadline_s": deadline,
+            "join": (f"connect a zenoh session to {' and '.join(watch_eps)} (sim: world, sensors, MAVLink, progress; "
+                     f"radio: faults); agents do not accept connections: to hear them, listen and pass your "
+                     f"endpoint to swarm run --connect; keys under swarm/{run_id}/"),
+        })
+        telemetry = _telemetry_command(run_id, opt, hub, [ep for ep in [radio_hub] if ep] + connect, mode)
+        if telemetry is not None:
+            group.start("telemetry", telemetry)
         for r in range(n):
             if r != hold:
                 group.start(f"agent-{r}", cmds[f"agent-{r}"])
@@ -284,6 +346,7 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     result[1]["distributed"]["processes"] = {k: v for k, v in group.returncodes().items()}
     result[1]["distributed"]["run_id"] = run_id
     result[1]["distributed"]["hub"] = hub
+    result[1]["distributed"]["radio_hub"] = radio_hub
     return result
 
 

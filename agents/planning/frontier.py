@@ -26,7 +26,7 @@ import numpy as np
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .grid import CostField, Frontiers, GridParams, PlanGrid, build_plan_grid, find_frontiers, snap_targets
+from .grid import CostField, Frontiers, GridParams, PlanGrid, find_frontiers, offer_path, plan_grid_of, snap_targets
 
 __all__ = ["FrontierParams", "FrontierPlannerBase", "NearestFrontierPlanner", "Scene", "least_explored_target"]
 
@@ -53,7 +53,7 @@ class FrontierParams:
     to the box's inner edges (paths leaving the box are longer than that)."""
     search_nodes: int = 16384
     """Searches that need costs to many targets settle at most this many blocks first (the
-    nearest ones; ~9 ms of Dijkstra here), and search everything only if that found none."""
+    cheapest ones; ~4 ms of Dijkstra here), and search everything only if that found none."""
 
     @classmethod
     def from_world(cls, world: WorldConfig, **overrides: Any) -> "FrontierParams":
@@ -111,15 +111,16 @@ def least_explored_target(scene: Scene, cost: CostField, radius: float, banned: 
 
 
 class FrontierPlannerBase:
-    """Shared frontier machinery; subclasses implement :meth:`_pick` (see module docstring)."""
+    """Shared frontier machinery; subclasses implement :meth:`choose_one` (see the module
+    docstring).  State (the blacklists) is kept per robot id."""
 
     def __init__(self, params: FrontierParams | None = None) -> None:
         self.params = params or FrontierParams()
         self._blacklist: dict[int, list[tuple[float, float, int]]] = {}
 
     # ------------------------------------------------------------------ protocol
-    def reset(self, ids: np.ndarray, rng: np.random.Generator | int | None = None) -> None:
-        """Forget every blacklist (``rng`` is unused: the planners are deterministic)."""
+    def reset(self, ids: np.ndarray, seed: int = 0) -> None:
+        """Forget every blacklist (``seed`` is unused: the planners draw no random numbers)."""
         self._blacklist = {int(r): [] for r in np.asarray(ids).reshape(-1)}
 
     def choose(self, view: MindView, which: np.ndarray) -> np.ndarray:
@@ -147,7 +148,7 @@ class FrontierPlannerBase:
         p = self.params
         obstacles = view.map("fused_obs", i)
         explored = view.map("fused_exp", i)
-        grid = build_plan_grid(obstacles, p.grid)
+        grid = plan_grid_of(view, i, p.grid)
         fr = find_frontiers(explored, obstacles, p.segment_size, p.connectivity)
         blocks = fr.cells // grid.scale
         cell_ok = ~grid.blocked[blocks[:, 0], blocks[:, 1]]
@@ -224,6 +225,13 @@ class FrontierPlannerBase:
         """The waypoint ``(x, y)`` px for batch row ``i``."""
         raise NotImplementedError
 
+    @staticmethod
+    def chosen(view: MindView, i: int, scene: Scene, cost: CostField, target: np.ndarray) -> np.ndarray:
+        """Return ``target`` (2,), leaving the path the search found to it for the navigator."""
+        target = np.array(target, dtype=np.float64)
+        offer_path(view, i, target, cost.path_to(scene.grid.block_of(target), target))
+        return target
+
 
 class NearestFrontierPlanner(FrontierPlannerBase):
     """Yamauchi-style baseline: the frontier target with the smallest path cost.
@@ -248,13 +256,13 @@ class NearestFrontierPlanner(FrontierPlannerBase):
             c = cost.cost_at(targets[near])
             k = int(np.argmin(c))
             if c[k] <= edge:
-                return targets[near[k]].copy()
+                return self.chosen(view, i, sc, cost, targets[near[k]])
         if first.size:
             ends = sc.grid.block_of(targets[first])
             cost = CostField(sc.grid, pos, ends, find_all_ends=False, window=sc.window)
             c = cost.cost_at(targets[first])
             if np.isfinite(c).any():
-                return targets[first[int(np.argmin(c))]].copy()
+                return self.chosen(view, i, sc, cost, targets[first[int(np.argmin(c))]])
         cost = CostField(sc.grid, pos, window=sc.window)
         if not cost.ok:
             return pos.copy()
@@ -266,5 +274,5 @@ class NearestFrontierPlanner(FrontierPlannerBase):
         if (tier > 0).any():
             c = np.where(tier > 0, cost.cost_at(targets), np.inf)
             best = np.lexsort((np.arange(tier.size), c, np.where(tier > 0, tier, 99)))[0]
-            return targets[best].copy()
+            return self.chosen(view, i, sc, cost, targets[best])
         return self.fallback(view, i, sc, cost)

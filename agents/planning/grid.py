@@ -10,8 +10,9 @@ shared cores): Dijkstra (``skimage.graph.MCP_Geometric``) over a full 512 x 512 
 Coarser grids close narrow passages: scale 4 on 512 (and scale 2 on 256, whose Perlin
 features are half as wide) cut off up to a third of the reachable area of d = 0.4 maps,
 scale 2 on 512 keeps all of it within sensing reach.  The searches are also cropped to the
-region that matters (explored cells for frontier choice, the start/goal box for a path)
-and stop at the first goal reached where they can.
+region that matters (for a waypoint choice a box around the robot first, then the explored
+cells; for a path the start/goal box first), stop at the first goal reached where they
+can, or settle a bounded number of blocks; see the planners for when each applies.
 
 Configuration space: a cell is *c-free* when its centre is farther than ``inflation`` px from
 every known obstacle cell's centre (and from the outside of the map); unknown cells count
@@ -26,10 +27,14 @@ enters a cell within ``inflation`` of an obstacle: paths do not cut corners.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
 from skimage.graph import MCP_Geometric
+
+if TYPE_CHECKING:
+    from ..types import MindView
 
 __all__ = [
     "GridParams",
@@ -42,6 +47,9 @@ __all__ = [
     "snap_targets",
     "block_offsets",
     "build_plan_grid",
+    "plan_grid_of",
+    "offer_path",
+    "take_path",
 ]
 
 _N8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
@@ -131,18 +139,31 @@ def find_frontiers(
 
     Clusters are 8-connected components of the frontier mask (``scipy.ndimage.label``);
     each is cut along a grid of ``segment_size`` px tiles, so a long frontier offers several
-    targets (one robot's sensor disk covers about one tile).
+    targets (one robot's sensor disk covers about one tile).  Only the explored cells'
+    bounding box (grown by one cell) is looked at: frontiers cannot lie elsewhere.
     """
-    mask = frontier_mask(explored, obstacles, connectivity)
-    labels, count = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
+    h, w = explored.shape
+    rows = np.flatnonzero(explored.any(axis=1))
+    if rows.size == 0:
+        empty = np.zeros((0, 2))
+        return Frontiers(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), empty, np.zeros(0, np.int64))
+    cols = np.flatnonzero(explored[rows[0] : rows[-1] + 1].any(axis=0))
+    r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
+    c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
+    # Every neighbour of an explored cell lies in this crop (or past the map edge).
+    mask = frontier_mask(explored[r0:r1, c0:c1], obstacles[r0:r1, c0:c1], connectivity)
+    labels, _ = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
     rr, cc = np.nonzero(labels)
+    lab = labels[rr, cc]
+    rr = rr + r0
+    cc = cc + c0
     if rr.size == 0:
         empty = np.zeros((0, 2))
         return Frontiers(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), empty, np.zeros(0, np.int64))
     seg = max(int(segment_size), 1)
-    tiles_per_row = (mask.shape[1] + seg - 1) // seg
+    tiles_per_row = (w + seg - 1) // seg
     tiles = (rr // seg) * tiles_per_row + cc // seg
-    key = labels[rr, cc].astype(np.int64) * (tiles_per_row * ((mask.shape[0] + seg - 1) // seg)) + tiles
+    key = lab.astype(np.int64) * (tiles_per_row * ((h + seg - 1) // seg)) + tiles
     _, segment = np.unique(key, return_inverse=True)
     size = np.bincount(segment)
     cx = np.bincount(segment, weights=cc + 0.5) / size
@@ -166,6 +187,36 @@ def snap_targets(frontiers: Frontiers, ok: np.ndarray) -> np.ndarray:
     good = np.isfinite(d2[pick])
     out[seg[pick[good]]] = pick[good]
     return out
+
+
+def plan_grid_of(view: "MindView", i: int, params: GridParams) -> PlanGrid:
+    """:func:`build_plan_grid` of batch row ``i``'s fused obstacles, computed once per view:
+    the planner and the navigator of a tick share it (kept in the view's derived-data cache)."""
+    cache = getattr(view, "_cache", None)
+    key = ("plan_grid", int(i), params)
+    if cache is not None and key in cache:
+        return cache[key]
+    grid = build_plan_grid(view.map("fused_obs", i), params)
+    if cache is not None:
+        cache[key] = grid
+    return grid
+
+
+def offer_path(view: "MindView", i: int, target: np.ndarray, path: np.ndarray | None) -> None:
+    """Leave the path (K, 2) a planner found to its chosen ``target`` for batch row ``i`` in
+    the view, so the navigator of the same tick need not search it again."""
+    cache = getattr(view, "_cache", None)
+    if cache is not None and path is not None:
+        cache[("path_hint", int(i))] = (np.array(target, dtype=np.float64), path)
+
+
+def take_path(view: "MindView", i: int, target: np.ndarray) -> np.ndarray | None:
+    """The path :func:`offer_path` left for row ``i`` if it leads to ``target``, else None."""
+    cache = getattr(view, "_cache", None)
+    hint = cache.get(("path_hint", int(i))) if cache is not None else None
+    if hint is None or not np.array_equal(hint[0], target):
+        return None
+    return hint[1]
 
 
 def block_offsets(radius: float, scale: int) -> np.ndarray:

@@ -4,7 +4,8 @@
 so a robot run alone and the same robot in a batch behave identically):
 
 1. **path**: Dijkstra on the coarse configuration space (:mod:`agents.planning.grid`) from
-   the robot to its waypoint, shortened by line-of-sight on the block grid; replanned when
+   the robot to its waypoint (or the path the planner found this tick, when it left one),
+   shortened by line-of-sight on the block grid; replanned when
    the waypoint changes, when the path ahead runs into newly known obstacles or the robot
    has drifted off it, and every ``replan_every`` ticks;
 2. **tracking**: desired velocity toward a lookahead point on the path, at a speed that lets
@@ -30,7 +31,7 @@ import numpy as np
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .grid import CostField, GridParams, build_plan_grid
+from .grid import CostField, GridParams, plan_grid_of, take_path
 from .avoidance import AvoidParams, Others, select_velocities
 from .local import BatchClearance, ClearanceCache, LocalClearance
 from .path import Polyline, shortcut_path
@@ -63,7 +64,7 @@ class NavParams:
     goal_tolerance: float = 1.5
     goal_snap: float = 12.0
     """A waypoint in blocked space is moved to the nearest free block within this (px)."""
-    search_margin: float = 64.0
+    search_margin: float = 32.0
     """The path search first stays in the start/goal box grown by this (px)."""
     comfort: float = 12.0
     """Robots predicted to pass closer than this (px) are steered around (soft)."""
@@ -113,11 +114,11 @@ class PathNavigator:
         self._tracks: dict[int, _Track] = {}
         self._windows = ClearanceCache(p.window_half + int(math.ceil(p.grid.inflation)) + 1, p.window_reuse)
         self.plans = 0
-        """Path searches run since the last reset (all robots)."""
+        """Paths set up since the last reset (searched, or taken from the planner), all robots."""
 
     # ------------------------------------------------------------------ protocol
-    def reset(self, ids: np.ndarray, rng: np.random.Generator | int | None = None) -> None:
-        """Forget every path (``rng`` is unused: the navigator is deterministic)."""
+    def reset(self, ids: np.ndarray, seed: int = 0) -> None:
+        """Forget every path (``seed`` is unused: the navigator draws no random numbers)."""
         self._tracks = {}
         self._windows.clear()
         self.plans = 0
@@ -193,7 +194,12 @@ class PathNavigator:
         self.plans += 1
         tr.planned = int(view.tick)
         tr.line, tr.failed = None, True
-        grid = build_plan_grid(view.map("fused_obs", i), p.grid)
+        grid = plan_grid_of(view, i, p.grid)
+        hint = take_path(view, i, tr.target)
+        if hint is not None:  # the planner just searched this very path on this very grid
+            tr.line = Polyline(shortcut_path(hint, grid), p.max_velocity, p.turn_speed, p.min_speed)
+            tr.failed = False
+            return
         goal_block = grid.nearest_free(grid.block_of(tr.target), int(math.ceil(p.goal_snap / grid.scale)))
         if goal_block is None:
             return

@@ -1,15 +1,17 @@
 """Coordinated cost-utility frontier assignment after Burgard et al. 2005 ("Coordinated
 multi-robot exploration", IEEE T-RO 21(3)), decentralised over the radio.
 
-Each frontier target t has a utility U_t (1, or the unexplored fraction of the box of side
-2 Rs around it) and a cost V_t, its path length normalised by the largest candidate's.  As
+Each frontier target t has a utility U_t (by default the unexplored fraction of the box of
+side 2 Rs around it; Burgard's constant 1 with ``utility="unit"``) and a cost V_t, its path
+length normalised by the largest candidate's.  As
 in Burgard's assignment, targets already taken by other robots lower the utility of the
 targets around them: ``U_t <- U_t - sum_j P(|t - t_j|)`` with ``P(d) = max(0, 1 - d / r)``
 (Burgard's P(d), with ``r = claim_radius``, Rs by default).  The robot picks
 ``argmax U_t - beta_u * V_t``.
 
-Candidates are first the targets within ``local_radius`` of the robot (a bounded search:
-Burgard's choice among the nearby frontiers), all of them only when none is usable there.
+Candidates are first the targets within ``local_radius`` of the robot, then those of the
+explored area (both bounded Dijkstra searches), then all; the first stage that offers a
+first-tier target (see :mod:`agents.planning.frontier`) decides.
 
 Here "taken" means the targets of robots this robot heard from over the radio within
 ``claim_window`` ticks (radio memory and this tick's neighbours).  Burgard assigns
@@ -41,8 +43,10 @@ class UtilityParams:
     frontier: FrontierParams = field(default_factory=FrontierParams)
     beta_u: float = 1.0
     """Weight of the normalised cost against the utility (Burgard's beta)."""
-    utility: str = "unit"
-    """"unit": U = 1 (Burgard); "area": unexplored fraction within Rs of the target."""
+    utility: str = "area"
+    """"area": unexplored fraction within Rs of the target; "unit": U = 1 (Burgard's
+    initial value).  Measured on 256 px maps (d = 0.2, 0.4; 10 robots; 6 episodes), "area"
+    reached 80 % in 166 ticks on average, "unit" in 202, nearest frontier in 216."""
     claim_radius: float | None = None
     """r of P(d) in px; None means the sensing radius."""
     claim_window: int = 50
@@ -166,4 +170,4 @@ class UtilityPlanner(FrontierPlannerBase):
         cost = field_.cost_at(targets[cand])
         score = self.scores(view, i, sc, targets[cand], cost)
         k = np.lexsort((np.arange(cand.size), cost, -score))[0]
-        return targets[cand[k]].copy()
+        return self.chosen(view, i, sc, field_, targets[cand[k]])

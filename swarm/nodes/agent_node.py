@@ -103,6 +103,13 @@ class AgentCore:
             sent = np.zeros(2)
         return StepOutput(k, accel, sent, targets[0].copy(), share, bad)
 
+    def warm_up(self) -> None:
+        """Pay one-time costs (the fusion program is built on first use) before the run, on a
+        scratch mind: the first tick then costs what every tick costs."""
+        scratch = Minds(self.minds.ids, self.sc.n_agents, self.shape, self.sc.preset.mind, self.codec, comm_range=None)
+        scratch.integrate(0, np.zeros((1, 2)), [[]])
+        scratch.share(0, np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)))
+
     def decode_inputs(self, sensor: bytes, bundles: list[bytes], rejects: Optional[RejectCounter] = None):
         """Decode one tick's raw inputs as the node does (WireError on a bad one)."""
         frame = decode_sensor(sensor, expect_id=self.robot, window=self.window)
@@ -389,6 +396,7 @@ async def run_agent(opts: NodeOptions, robot: int, keys_dir: Optional[Path] = No
         log.error("%s", exc)
         return 2
     core = AgentCore(sc, robot)
+    core.warm_up()
     async with NodeShell(opts, f"agent{robot}", log) as shell:
         agent = _Agent(opts, shell, core, key, log, record=record, snapshot_every=snapshot_every)
         k = shell.keys

@@ -22,7 +22,7 @@ from ..transport import AliveEvent, Bridge, Inbox, Received, TransportSettings, 
 
 __all__ = [
     "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
-    "results_dir", "write_json", "read_json", "MergedInbox", "NodeShell", "setup_logging", "grid_shape",
+    "results_dir", "write_json", "read_json", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
 ]
 
 CLOCKS = ("lockstep", "realtime")
@@ -141,6 +141,19 @@ def read_json(path: Path) -> Any:
         return None
 
 
+def node_config(settings: TransportSettings):
+    """The zenoh config of a node: the transport settings with gossip off (unless a config file
+    is given).  The run's links are explicit (agents connect to the sim and the radio, the radio
+    to the sim): gossip would add links on its own, and two peers dialling each other at once
+    get one of the two links closed, losing what was in flight on it."""
+    from ..transport import build_config
+
+    cfg = build_config(settings)
+    if not settings.config_file:
+        cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
 class MergedInbox(Inbox):
     """One :class:`~swarm.transport.Inbox` fed by several subscriptions (data and liveliness),
     so a node's loop awaits one queue and handles everything in arrival order."""
@@ -200,7 +213,7 @@ class NodeShell:
 
     async def __aenter__(self) -> "NodeShell":
         loop = asyncio.get_running_loop()
-        self._session_cm = open_session(self.opts.transport)
+        self._session_cm = open_session(node_config(self.opts.transport))
         self.session = self._session_cm.__enter__()
         self.bridge = Bridge(self.session, loop)
         self.inbox = MergedInbox(self.bridge, self.name)

@@ -451,6 +451,7 @@ async def run_radio(opts: NodeOptions, log=None) -> int:
         for key in radio.rx_key + [k.ready]:
             shell.bridge.publisher(key)
         shell.bridge.declare_alive(k.alive_service("radio"))
+        write_json(results_dir(opts.run_dir) / "radio.ready", {"pid": os.getpid(), "listen": list(opts.transport.listen or ())})
         log.info("radio up: run %s, %d robots, range %.0f px, %s", opts.run_id, core.n, sc.preset.radio_range, opts.clock)
         try:
             status = await radio.run()

@@ -431,10 +431,10 @@ class _Sim:
         }
 
 
-def write_results(run_dir: Path, world: SimWorld, summary: dict) -> None:
+def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=()) -> None:
     out = results_dir(run_dir)
     tmp = out / "sim.tmp.npz"
-    np.savez_compressed(tmp, **world.arrays())
+    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), **world.arrays())
     tmp.replace(out / "sim.npz")
     write_json(out / "sim.json", summary)
 
@@ -459,6 +459,7 @@ async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_ever
         shell.inbox.add(k.run)
         shell.inbox.add_alive(k.all_alive)
         shell.bridge.declare_alive(k.alive_service("sim"))
+        write_json(results_dir(opts.run_dir) / "sim.ready", {"pid": os.getpid(), "listen": list(opts.transport.listen or ())})
         for key in sim.sensor_key + sim.down_key + [k.world, k.progress, k.run]:
             shell.bridge.publisher(key)
         log.info("sim up: run %s, %d robots, %s, deadline %s, listening %s", opts.run_id, world.n, opts.clock,
@@ -467,6 +468,6 @@ async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_ever
         reason = await sim.run() if ok else (sim.stop_request or "startup_failed")
         log.info("stopping after %d ticks (%s), coverage %.1f%%", world.tick, reason, 100 * world.coverage)
         summary = sim.summary(reason)
-        write_results(opts.run_dir, world, summary)
+        write_results(opts.run_dir, world, summary, sim.tick_wall)
         await sim.shutdown(reason)
     return 0 if summary["status"] in ("ok", "terminated") or summary["status"].startswith("stopped") else 1

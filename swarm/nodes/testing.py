@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 from pathlib import Path
@@ -132,8 +131,9 @@ def wait_for_file(path: Path, timeout: float) -> Path:
     raise TimeoutError(f"{path} did not appear within {timeout:g} s")
 
 
-def wait_for_progress(out: Path, tick: int, timeout: float, session=None) -> int:
-    """Block until the sim of the run in ``out`` reports ``tick`` ticks done; returns the tick."""
+def wait_for_progress(out: Path, tick: int, timeout: float, session=None, alive=None) -> int:
+    """Block until the sim of the run in ``out`` reports ``tick`` ticks done; returns the tick.
+    ``alive``: a callable, False when the run is over (fail fast instead of timing out)."""
     import asyncio
 
     from ..keys import Keys
@@ -148,11 +148,13 @@ def wait_for_progress(out: Path, tick: int, timeout: float, session=None) -> int
             inbox = bridge.subscribe(keys.progress)
             end = time.monotonic() + timeout
             while time.monotonic() < end:
+                if alive is not None and not alive():
+                    raise RuntimeError(f"the run in {out} ended before tick {tick}")
                 try:
-                    async with asyncio.timeout(max(0.01, end - time.monotonic())):
+                    async with asyncio.timeout(min(0.5, max(0.01, end - time.monotonic()))):
                         item = await inbox.get()
                 except TimeoutError:
-                    break
+                    continue
                 p = decode_progress(item.payload)
                 if p.tick >= tick or p.done:
                     return p.tick

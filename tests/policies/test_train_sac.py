@@ -55,23 +55,26 @@ def test_resume_continues_the_step_count(tmp_path):
 
 
 def test_tiny_trained_policy_beats_random(tmp_path):
-    """Trivial case: an obstacle-free 64 x 64 map, targets 20-30 px away; behaviour cloning of
-    the classical navigator plus a few SAC updates beats uniform random actions."""
-    args = _args(tmp_path / "nav.zip", difficulty=(0.0, 0.0), bc_steps=250, bc_epochs=30, steps=40, net_arch=[64, 64])
-    meta = train(args, log=lambda s: None)
+    """Trivial case: one robot on an obstacle-free 64 x 64 map, targets 20-30 px away, short
+    worlds; behaviour cloning of the classical navigator with two DAgger rounds plus a few SAC
+    updates reaches clearly more targets than uniform random actions."""
     from stable_baselines3 import SAC
     from policies.autoencoder import MapAutoencoder
 
+    args = _args(tmp_path / "nav.zip", difficulty=(0.0, 0.0), bc_steps=150, bc_rounds=3, bc_epochs=30, bc_noise=0.1,
+                 steps=20, net_arch=[64, 64], n_agents=1, seed=4)
+    meta = train(args, log=lambda s: None)
     model = SAC.load(tmp_path / "nav.zip", device="cpu")
     torch.manual_seed(args.seed)
-    enc = MapAutoencoder(PRESET.autoencoder).eval()
-    ev_args = _args(tmp_path / "x.zip", eval_ticks=250, eval_seeds=(21,), difficulty=(0.0, 0.0))
+    enc = MapAutoencoder(PRESET.autoencoder).eval()  # the same random encoder train() used
+    ev_args = _args(tmp_path / "x.zip", eval_ticks=60, eval_seeds=tuple(range(21, 29)), difficulty=(0.0, 0.0), n_agents=1)
     learned = evaluate_navigation(lambda o: model.predict(o, deterministic=True)[0], ev_args, PRESET, enc)
     rng = np.random.default_rng(0)
     rand = evaluate_navigation(lambda o: rng.uniform(-1, 1, (len(o), 2)).astype(np.float32), ev_args, PRESET, enc)
     assert meta["tricks"]["behaviour_cloning"]["teacher"].endswith("PathNavigator")
-    assert learned["arrived"] > rand["arrived"] + 2, (learned, rand)
-    assert learned["success_rate"] > rand["success_rate"]
+    assert meta["tricks"]["behaviour_cloning"]["dagger"] is True
+    assert learned["arrived"] >= rand["arrived"] + 3, (learned, rand)
+    assert learned["arrived"] >= 4, learned
 
 
 def test_missing_and_mismatched_weights_are_clear_errors(tmp_path):

@@ -25,7 +25,7 @@ class FakePlanner:
         self.calls: list[tuple[int, list[int]]] = []
         self.stuck: list[tuple[int, list[int], np.ndarray]] = []
 
-    def reset(self, ids, rng) -> None:
+    def reset(self, ids, seed) -> None:
         self.calls, self.stuck = [], []
 
     def choose(self, view: MindView, which: np.ndarray) -> np.ndarray:
@@ -41,7 +41,7 @@ class FakeNavigator:
         self.stuck_ticks = set(stuck_ticks)
         self.new: list[np.ndarray] = []
 
-    def reset(self, ids, rng) -> None:
+    def reset(self, ids, seed) -> None:
         self.new = []
 
     def accelerate(self, view, targets, new_target):
@@ -101,6 +101,16 @@ def test_new_target_flag_only_when_waypoint_changes() -> None:
     assert not flags[5]  # re-chosen at tick 5, the same waypoint (robot did not move)
 
 
+def test_first_choices_spread_over_ticks() -> None:
+    planner = FakePlanner()
+    ctl = HierarchicalController(planner, FakeNavigator(), 50, 15.0, first_choice_spread=3)
+    ctl.reset(np.arange(4), 0)
+    pos = ((20.0, 20.0), (30.0, 20.0), (40.0, 20.0), (50.0, 20.0))
+    targets = [ctl.act(still_view(t, pos))[1] for t in range(4)]
+    assert planner.calls[:3] == [(0, [0, 3]), (1, [1]), (2, [2])]
+    assert np.allclose(targets[0][1], pos[1])  # holds its position until its first choice
+
+
 def test_make_controller() -> None:
     for name in ("frontier", "utility"):
         ctl = make_controller(name, CFG, EpisodeConfig())
@@ -152,18 +162,23 @@ def test_team_explores_generated_map_without_collision(name: str) -> None:
     assert res.obstacle_collisions == 0 and res.robot_collisions == 0
 
 
-def test_with_embedded_team_loop() -> None:
+@pytest.mark.parametrize("name", ["frontier", "utility"])
+def test_with_embedded_team_loop(name: str) -> None:
     """The project's own team loop (radio, fusion, minds) driving the classical controller."""
-    if not hasattr(kinematics, "World"):
-        pytest.skip("sim.kinematics.World (used by agents.team) does not exist yet")
     from agents.codec import LosslessCodec
     from agents.team import EmbeddedTeam
 
-    preset = get_preset("small").with_overrides(world={"size": 128, "clearing_radius": 20}, episode={"max_steps": 1500})
-    grid = room_map(128)
-    ctl = make_controller("utility", preset.world, preset.episode)
-    team = EmbeddedTeam(grid=grid, preset=preset, n_agents=3, controller=ctl, codec=LosslessCodec(), seed=1)
-    summary = team.run()
-    assert team.recorder.coverage >= 0.8
+    preset = get_preset("small").with_overrides(world={"size": 128, "clearing_radius": 20}, episode={"max_steps": 1200})
+    ctl = make_controller(name, preset.world, preset.episode)
+    team = EmbeddedTeam(grid=room_map(128), preset=preset, n_agents=3, controller=ctl, codec=LosslessCodec(), seed=1)
+    team.run()
+    assert team.coverage >= preset.episode.stop_coverage
     assert team.state.obstacle_collisions.sum() == 0 and team.state.robot_collisions.sum() == 0
-    assert summary is not None
+
+
+def test_planners_and_navigator_follow_the_protocols() -> None:
+    from agents.planning import NearestFrontierPlanner, PathNavigator, UtilityPlanner
+    from agents.types import Navigator, WaypointPlanner
+
+    assert isinstance(NearestFrontierPlanner(), WaypointPlanner) and isinstance(UtilityPlanner(), WaypointPlanner)
+    assert isinstance(PathNavigator(), Navigator)

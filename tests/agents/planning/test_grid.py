@@ -206,3 +206,22 @@ def test_polyline_projection_and_corner_speeds() -> None:
     assert v[0] == 10.0 and v[1] == pytest.approx(2.5) and v[2] == 0.0
     # Near the 90-degree corner the profile asks for low speed, far from it full speed.
     assert line.speed_limit(3.0, 30.0, 3.0, 1.5) < 6.0
+
+
+def test_cropped_frontier_search_equals_full_map_search() -> None:
+    from agents.planning.grid import frontier_mask as fm
+
+    rng = np.random.default_rng(3)
+    explored = np.zeros((90, 120), dtype=bool)
+    explored[20:60, 30:100] = ndimage.gaussian_filter(rng.random((40, 70)), 2) > 0.45
+    explored[0:5, 0:10] = True  # touches the map edge
+    obstacles = rng.random((90, 120)) < 0.05
+    fr = find_frontiers(explored, obstacles, segment_size=30)
+    full = fm(explored, obstacles)
+    got = np.zeros_like(full)
+    got[fr.cells[:, 0], fr.cells[:, 1]] = True
+    assert np.array_equal(got, full)
+    labels, _ = ndimage.label(full, structure=np.ones((3, 3), bool))
+    # Segments never mix clusters.
+    for s in range(fr.count):
+        assert np.unique(labels[fr.cells[fr.segment == s, 0], fr.cells[fr.segment == s, 1]]).size == 1
