@@ -86,9 +86,13 @@ class DecodeCache:
 
     @staticmethod
     def _key(p: Payload) -> bytes:
+        # tagged, so that a bytes payload can never share a key with an array's
         if isinstance(p, np.ndarray):
-            return p.dtype.str.encode() + p.tobytes()
-        return bytes(p)
+            return b"a" + p.dtype.str.encode() + repr(p.shape).encode() + b"|" + p.tobytes()
+        if isinstance(p, (bytes, bytearray, memoryview)):
+            return b"b" + bytes(p)
+        # bytes(7) would allocate 7 zero bytes, bytes("x") raise TypeError: refuse like a codec does
+        raise ValueError(f"a map payload must be bytes or a numpy array, got {type(p).__name__}")
 
     def decode(self, payloads: Sequence[Payload]) -> np.ndarray:
         """(k,) payloads -> (k, H, Wq) packed; raises ValueError like the codec does."""

@@ -110,7 +110,7 @@ def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str) -> l
 
 def episode_time(m: dict) -> float:
     """Time to 80 % in simulated seconds, or the time limit when never reached (Table 3)."""
-    return float(m["t80_s"]) if m.get("t80_s") is not None else float(m["steps"]) * 0.1
+    return float(m["t80_s"]) if m.get("t80_s") is not None else float(m["duration_s"])
 
 
 def aggregate(results: list[dict], keys: tuple[str, ...]) -> dict[tuple, dict[str, float]]:

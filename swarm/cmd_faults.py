@@ -109,6 +109,7 @@ def _locate(args: argparse.Namespace):
 
     connect = list(args.connect or [])
     run_id = args.run_id
+    run_mode = None
     if args.run_dir:
         path = Path(args.run_dir) / "endpoints.json"
         try:
@@ -117,13 +118,14 @@ def _locate(args: argparse.Namespace):
             raise UsageError(f"{path} is missing or unreadable: is a distributed run going on in {args.run_dir}?") from None
         run_id = run_id or ep.get("run_id")
         connect = connect or list(ep.get("connect") or [])
+        run_mode = ep.get("mode")
     if not run_id or not connect:
         raise UsageError("say which run: --run-dir DIR, or --run-id ID with --connect ENDPOINT")
     try:
         keys = Keys(run_id)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    mode = args.zenoh_mode or "peer"
+    mode = args.zenoh_mode or ("client" if run_mode == "client" else "peer")  # a routed run: join as a client
     return keys, settings_from(args, connect=tuple(connect), mode=mode,
                                listen=() if mode == "client" else (args.listen or None))
 

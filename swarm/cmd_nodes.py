@@ -87,7 +87,7 @@ def _main_agent(args: argparse.Namespace) -> int:
     from .nodes.agent_node import run_agent
     from .nodes.common import options_from, setup_logging
 
-    opts = options_from(args)
+    opts = options_from(args, dial_only=True)
     log = setup_logging(f"agent{args.robot}", args.verbose)
     return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
                           snapshot_every=args.snapshot_every, log=log), f"agent-{args.robot}")

@@ -3,10 +3,11 @@ supervise them, show progress, stop them cleanly, and assemble the run's outputs
 
 Each process is ``python -m swarm.cli {sim|radio|agent --id K} --run-dir DIR --run-id ID ...``
 (:func:`node_commands`; ``compose.yaml`` uses the same commands), in its own process group,
-with its log in ``DIR/logs/<name>.log``.  The sim listens on a fixed loopback port (the hub,
-``DIR/endpoints.json``); every other process connects to it (zenoh peers do not forward for
-each other; gossip connects the rest directly).  ``--connect ENDPOINT`` is passed to every
-process too, so an outside zenoh client (a router, a watcher) can join the run.
+with its log in ``DIR/logs/<name>.log``.  The sim and the radio listen on fixed loopback ports
+(``DIR/endpoints.json``); the radio dials the sim, every agent dials both and listens on
+nothing (zenoh peers do not forward for each other, and gossip is off in the nodes: every link
+is explicit).  ``--connect ENDPOINT`` is passed to every process too, so an outside zenoh
+client (a watcher that listens there, a router) can join the run.
 
 ``--hold K`` starts everything but robot K and prints the exact command to start it by hand
 (e.g. under a debugger; also in ``DIR/hold.json``): the world waits for it before tick 0 and,
@@ -124,7 +125,7 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str],
     cmds["radio"] = (base + ["radio"] + common + (["--listen", radio_hub] if radio_hub else [])
                      + (["--connect", hub] if hub else []) + extra)
     to_hubs = [a for ep in (hub, radio_hub) if ep for a in ("--connect", ep)]
-    for r in range(n_agents):
+    for r in range(n_agents):  # an agent only dials (it listens on nothing unless told to)
         cmd = base + ["agent", "--id", str(r)] + common + to_hubs + extra
         if record:
             cmd.append("--record")
@@ -147,9 +148,11 @@ class ProcessGroup:
 
     def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
         logf = open(self.logs / f"{name}.log", "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", SWARM_SUPERVISOR_PID=str(os.getpid()))
         if not env.get("ZENOH_RUNTIME"):
             env["ZENOH_RUNTIME"] = NODE_ZENOH_RUNTIME
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.setdefault(var, "1")  # N + 2 processes on a few cores: no thread pools per process
         try:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     start_new_session=True, env=env)
@@ -274,6 +277,11 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     elif deadline == 0:
         deadline = None
     startup_timeout = None if hold is not None else opt("startup_timeout", 120.0)
+    # what the agents will build: fail here, in one line, rather than in N processes
+    from .scenario import make_codec, make_controller
+
+    make_codec(sc)
+    make_controller(sc)
     mode = opt("zenoh_mode")
     connect = list(opt("connect") or [])
     listen = list(opt("listen") or [])
@@ -387,6 +395,12 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                                 lost = f", lost {list(p.lost)}" if p.lost else ""
                                 bar.set_postfix_str(f"explored {p.coverage:.1%}{lost}")
                     rc = group.returncodes()
+                    if done_ticks == 0 and rc["sim"] is None:
+                        early = [nm for nm, code in rc.items() if code not in (None, 0) and nm != "sim"]
+                        if early:  # before tick 0: the world would wait for it until its startup timeout
+                            nm = early[0]
+                            return (f"{nm} exited with code {rc[nm]} before the run started: {group.tail(nm)} "
+                                    f"(logs in {group.logs})")
                     for name, code in rc.items():
                         if (code is not None and name != "sim" and name not in group.reported and rc["sim"] is None
                                 and not (finished and code == 0)):

@@ -502,9 +502,15 @@ def _decode_payload(value: Any, name: str, limits: Limits) -> Payload:
         raise WireError("bad_shape", f"{name}: {len(raw)} bytes for shape {shape} of {value['dtype']}")
     arr = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=True).reshape(shape)
     # a float64 sum of float16/32 values cannot overflow, so it is finite iff every value is
-    if dt.kind == "f" and not math.isfinite(float(arr.sum(dtype=np.float64))):
+    if dt.kind == "f" and not _finite_sum(arr):
         raise WireError("not_finite", f"{name}: NaN or inf in the array")
     return arr
+
+
+def _finite_sum(arr: np.ndarray) -> bool:
+    # inf + -inf in the sum is NaN: quietly (hostile input must not print a RuntimeWarning)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return math.isfinite(float(arr.sum(dtype=np.float64)))
 
 
 def _share_dict(msg: ShareMessage) -> dict:

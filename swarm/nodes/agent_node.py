@@ -44,7 +44,7 @@ from ..transport import AliveEvent, Received
 from ..wire import (
     RejectCounter, RunCommand, SensorFrame, WireError, decode_bundle, decode_control, decode_sensor, encode_share,
 )
-from .common import STOP, NodeOptions, NodeShell, grid_shape, load_scenario, results_dir, write_json
+from .common import thread_cpu, STOP, NodeOptions, NodeShell, grid_shape, load_scenario, results_dir, write_json
 
 __all__ = ["AgentCore", "StepOutput", "Recorder", "read_recording", "replay", "verify_recording", "run_agent",
            "HEARTBEAT_EVERY"]
@@ -376,7 +376,7 @@ class _Agent:
             "mind_rejected": dict(self.core.minds.rejected), "mavlink_down_accepted": self.down_parser.accepted,
             "step_ms_mean": 1000 * self.step_s / max(1, self.counts["ticks"]),
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
-            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0,
+            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0, "thread_cpu_s": thread_cpu(),
             "recording": str(self.recorder.path) if self.recorder else None,
         })
 

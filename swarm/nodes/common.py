@@ -22,7 +22,7 @@ from ..transport import AliveEvent, Bridge, Inbox, Received, TransportSettings, 
 
 __all__ = [
     "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
-    "results_dir", "write_json", "read_json", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
+    "results_dir", "write_json", "read_json", "thread_cpu", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
 ]
 
 CLOCKS = ("lockstep", "realtime")
@@ -64,7 +64,10 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
     add_transport_args(p)
 
 
-def options_from(args: argparse.Namespace) -> NodeOptions:
+def options_from(args: argparse.Namespace, dial_only: bool = False) -> NodeOptions:
+    """``dial_only`` (agents): listen on nothing unless ``--listen`` / ``SWARM_ZENOH_LISTEN``
+    says otherwise, so nobody can open a link to a robot's process (it dials the sim, the radio
+    and any ``--connect`` extra itself)."""
     from ..cli import UsageError
 
     run_dir = Path(args.run_dir)
@@ -82,9 +85,17 @@ def options_from(args: argparse.Namespace) -> NodeOptions:
     return NodeOptions(
         run_dir=run_dir, run_id=run_id, clock=args.clock,
         deadline=None if args.deadline == 0 else float(args.deadline),
-        supervised=bool(args.supervised), transport=settings_from(args),
+        supervised=bool(args.supervised),
+        transport=_transport(args, dial_only),
         startup_timeout=None if args.startup_timeout == 0 else float(args.startup_timeout),
     )
+
+
+def _transport(args: argparse.Namespace, dial_only: bool) -> TransportSettings:
+    settings = settings_from(args)
+    if dial_only and settings.listen is None and settings.mode in (None, "peer") and not settings.config_file:
+        settings = settings_from(args, listen=())
+    return settings
 
 
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
@@ -132,6 +143,27 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     return str(o)
+
+
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds (user + system) per thread name of this process (Linux; {} elsewhere):
+    shows how much of a node's CPU goes to its Python thread and how much to zenoh's."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as fh:
+                text = fh.read()
+        except OSError:
+            continue
+        name = text[text.index("(") + 1: text.rindex(")")]
+        fields = text[text.rindex(")") + 2:].split()
+        out[name] = round(out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick, 3)
+    return out
 
 
 def read_json(path: Path) -> Any:
@@ -224,7 +256,9 @@ class NodeShell:
                 pass
         self._watch = None
         if self.opts.supervised:
-            self._watch = loop.create_task(self._watch_parent(os.getppid()))
+            # the launcher says who it is (it may be gone already, before this process got here)
+            parent = int(os.environ.get("SWARM_SUPERVISOR_PID") or os.getppid())
+            self._watch = loop.create_task(self._watch_parent(parent))
         return self
 
     def _on_signal(self, sig: int) -> None:
@@ -234,12 +268,12 @@ class NodeShell:
 
     async def _watch_parent(self, parent: int) -> None:
         while True:
-            await asyncio.sleep(0.5)
             if os.getppid() != parent:
                 self.log.warning("the launcher (pid %d) is gone: stopping", parent)
                 self.stopping = True
                 self.inbox.inject(STOP)
                 return
+            await asyncio.sleep(0.5)
 
     async def __aexit__(self, *exc: Any) -> None:
         if self._watch is not None:

@@ -42,7 +42,7 @@ from ..wire import (
     FaultCommand, RejectCounter, RunCommand, WireError, decode_control, decode_share, decode_world, encode_bundle,
     encode_ready, encode_share,
 )
-from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
 
 __all__ = ["RadioCore", "faults_after", "faults_state", "run_radio"]
 
@@ -412,7 +412,7 @@ class _Radio:
             "faults": faults_state(self.core.faults), "faults_applied": self.applied,
             "faults_pending": [_command_dict(c) for _, c, _ in self.pending],
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
-            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0,
+            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0, "thread_cpu_s": thread_cpu(),
         }
 
 

@@ -25,7 +25,6 @@ and ``nodes/sim.json`` (summary, counters, lost robots, failsafes, rejects).
 
 from __future__ import annotations
 
-import asyncio
 import os
 import time
 from pathlib import Path
@@ -43,10 +42,10 @@ from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
 from ..scenario import Scenario, build_grid
 from ..transport import AliveEvent, Received
 from ..wire import (
-    Progress, RejectCounter, RunCommand, WireError, decode_control, decode_ready, encode_control, encode_progress,
+    Progress, RejectCounter, RunCommand, decode_control, decode_ready, encode_control, encode_progress,
     encode_sensor, encode_world,
 )
-from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
 
 __all__ = ["SimWorld", "run_sim", "STALE_TICKS", "HEARTBEAT_EVERY"]
 
@@ -307,10 +306,13 @@ class _Sim:
         self.live = self.alive.copy()
         put = self.shell.put
         pos, vel = w.state.pos, w.state.vel
+        live = np.flatnonzero(self.live)
+        # what the agents wait for first (their frames), then the radio's world, then MAVLink
+        for r in live:
+            put(self.sensor_key[r], encode_sensor(k, r, pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
         put(self.k.world, encode_world(k, pos, self.live))
         beat = k % HEARTBEAT_EVERY == 0
-        for r in np.flatnonzero(self.live):
-            put(self.sensor_key[r], encode_sensor(k, r, pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
+        for r in live:
             enc = self.encoders[r]
             # sign in the order of the payload: signing timestamps must increase along it
             frame = enc.heartbeat(k) + enc.position(k, pos[r], vel[r]) if beat else enc.position(k, pos[r], vel[r])
@@ -425,7 +427,7 @@ class _Sim:
             "rejected_commands": int(w.state.rejected_commands.sum()),
             "wall_s": round(getattr(self, "wall_s", 0.0), 3),
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
-            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": getattr(self, "cpu0", None),
+            "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": getattr(self, "cpu0", None), "thread_cpu_s": thread_cpu(),
             "ticks_per_s": float(len(ticks) / ticks.sum()) if len(ticks) and ticks.sum() > 0 else None,
             "tick_ms_median": float(np.median(ticks) * 1000) if len(ticks) else None,
         }

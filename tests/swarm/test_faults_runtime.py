@@ -96,15 +96,36 @@ def test_partition_keeps_maps_apart_and_noise_changes_nothing_lossless(tmp_path)
     assert compare_with_reference(ref, run) == []
 
 
+def _stop_run(out, reason="test over"):
+    """Anyone may end a run early: ctl/run stop with a reason."""
+    from swarm.wire import RunCommand, encode_control
+
+    ep = json.loads((out / "endpoints.json").read_text())
+    keys = Keys(ep["run_id"])
+    with open_session(TransportSettings(connect=tuple(ep["connect"]))) as session:
+        async def send():
+            with Bridge(session) as bridge:
+                assert await bridge.wait_subscribers([keys.run], timeout=20)
+                bridge.put(keys.run, encode_control(RunCommand(op="stop", reason=reason)))
+                await asyncio.sleep(0.3)
+
+        asyncio.run(send())
+
+
 def test_sigkill_of_one_agent_leaves_the_others_running(tmp_path):
-    sc = small_scenario(n=3, steps=300, planner="random")
+    sc = small_scenario(n=3, steps=100000, planner="random")  # ends when the test says so
     out = tmp_path / "run"
     bg = BackgroundRun(sc, out, run_timeout=120).start()
     try:
         wait_for_progress(out, 40, timeout=60, alive=bg.thread.is_alive)
         victim = json.loads((out / "processes.json").read_text())["agent-1"]["pid"]
         os.kill(victim, signal.SIGKILL)
-        _faults("set", "--latency", "2", "--link", "0:2", "--run-dir", str(out))  # a fault mid-run, too
+        _faults("set", "--latency", "2", "--link", "0:2", "--run-dir", str(out))  # faults mid-run, too
+        _faults("show", "--run-dir", str(out))
+        _faults("clear", "--link", "0:2", "--run-dir", str(out))
+        tick = wait_for_progress(out, 0, timeout=10, alive=bg.thread.is_alive)
+        wait_for_progress(out, tick + 30, timeout=60, alive=bg.thread.is_alive)
+        _stop_run(out)
         _, metrics, _, _ = bg.join(120)
     finally:
         if bg.thread.is_alive():
@@ -112,18 +133,20 @@ def test_sigkill_of_one_agent_leaves_the_others_running(tmp_path):
     assert not pids_alive(out)
     run = load_run(out, 3)
     sim = run["sim_json"]
-    assert sim["lost_robots"] == [1] and sim["status"] == "ok" and sim["steps"] == 300
+    assert sim["lost_robots"] == [1] and sim["stop_reason"] == "stopped: test over"
+    steps = sim["steps"]
     lost_at = next(e["tick"] for e in sim["events"] if e["event"] == "lost")
-    assert 40 <= lost_at < 300
+    assert 40 <= lost_at < steps
     pos = run["sim"]["pos"][lost_at + 1:, 1]
     assert (pos == pos[0]).all(), "a lost robot is stopped"
     assert metrics["distributed"]["lost_robots"] == [1] and metrics["distributed"]["missing_maps"] == [1]
     assert metrics["distributed"]["processes"]["agent-1"] == -signal.SIGKILL
     for r in (0, 2):
-        assert run["agents_json"][r]["status"] == "stopped" and run["agents_json"][r]["last_tick"] == 299
+        assert run["agents_json"][r]["status"] == "stopped" and run["agents_json"][r]["last_tick"] >= steps - 1
     rec = [json.loads(line) for line in (out / "faults.jsonl").read_text().splitlines()]
-    assert len(rec) == 1 and rec[0]["applied_from_tick"] == rec[0]["received_at_tick"] + 1
-    assert rec[0]["faults"]["per_link"]["0:2"]["latency"] == 2
+    assert len(rec) == 2 and all(r["applied_from_tick"] == r["received_at_tick"] + 1 for r in rec)
+    assert rec[0]["faults"]["per_link"]["0:2"]["latency"] == 2 and rec[1]["faults"]["per_link"] == {}
+    assert rec[0]["applied_from_tick"] <= rec[1]["applied_from_tick"] < steps
 
 
 def _garbage_for(keys: Keys, n: int) -> list[tuple[str, bytes]]:
@@ -142,7 +165,7 @@ def _garbage_for(keys: Keys, n: int) -> list[tuple[str, bytes]]:
 
 
 def test_malformed_frames_on_every_key_are_dropped_and_counted(tmp_path):
-    sc = small_scenario(n=3, steps=300, planner="random")
+    sc = small_scenario(n=3, steps=500, planner="random")
     out = tmp_path / "run"
     port = free_tcp_port()
     # the outside session listens and every process of the run connects to it (swarm run --connect)
