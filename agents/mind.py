@@ -25,7 +25,7 @@ from sim.config import MindConfig
 from . import bitmaps
 from .codec import DecodeCache
 from .fusion import fuse_packed
-from .neighbours import choose_neighbours
+from .neighbours import choose_neighbours, virtual_neighbours
 from .types import MapCodec, MindView, NeighbourSet, PeerMemory, SensorPatches, ShareMessage
 
 __all__ = ["Minds"]
@@ -181,7 +181,9 @@ class Minds:
     def _choose(self, pos: np.ndarray, usable: list[list[ShareMessage]]) -> NeighbourSet:
         """Algorithm 2 over the usable messages of each batch row."""
         n = self.n
-        k = max(1, max((len(row) for row in usable), default=0))
+        k = max((len(row) for row in usable), default=0)
+        if k == 0:
+            return virtual_neighbours(pos, self.cfg.max_neighbours, self.shape)
         cand_ids = np.full((n, k), -1, dtype=np.int64)
         cand_pos = np.zeros((n, k, 2))
         cand_vel = np.zeros((n, k, 2))

@@ -19,7 +19,7 @@ import numpy as np
 
 from .types import NeighbourSet
 
-__all__ = ["opposite_corner", "choose_neighbours"]
+__all__ = ["opposite_corner", "choose_neighbours", "virtual_neighbours"]
 
 
 def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
@@ -61,6 +61,20 @@ def _as_float(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarra
     if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) or arr.shape != shape:
         raise ValueError(f"{name} must be a real array of shape {shape}, got {arr.dtype} {arr.shape}")
     return arr.astype(np.float64, copy=False)
+
+
+def virtual_neighbours(own_pos: np.ndarray, M: int, shape: tuple[int, int]) -> NeighbourSet:
+    """Algorithm 2 when no robot heard anyone (m = 0 for all): M virtual agents each.
+
+    Equal to :func:`choose_neighbours` with no valid candidate, without its validation and
+    sorting: most robots hear nobody at most ticks, and an agent process pays numpy's call
+    overhead for every array operation.
+    """
+    own_pos = np.asarray(own_pos, dtype=np.float64)
+    n = own_pos.shape[0]
+    corner = np.repeat(opposite_corner(own_pos, shape)[:, None, :], int(M), axis=1)
+    return NeighbourSet(ids=np.full((n, int(M)), -1, dtype=np.int64), position=corner,
+                        velocity=np.zeros((n, int(M), 2)), target=corner.copy())
 
 
 def choose_neighbours(

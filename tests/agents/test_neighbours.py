@@ -161,3 +161,16 @@ def test_bad_input_rejected():
         choose_neighbours(np.zeros((1, 2)), np.array([0]), ids, z, z, z, 3, SHAPE, comm_range=-1.0)
     with pytest.raises(ValueError, match="finite"):
         choose_neighbours(np.full((1, 2), np.nan), np.array([0]), ids, z, z, z, 3, SHAPE)
+
+
+def test_virtual_neighbours_equals_choose_with_no_candidates():
+    from agents.neighbours import choose_neighbours, virtual_neighbours
+
+    rng = np.random.default_rng(7)
+    pos = rng.uniform(0, 90, size=(6, 2))
+    empty = np.full((6, 2), -1)
+    ref = choose_neighbours(pos, np.arange(6), empty, np.zeros((6, 2, 2)), np.zeros((6, 2, 2)), np.zeros((6, 2, 2)), 3, (80, 90))
+    fast = virtual_neighbours(pos, 3, (80, 90))
+    for name in ("ids", "position", "velocity", "target"):
+        a, b = getattr(ref, name), getattr(fast, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
