@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import math
 import random
 import struct
 import sys
@@ -498,9 +497,8 @@ class MavlinkTarget:
         if side == "robot":
             enc = self.encoder
             nan_frame = bytearray(enc.setpoint(rng.randrange(10_000), (0.0, 0.0)))
-            off = 10 + 4 + 4 * 9  # time_boot_ms, x y z vx vy vz afx...: afx is the 7th float after time
+            # payload: time_boot_ms, then x y z vx vy vz afx ... (float32): afx is float 6
             nan_frame[10 + 4 + 4 * 6: 10 + 4 + 4 * 7] = struct.pack("<f", float("nan"))
-            del off
             out.append(Mutant(_resign(bytes(nan_frame), KEY), "nan_setpoint", frozenset({"not_finite"}), True))
             sp = enc._mav.set_position_target_local_ned_encode(
                 rng.randrange(10_000) * 100 + rng.choice([1, 50]), ROBOT + 1, M.COMP_SIM, M.mavlink2.MAV_FRAME_LOCAL_NED,

@@ -87,6 +87,9 @@ class SacArgs:
     retraining on everything collected so far."""
     difficulty: tuple[float, float] = (0.1, 0.4)
     """Map difficulty range of the training / evaluation worlds (paper Table 1)."""
+    critic_warmup: int = 0
+    """SAC updates of the critics alone (actor frozen) after behaviour cloning, so that the first
+    actor updates follow a critic of the cloned policy instead of a random one."""
     target_max_px: float | None = 100.0
     """Navigation targets at most this far (None: anywhere reachable). Ours, for the small budget."""
     target_timeout: int = 600
@@ -208,6 +211,40 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
     who = "teacher" if actor is None else "cloned actor (DAgger)"
     log(f"demonstrations: {steps * env.num_envs} transitions, {who} arrived {arrived}, collided {collided}")
     return np.concatenate(xs), np.concatenate(ys), {"arrived": arrived, "collided": collided}
+
+
+class _FrozenOptimizer:
+    """Stands in for the actor's optimizer during critic warm-up: its step does nothing."""
+
+    def __init__(self, real) -> None:
+        self.param_groups = [dict(g) for g in real.param_groups]
+
+    def zero_grad(self, *a, **k) -> None:
+        pass
+
+    def step(self, *a, **k) -> None:
+        pass
+
+
+def warm_up_critic(model, updates: int, batch: int) -> None:
+    """``updates`` SAC updates with the actor's parameters left unchanged (critics and the
+    entropy coefficient learn); needs a filled replay buffer."""
+    from stable_baselines3.common.logger import configure
+
+    if updates <= 0:
+        return
+    if getattr(model, "_logger", None) is None:
+        model.set_logger(configure(None, []))
+    real = model.actor.optimizer
+    before = {k: v.clone() for k, v in model.actor.state_dict().items()}
+    model.actor.optimizer = _FrozenOptimizer(real)
+    try:
+        model.train(gradient_steps=int(updates), batch_size=int(batch))
+    finally:
+        model.actor.optimizer = real
+        model.actor.zero_grad(set_to_none=True)
+    after = model.actor.state_dict()
+    assert all(bool((before[k] == after[k]).all()) for k in before), "actor changed during critic warm-up"
 
 
 def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None]) -> list[float]:
@@ -391,10 +428,14 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
                 stats.append(st)
                 losses += behaviour_clone(model, x, y, args.bc_epochs, args.batch_size, args.seed + r, log)
             del x, y
+            if args.critic_warmup > 0:
+                warm_up_critic(model, args.critic_warmup, args.batch_size)
+                log(f"critic warm-up: {args.critic_warmup} updates with the actor frozen")
             state["bc"] = {"teacher": "agents.planning.navigation.PathNavigator", "env_steps": args.bc_steps,
                            "rounds": int(max(1, args.bc_rounds)), "dagger": args.bc_rounds > 1,
                            "transitions": args.bc_steps * env.num_envs * max(1, args.bc_rounds), "noise": args.bc_noise,
-                           "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats}
+                           "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats,
+                           "critic_warmup_updates": int(args.critic_warmup)}
             env.reset()  # the learner starts on fresh worlds after the demonstrations
     model.set_random_seed(args.seed)
 
@@ -531,6 +572,7 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
         p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
         p.add_argument("--bc-noise", type=float, default=d.bc_noise)
         p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
+        p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only SAC updates after cloning")
         p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
     else:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
@@ -548,6 +590,7 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         a.eval_seeds = EXPL_EVAL_SEEDS
     if task == "navigation":
         a.bc_steps, a.bc_epochs, a.bc_noise, a.bc_rounds = ns.bc_steps, ns.bc_epochs, ns.bc_noise, ns.bc_rounds
+        a.critic_warmup = ns.critic_warmup
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
     else:
         a.nav_policy, a.expl_max_ticks = ns.nav_policy, ns.max_ticks

@@ -111,3 +111,18 @@ def test_learned_controller_runs_in_embedded_team(tmp_path):
         team.step()
     assert np.isfinite(team.state.pos).all() and team.tick == 5
     assert ctrl.choices >= 2  # the exploration policy chose a waypoint per robot
+
+
+def test_critic_warmup_leaves_the_actor_alone(tmp_path):
+    from policies import train_sac as T
+
+    args = _args(tmp_path / "nav.zip", bc_steps=30)
+    enc, _ = T._encoder(args, PRESET)
+    env = T.make_env(args, PRESET, enc, seed=0, teacher=True)
+    model, _, _ = T.make_model(args, env, PRESET)
+    T.collect_demonstrations(model, env, 30, 0.1, np.random.default_rng(0), lambda s: None)
+    actor0 = {k: v.clone() for k, v in model.actor.state_dict().items()}
+    critic0 = {k: v.clone() for k, v in model.critic.state_dict().items()}
+    T.warm_up_critic(model, 5, 16)
+    assert all(torch.equal(actor0[k], v) for k, v in model.actor.state_dict().items())
+    assert any(not torch.equal(critic0[k], v) for k, v in model.critic.state_dict().items())

@@ -9,7 +9,6 @@ key, and replayed frames, and accept a restarted robot (new process, new encoder
 going forward.
 """
 
-import asyncio
 import json
 import subprocess
 import sys
@@ -26,7 +25,7 @@ from swarm import cli  # noqa: E402
 from swarm.keys import Keys  # noqa: E402
 from swarm.keystore import KeyStore  # noqa: E402
 from swarm.mavlink import Heartbeat, MavlinkEncoder, MavlinkParser, Setpoint  # noqa: E402
-from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint  # noqa: E402
+from swarm.transport import free_tcp_port, tcp_endpoint  # noqa: E402
 from swarm.wire import RejectCounter  # noqa: E402
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
