@@ -183,8 +183,10 @@ class LatentCodec:
             if payload.shape != (d + _SCALE_BYTES,):
                 raise ValueError(f"{where}: expected shape ({d + _SCALE_BYTES},) (int8 latent + float32 scale), got {payload.shape}")
             scale = float(np.frombuffer(np.ascontiguousarray(payload[d:]).tobytes(), dtype="<f4")[0])
-            if not np.isfinite(scale) or scale <= 0:
-                raise ValueError(f"{where}: int8 scale must be finite and > 0, got {scale}")
+            # Latents are tanh outputs (|z| < 1), so an honest sender's scale is <= 1/127;
+            # allowing up to 1 leaves room for noise and refuses scales that overflow.
+            if not np.isfinite(scale) or not 0 < scale <= 1.0:
+                raise ValueError(f"{where}: int8 scale must be finite and in (0, 1], got {scale}")
             return payload[:d].astype(np.float32) * np.float32(scale)
         if payload.dtype.kind != "f":
             raise ValueError(f"{where}: expected a float latent ({self.dtype}), got dtype {payload.dtype}")

@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "swarm.cmd_telemetry",
     "swarm.cmd_compose",
     "swarm.cmd_keys",
+    "swarm.cmd_figures",
 ]
 
 
@@ -65,6 +66,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm {args.command}: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -67,5 +67,19 @@ def test_mapgen_png_round_trips_through_map_loader(tmp_path):
 
 
 def test_console_script_is_installed():
-    out = subprocess.run([sys.executable, "-m", "swarm.cli", "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "swarm", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "mapgen" in out.stdout and "run" in out.stdout
+
+
+def test_reconstruction_figure_with_shipped_weights(tmp_path, capsys):
+    out = tmp_path / "fig5.png"
+    assert main(["figure", "reconstruction", "--preset", "small", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert out.stat().st_size > 10_000
+    assert "spiral" in text and "pixel accuracy" in text
+
+
+def test_reconstruction_figure_without_weights_is_one_line(tmp_path, capsys):
+    code = main(["figure", "reconstruction", "--weights", str(tmp_path / "none.pt"), "--out", str(tmp_path / "f.png")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1

@@ -248,9 +248,6 @@ def test_harness_smoke():
     assert M.REJECT_KINDS  # imported for the parser kinds
 
 
-@pytest.mark.xfail(strict=True, reason="found by bench/fuzz.py, not fixed here (policies/latent_codec.py is not "
-                   "this change's file): an int8 payload with a finite but huge scale (e.g. 3e38) passes "
-                   "LatentCodec.latent_of and dequantises to inf, which reaches the decoder network")
 def test_int8_latent_with_a_huge_scale_is_refused(latent_target):
     q = np.full(2048 + 4, 127, np.int8)
     q[2048:] = np.frombuffer(np.array([3e38], "<f4").tobytes(), np.int8)
