@@ -208,16 +208,28 @@ class Minds:
             self_exp=self.self_exp, neighbours=neighbours, peers=self.peers,
         )
 
-    def share(self, tick: int, pos: np.ndarray, vel: np.ndarray, targets: np.ndarray) -> list[ShareMessage]:
-        """One share message per robot: id, tick, state, target and the encoded self maps."""
+    def share(self, tick: int, pos: np.ndarray, vel: np.ndarray, targets: np.ndarray,
+              encode: np.ndarray | None = None) -> list[ShareMessage]:
+        """One share message per robot: id, tick, state, target and the encoded self maps.
+
+        ``encode`` (n,) bool, optional: only these rows are encoded; the others carry
+        ``None`` payloads (the embedded runtime skips encoding for robots nobody can hear,
+        which saves an autoencoder pass per robot and tick and changes no delivery).
+        """
         n = self.n
-        payloads = self.codec.encode(np.concatenate([self.self_obs, self.self_exp]), self.shape)
+        rows = np.arange(n) if encode is None else np.flatnonzero(np.asarray(encode, dtype=bool))
+        obs: list = [None] * n
+        exp: list = [None] * n
+        if rows.size:
+            payloads = self.codec.encode(np.concatenate([self.self_obs[rows], self.self_exp[rows]]), self.shape)
+            for j, i in enumerate(rows):
+                obs[i], exp[i] = payloads[j], payloads[rows.size + j]
         return [
             ShareMessage(
                 sender=int(self.ids[i]), tick=int(tick),
                 position=np.array(pos[i], dtype=np.float64), velocity=np.array(vel[i], dtype=np.float64),
                 target=np.array(targets[i], dtype=np.float64),
-                obstacles=payloads[i], explored=payloads[n + i], codec=self.codec.name,
+                obstacles=obs[i], explored=exp[i], codec=self.codec.name,
             )
             for i in range(n)
         ]

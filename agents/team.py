@@ -20,7 +20,7 @@ from sim.radio import RadioModel
 
 from . import bitmaps
 from .mind import Minds
-from .types import MapCodec, SensorPatches, ShareMessage
+from .types import MapCodec, MindView, SensorPatches, ShareMessage
 
 __all__ = ["EmbeddedTeam", "Frame", "TickInputs", "run_seeds"]
 
@@ -100,6 +100,7 @@ class EmbeddedTeam:
         self.minds = Minds(self.ids, self.n_agents, self.grid.shape, cfg.mind, self.codec, comm_range=None)
         self.controller.reset(self.ids, int(self.seed))
         self.targets = pos.copy()
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
         self.tick = 0
         self.recorder = metrics.EpisodeRecorder(self.n_agents, cfg.world.dt, horizon_s=cfg.episode.max_steps * cfg.world.dt)
         self.coverage = 0.0
@@ -107,7 +108,16 @@ class EmbeddedTeam:
 
     # ------------------------------------------------------------------ loop
     def step(self) -> dict[str, float]:
-        """Advance one tick; returns this tick's record (coverage etc.)."""
+        """Advance one tick; returns this tick's record (tick, coverage)."""
+        view = self.begin_tick()
+        accel, targets = self.controller.act(view)
+        self.end_tick(accel, targets)
+        return {"tick": view.tick, "coverage": self.coverage}
+
+    def begin_tick(self) -> MindView:
+        """First half of tick k: the world senses, every robot reads its inputs (state,
+        sensor patch, radio deliveries due at k), Algorithm 2 and fusion -> the view a
+        controller acts on.  Training environments call this, act, then :meth:`end_tick`."""
         cfg, k = self.preset, self.tick
         pos, vel = self.state.pos.copy(), self.state.vel.copy()
         origin, sensed, obstacles = sensing.sense(self.grid, pos, cfg.world.sensing_radius, cfg.world.line_of_sight)
@@ -117,10 +127,18 @@ class EmbeddedTeam:
             self.on_inputs(TickInputs(k, pos, vel, patches, inbox))
         self.minds.sense(patches)
         nbrs = self.minds.integrate(k, pos, inbox)
-        view = self.minds.view(k, pos, vel, nbrs)
-        accel, targets = self.controller.act(view)
+        self._pending = (pos, vel)
+        return self.minds.view(k, pos, vel, nbrs)
+
+    def end_tick(self, accel: np.ndarray, targets: np.ndarray) -> kinematics.StepResult:
+        """Second half of tick k: share messages out, the world integrates ``accel`` (N, 2)
+        px/s^2, the radio schedules deliveries, coverage and metrics are recorded."""
+        if self._pending is None:
+            raise RuntimeError("end_tick() without begin_tick()")
+        (pos, vel), self._pending = self._pending, None
+        cfg, k = self.preset, self.tick
         self.targets = np.asarray(targets, dtype=np.float64)
-        messages = self.minds.share(k, pos, vel, self.targets)
+        messages = self.minds.share(k, pos, vel, self.targets, encode=self._audible(pos))
         # Setpoints travel as MAVLink float32 in the distributed runtime; rounding them here
         # too makes both runtimes integrate identical commands (bit-for-bit equivalence).
         accel = np.asarray(accel, dtype=np.float64).astype(np.float32).astype(np.float64)
@@ -133,11 +151,27 @@ class EmbeddedTeam:
         union = np.bitwise_or.reduce(self.minds.self_exp, axis=0)
         self.coverage = float(bitmaps.popcount(union)) / self.grid.size
         self.recorder.record(self.coverage, result.moved, result.obstacle_hit, result.robot_hit,
-                             bytes_sent=sum(m.payload_bytes() for m in messages))
+                             bytes_sent=sum(self._message_bytes(m) for m in messages))
         if self.frame_every and k % self.frame_every == 0:
             self._snapshot(bitmaps.unpack(union, self.grid.shape[1]))
         self.tick += 1
-        return {"tick": k, "coverage": self.coverage}
+        return result
+
+    def _audible(self, pos: np.ndarray) -> np.ndarray | None:
+        """(N,) bool: robots that some other robot is within radio range of (a superset of
+        those whose message the radio can deliver).  Only codecs whose payload size does not
+        depend on the map (latents) skip the others, so bytes-sent figures stay exact."""
+        if getattr(self.codec, "payload_nbytes", None) is None:
+            return None
+        d = pos[:, None, :] - pos[None, :, :]
+        near = (d[..., 0] ** 2 + d[..., 1] ** 2) <= self.preset.radio_range ** 2
+        np.fill_diagonal(near, False)
+        return near.any(axis=1)
+
+    def _message_bytes(self, m: ShareMessage) -> int:
+        if m.obstacles is None:  # not encoded (nobody in range): same size as any latent
+            return 8 + 8 + 6 * 8 + 2 * int(self.codec.payload_nbytes)
+        return m.payload_bytes()
 
     def _broadcast(self, tick: int, messages: list[ShareMessage], pos: np.ndarray) -> None:
         """Hand this tick's share messages to the radio (true positions at send time)."""

@@ -9,10 +9,10 @@ model (one shared policy) fills one replay buffer with every robot's transitions
 (ground map, kinematics, radio model, :class:`agents.mind.Minds`) and drive its tick in two
 halves (:class:`TeamTicker`): ``begin`` = sense -> radio deliveries -> Algorithm 2 + fusion ->
 the :class:`MindView` the policy observes; ``end`` = share messages -> world integration ->
-radio scheduling -> coverage record.  That is exactly :meth:`EmbeddedTeam.step` with the
-controller call cut out (the policy acts between the halves); ``tests/policies/test_envs.py``
-checks that a ticker driven by a controller reproduces ``EmbeddedTeam.step`` bit for bit, and
-if the team grows ``begin_tick`` / ``end_tick`` methods the ticker uses them instead.
+radio scheduling -> coverage record.  These are :meth:`EmbeddedTeam.begin_tick` and
+:meth:`EmbeddedTeam.end_tick`, the two halves of :meth:`EmbeddedTeam.step` (the policy acts
+between them); ``tests/policies/test_envs.py`` checks a ticker driven by a controller
+reproduces ``EmbeddedTeam.step`` bit for bit.
 
 **Randomness**: one seed (``VecEnv.seed(s)`` or the constructor's ``seed``); world episode
 ``e`` draws its map difficulty, map, team seed and targets from ``SeedSequence(s,
@@ -93,52 +93,14 @@ class TeamTicker:
 
     def __init__(self, team: EmbeddedTeam) -> None:
         self.team = team
-        self._pending: tuple[np.ndarray, np.ndarray] | None = None
 
     def begin(self) -> MindView:
         """First half of tick k: sensing, radio in, Algorithm 2, fusion -> the view."""
-        t = self.team
-        if hasattr(t, "begin_tick"):
-            view = t.begin_tick()
-            self._pending = (view.pos, view.vel)
-            return view
-        cfg, k = t.preset, t.tick
-        pos, vel = t.state.pos.copy(), t.state.vel.copy()
-        origin, sensed, obstacles = sensing.sense(t.grid, pos, cfg.world.sensing_radius, cfg.world.line_of_sight)
-        patches = SensorPatches(origin, sensed, obstacles)
-        inbox = t._inbox(k)
-        if t.on_inputs is not None:
-            from agents.team import TickInputs
-            t.on_inputs(TickInputs(k, pos, vel, patches, inbox))
-        t.minds.sense(patches)
-        nbrs = t.minds.integrate(k, pos, inbox)
-        self._pending = (pos, vel)
-        return t.minds.view(k, pos, vel, nbrs)
+        return self.team.begin_tick()
 
     def end(self, accel: np.ndarray, targets: np.ndarray) -> kinematics.StepResult:
         """Second half: share, integrate, radio out, coverage; returns the world's step result."""
-        t = self.team
-        if self._pending is None:
-            raise RuntimeError("TeamTicker.end() without begin()")
-        pos, vel = self._pending
-        self._pending = None
-        if hasattr(t, "end_tick"):
-            return t.end_tick(accel, targets)
-        cfg, k = t.preset, t.tick
-        t.targets = np.asarray(targets, dtype=np.float64)
-        messages = t.minds.share(k, pos, vel, t.targets)
-        accel = np.asarray(accel, dtype=np.float64).astype(np.float32).astype(np.float64)
-        result = kinematics.step(t.state, accel, t.grid, cfg.world, t.forbidden)
-        t.state = result.state
-        t._broadcast(k, messages, pos)
-        union = np.bitwise_or.reduce(t.minds.self_exp, axis=0)
-        t.coverage = float(bitmaps.popcount(union)) / t.grid.size
-        t.recorder.record(t.coverage, result.moved, result.obstacle_hit, result.robot_hit,
-                          bytes_sent=sum(m.payload_bytes() for m in messages))
-        if t.frame_every and k % t.frame_every == 0:
-            t._snapshot(bitmaps.unpack(union, t.grid.shape[1]))
-        t.tick += 1
-        return result
+        return self.team.end_tick(accel, targets)
 
 
 # ------------------------------------------------------------------------------ configs
@@ -336,7 +298,6 @@ class NavigationVecEnv(_TeamVecEnv):
                                 world_collision=bool(res.obstacle_hit[i] | res.robot_hit[i]),
                                 ticks=int(self.target_ticks[i]))
             if world_over:
-                self.ticker._pending = None
                 obs = self._start_world()
             else:
                 self._draw_targets(dones)
@@ -407,7 +368,6 @@ class ExplorationVecEnv(_TeamVecEnv):
             for i in range(n):
                 infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": not terminated},
                                 is_success=bool(terminated), ticks=int(self.team.tick))
-            self.ticker._pending = None
             obs = self._start_world()
         return obs, rew.astype(np.float32), dones, infos
 

@@ -66,3 +66,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm {args.command}: interrupted", file=sys.stderr)
         return 130
 
+
+if __name__ == "__main__":
+    # Run the imported module's main, not this __main__ copy: subcommands raise
+    # swarm.cli.UsageError, which only the real module's main() catches.
+    from swarm.cli import main as _main
+
+    sys.exit(_main())

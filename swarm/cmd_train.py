@@ -47,7 +47,14 @@ def register_autoencoder(train_sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_autoencoder)
 
 
-TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder]
+def register_sac(sub: argparse._SubParsersAction) -> None:
+    """``swarm train navigation|exploration`` (policies.train_sac; torch loads when run)."""
+    from policies.train_sac import register_sac_commands
+
+    register_sac_commands(sub)
+
+
+TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder, register_sac]
 """One registration function per ``swarm train`` subcommand."""
 
 
