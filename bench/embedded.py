@@ -64,12 +64,14 @@ def main() -> None:
         for _ in range(args.warmup):
             team.step()
         parts.clear()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(args.ticks):
             team.step()
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
         ms = 1000 * total / args.ticks
-        print(f"N={n:3d}: {ms:7.2f} ms/tick  {args.ticks / total:7.1f} ticks/s  ({100 / ms:.1f}x real time)  "
+        # CPU time is what the tick costs; wall time also counts waiting for a shared core.
+        print(f"N={n:3d}: {ms:7.2f} ms/tick wall, {1000 * cpu / args.ticks:7.2f} ms/tick CPU  "
+              f"{args.ticks / total:7.1f} ticks/s  ({100 / ms:.1f}x real time)  "
               f"coverage {team.coverage:.1%} at tick {team.tick}")
         for label, sec in sorted(parts.items(), key=lambda kv: -kv[1]):
             print(f"        {label:20s} {1000 * sec / args.ticks:7.2f} ms/tick")

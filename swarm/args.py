@@ -15,6 +15,17 @@ def preset_name(text: str) -> str:
     return text
 
 
+def _number(text: str, cast, lo: float, hi: float, what: str):
+    """``cast(text)`` if it lies in [lo, hi], else an ArgumentTypeError naming ``what``."""
+    try:
+        v = cast(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {v}")
+    return v
+
+
 def difficulty(text: str) -> float:
     try:
         d = float(text)
@@ -26,33 +37,15 @@ def difficulty(text: str) -> float:
 
 
 def probability(text: str) -> float:
-    try:
-        p = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text!r}") from None
-    if not 0.0 <= p <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {p}")
-    return p
+    return _number(text, float, 0.0, 1.0, "a probability in [0, 1]")
 
 
 def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer (>= 1), got {v}")
-    return v
+    return _number(text, int, 1, float("inf"), "a positive integer (>= 1)")
 
 
 def nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
+    return _number(text, int, 0, float("inf"), "a non-negative integer")
 
 
 def int_list(text: str) -> list[int]:
