@@ -160,8 +160,9 @@ class EmbeddedTeam:
     def _audible(self, pos: np.ndarray) -> np.ndarray | None:
         """(N,) bool: robots that some other robot is within radio range of (a superset of
         those whose message the radio can deliver).  Only codecs whose payload size does not
-        depend on the map (latents) skip the others, so bytes-sent figures stay exact."""
-        if getattr(self.codec, "payload_nbytes", None) is None:
+        depend on the map (latents, with ``payload_nbytes()``) skip the others, so bytes-sent
+        figures stay exact."""
+        if not callable(getattr(self.codec, "payload_nbytes", None)):
             return None
         d = pos[:, None, :] - pos[None, :, :]
         near = (d[..., 0] ** 2 + d[..., 1] ** 2) <= self.preset.radio_range ** 2
@@ -170,7 +171,7 @@ class EmbeddedTeam:
 
     def _message_bytes(self, m: ShareMessage) -> int:
         if m.obstacles is None:  # not encoded (nobody in range): same size as any latent
-            return 8 + 8 + 6 * 8 + 2 * int(self.codec.payload_nbytes)
+            return 8 + 8 + 6 * 8 + 2 * int(self.codec.payload_nbytes())
         return m.payload_bytes()
 
     def _broadcast(self, tick: int, messages: list[ShareMessage], pos: np.ndarray) -> None:

@@ -120,8 +120,6 @@ class LatentCodec:
         self.name = "latent" if dtype == "float32" else f"latent-{dtype}"
         self.size = int(model.input_size)
         self.latent_dim = int(model.latent_dim)
-        self.payload_nbytes = {"float32": 4, "float16": 2, "int8": 1}[dtype] * self.latent_dim + (_SCALE_BYTES if dtype == "int8" else 0)
-        """Bytes of every payload (fixed: the runtime may skip encoding unheard robots)."""
         self.batch_size = int(batch_size)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()

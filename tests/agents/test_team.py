@@ -107,3 +107,40 @@ def test_partition_keeps_groups_apart():
 def test_bad_team_size():
     with pytest.raises(ValueError, match="at least one robot"):
         _team(n=0)
+
+
+class _RawCodec:
+    """Fixed-size payloads (the packed words themselves), counting encoded maps."""
+
+    name = "raw"
+
+    def __init__(self):
+        self.encoded = 0
+
+    def encode(self, packed, shape):
+        self.encoded += packed.shape[0]
+        return [packed[i].tobytes() for i in range(packed.shape[0])]
+
+    def decode(self, payloads, shape):
+        from agents import bitmaps as bm
+
+        wq = bm.words_per_row(shape[1])
+        return np.stack([np.frombuffer(p, dtype=np.uint64).reshape(shape[0], wq) for p in payloads])
+
+
+class _SizedRawCodec(_RawCodec):
+    def payload_nbytes(self):
+        return 128 * 2 * 8  # 128 rows x 2 words x 8 bytes
+
+
+def test_unheard_robots_are_not_encoded_and_nothing_else_changes():
+    preset = get_preset("small").with_overrides(world={"size": 128, "clearing_radius": 20})
+    grid = generate_map(128, 0.3, np.random.default_rng(3), clearing_radius=20)
+    teams = [EmbeddedTeam(grid, preset, 4, RandomWaypointController(grid.shape), c(), seed=3) for c in (_RawCodec, _SizedRawCodec)]
+    traces = [_trace(t, 150) for t in teams]
+    assert np.array_equal(traces[0], traces[1])
+    assert teams[0].summary() == teams[1].summary()
+    for k, v in teams[0].minds.state_dict().items():
+        assert np.array_equal(v, teams[1].minds.state_dict()[k]), k
+    assert teams[0].codec.encoded == 2 * 4 * 150
+    assert teams[1].codec.encoded < teams[0].codec.encoded
