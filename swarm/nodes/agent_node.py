@@ -296,7 +296,7 @@ class _Agent:
                 self.rejects.reject(exc)
                 return
             if isinstance(cmd, RunCommand) and cmd.op == "stop":
-                self.stop = self.stop or "stopped"
+                self.stop = self.stop or ("terminated" if cmd.reason == "terminated" else "stopped")
 
     def ready_tick(self) -> tuple[Optional[int], Optional[float]]:
         """(tick to act on now, None) or (None, seconds to wait for its bundle)."""

@@ -300,6 +300,7 @@ class _Radio:
                 self.rejects.reject(exc)
                 return
             if isinstance(cmd, RunCommand) and cmd.op == "stop":
+                self.terminated = self.terminated or cmd.reason == "terminated"
                 if self.stop_tick is None:
                     self.stop_tick = cmd.tick if cmd.tick is not None else self.latest_world + 1
                     self.stop_since = time.monotonic()

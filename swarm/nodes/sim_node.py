@@ -399,7 +399,10 @@ class _Sim:
     async def shutdown(self, reason: str) -> None:
         """Tell everyone to stop (until their tokens are gone, at most a few seconds)."""
         self.started = False  # tokens vanishing now are processes ending, not robots lost
-        stop = encode_control(RunCommand(op="stop", reason="done", tick=self.world.tick))
+        # The reason travels with the command: a run ended by a signal ends everyone's status
+        # as "terminated", whichever reaches a node first, the signal or this command.
+        stop = encode_control(RunCommand(op="stop", reason="terminated" if reason == "terminated" else "done",
+                                         tick=self.world.tick))
         put = self.shell.put
         t0 = time.monotonic()
         last = -1.0
