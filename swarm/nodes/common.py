@@ -18,7 +18,9 @@ import zenoh
 
 from ..keys import Keys
 from ..scenario import Scenario
-from ..transport import AliveEvent, Bridge, Inbox, Received, TransportSettings, add_transport_args, open_session, settings_from
+from ..transport import (
+    AliveEvent, Bridge, Inbox, Received, TransportSettings, add_transport_args, direct_callback, open_session, settings_from,
+)
 
 __all__ = [
     "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
@@ -202,7 +204,7 @@ class MergedInbox(Inbox):
         def on_sample(sample: zenoh.Sample) -> None:
             push(Received(str(sample.key_expr), sample.payload.to_bytes(), "put" if sample.kind == put_kind else "delete"))
 
-        self._subs.append(self.session.declare_subscriber(key_expr, on_sample))
+        self._subs.append(self.session.declare_subscriber(key_expr, direct_callback(on_sample)))
 
     def add_alive(self, key_expr: str, history: bool = True) -> None:
         push = self._push
