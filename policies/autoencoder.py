@@ -11,7 +11,7 @@ Architecture (paper preset, Table 2 exactly)::
 
 The ``small`` preset (256x256) uses six blocks with channels 16, 32, 64, 128, 128, 128 and
 still ends at 128x4x4 = 2048, so every policy keeps the paper's observation layout.  In
-general the channels of block ``i`` are ``min(16 * 2**i, 128)`` and the last block has
+general the channels of block ``i`` are ``min(base * 2**i, max)`` (Table 2: base 16, max 128) and the last block has
 ``latent_dim / side**2`` channels, ``side = input_size / 2**blocks``; a config that does not
 divide evenly is rejected with a ValueError (tests use e.g. a 32x32, 3-block, 2048-d model).
 
@@ -74,7 +74,10 @@ def channel_plan(cfg: AutoencoderConfig) -> list[int]:
             f"latent_dim {latent} is not a multiple of the bottleneck area {side}x{side} "
             f"(input_size {size}, blocks {blocks})"
         )
-    channels = [min(16 * 2**i, 128) for i in range(blocks - 1)]
+    base, cap = int(cfg.base_channels), int(cfg.max_channels)
+    if base < 1 or cap < base:
+        raise ValueError(f"autoencoder widths need 1 <= base_channels <= max_channels, got {base}, {cap}")
+    channels = [min(base * 2**i, cap) for i in range(blocks - 1)]
     channels.append(latent // (side * side))
     return channels
 
@@ -84,7 +87,8 @@ def config_to_dict(cfg: AutoencoderConfig) -> dict[str, Any]:
 
 
 def config_from_dict(d: dict[str, Any]) -> AutoencoderConfig:
-    return AutoencoderConfig(input_size=int(d["input_size"]), blocks=int(d["blocks"]), latent_dim=int(d["latent_dim"]))
+    return AutoencoderConfig(input_size=int(d["input_size"]), blocks=int(d["blocks"]), latent_dim=int(d["latent_dim"]),
+                             base_channels=int(d.get("base_channels", 16)), max_channels=int(d.get("max_channels", 128)))
 
 
 def _down(cin: int, cout: int, last: bool) -> nn.Sequential:

@@ -377,6 +377,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help="torch seed")
     p.add_argument("--data-seed", type=int, default=d.data_seed, help="seed of the generated maps and split")
     p.add_argument("--maps", type=int, default=d.maps, help="number of generated maps (default 2000)")
+    p.add_argument("--base-channels", type=int, default=0, help="first-block channels (default: the preset's)")
+    p.add_argument("--max-channels", type=int, default=0, help="cap on inner block channels (default: the preset's)")
     p.add_argument("--full-share", type=float, default=d.full_share, help="share of full maps among training images")
     p.add_argument("--partial-pool", default="", help="npz of recorded partial self maps (obstacles/explored, packed) to train on")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads (default 1)")
@@ -404,7 +406,15 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         raise ValueError(f"--partial-pool: no file {ns.partial_pool}")
     if not str(ns.out).endswith(".pt"):
         raise ValueError(f"--out must name a .pt file, got {ns.out!r}")
-    return TrainArgs(
+    config = None
+    if ns.base_channels or ns.max_channels:
+        base = get_preset(ns.preset).autoencoder
+        config = dataclasses.replace(base, base_channels=ns.base_channels or base.base_channels,
+                                     max_channels=ns.max_channels or base.max_channels)
+        from .autoencoder import channel_plan
+
+        channel_plan(config)  # ValueError naming the bad widths
+    return TrainArgs(config=config, 
         out=ns.out, preset=ns.preset, epochs=ns.epochs, batch=ns.batch, lr=ns.lr, seed=ns.seed,
         data_seed=ns.data_seed, maps=ns.maps, full_share=ns.full_share, threads=ns.threads, partial_pool=ns.partial_pool,
         resume=ns.resume, checkpoint_dir=ns.checkpoint_dir, cache_dir=ns.cache_dir,

@@ -92,6 +92,10 @@ class AutoencoderConfig:
     blocks: int = 7
     """Stride-2 conv blocks; input_size / 2**blocks = 4 so that 128 x 4 x 4 = 2048."""
     latent_dim: int = 2048
+    base_channels: int = 16
+    """Channels of the first block; block i has min(base * 2**i, max_channels) (Table 2: 16)."""
+    max_channels: int = 128
+    """Cap on inner block channels (Table 2: 128); the last block has latent_dim / side**2."""
 
 
 @dataclass(frozen=True)
