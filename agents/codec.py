@@ -94,6 +94,27 @@ class DecodeCache:
         # bytes(7) would allocate 7 zero bytes, bytes("x") raise TypeError: refuse like a codec does
         raise ValueError(f"a map payload must be bytes or a numpy array, got {type(p).__name__}")
 
+    @property
+    def soft(self) -> bool:
+        """Whether the codec decodes to probabilities too (``decode_soft``)."""
+        return callable(getattr(self.codec, "decode_soft", None))
+
+    def decode_soft(self, payloads: Sequence[Payload]) -> np.ndarray:
+        """(k,) payloads -> (k, H, W) float32 probabilities, each distinct payload decoded once
+        per tick (kept apart from the packed results)."""
+        keys = [b"s" + self._key(p) for p in payloads]
+        todo: dict[bytes, Payload] = {}
+        for k, p in zip(keys, payloads):
+            if k not in self._cache and k not in todo:
+                todo[k] = p
+        if todo:
+            decoded = self.codec.decode_soft(list(todo.values()), self.shape)
+            for k, m in zip(todo, decoded):
+                self._cache[k] = m
+        if not keys:
+            return np.zeros((0, *self.shape), dtype=np.float32)
+        return np.stack([self._cache[k] for k in keys])
+
     def decode(self, payloads: Sequence[Payload]) -> np.ndarray:
         """(k,) payloads -> (k, H, Wq) packed; raises ValueError like the codec does."""
         keys = [self._key(p) for p in payloads]

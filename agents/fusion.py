@@ -29,6 +29,16 @@ Decisions on top of the paper (both implementations share them):
     ``beta = 0`` (``W = 1``) the robot is one vote among ``n + 1`` and ties are obstacles.
     Ties are judged on the float value as computed (the truth table inherits every rounding).
 
+(c) Soft neighbour obstacle maps (:func:`fuse_soft`).  The paper's ``O_k`` are *decoded*
+    maps and its intermediate maps are floating point; with the latent codec the decoder's
+    obstacle probabilities go into the sums as they are, so ``c`` is a real number and
+    ``beta`` weighs a confident self observation against uncertain neighbours (binary
+    neighbour maps make ``O_hat`` a function of counts only, and then ``beta`` can change the
+    outcome only at its extremes 0 and 1).  Exploration stays binary (``E_k`` thresholded at
+    0.5): "explored" is dependable information (ideal localisation) and ``n`` is a count of
+    neighbours, as the four cases need.  With 0/1 probabilities :func:`fuse_soft` equals
+    :func:`fuse_packed` bit for bit.
+
 Virtual neighbours (``nbr_real`` False, Algorithm 2) contribute nothing: they count neither
 in ``n``, ``c`` nor in the OR of ``E_hat``.
 """
@@ -47,6 +57,7 @@ __all__ = [
     "intermediate_obstacle",
     "fuse_reference",
     "fuse_packed",
+    "fuse_soft",
     "obstacle_truth_table",
 ]
 
@@ -143,6 +154,11 @@ def _check_inputs(
     return n, m
 
 
+def _check_probabilities(p: np.ndarray) -> None:
+    if p.size and not (np.isfinite(p).all() and p.min() >= 0.0 and p.max() <= 1.0):
+        raise ValueError("soft neighbour obstacle maps must be finite probabilities in [0, 1]")
+
+
 # --------------------------------------------------------------------------- reference
 
 
@@ -160,18 +176,25 @@ def fuse_reference(
 
     ``self_obs``/``self_exp``/``fused_obs``/``fused_exp``: (n, H, W) bool, the robot's
     ``O_s, E_s, O_f, E_f``.  ``nbr_obs``/``nbr_exp``: (n, M, H, W) bool, the decoded self maps
-    ``O_k, E_k`` of its M communicating neighbours.  ``nbr_real``: (n, M) bool, False for a
+    ``O_k, E_k`` of its M communicating neighbours; ``nbr_obs`` may instead be float
+    obstacle probabilities in [0, 1] (decision (c)).  ``nbr_real``: (n, M) bool, False for a
     virtual neighbour (ignored).  ``beta``: trust in [0, 1].  Returns new ``(O_f, E_f)``,
-    (n, H, W) bool; inputs are not modified.  See the module docstring for decisions (a), (b).
+    (n, H, W) bool; inputs are not modified.  See the module docstring for decisions (a)-(c).
     """
-    _check_inputs(np.bool_, self_obs, self_exp, fused_obs, fused_exp, nbr_obs, nbr_exp, nbr_real)
+    soft = isinstance(nbr_obs, np.ndarray) and nbr_obs.dtype.kind == "f"
+    if soft:
+        _check_probabilities(nbr_obs)
+    _check_inputs(np.bool_, self_obs, self_exp, fused_obs, fused_exp, nbr_obs.astype(bool) if soft else nbr_obs,
+                  nbr_exp, nbr_real)
     beta = _check_beta(beta)
     real = nbr_real[:, :, None, None]
     e_k = nbr_exp & real
-    o_k = nbr_obs & e_k  # decision (a)
     e_hat = binarize((self_exp | e_k.any(axis=1)).astype(np.float64))
     n = e_k.sum(axis=1, dtype=np.float64)
-    c = o_k.sum(axis=1, dtype=np.float64)
+    if soft:
+        c = np.where(e_k, nbr_obs, 0.0).sum(axis=1, dtype=np.float64)  # decision (a)
+    else:
+        c = (nbr_obs & e_k).sum(axis=1, dtype=np.float64)  # decision (a)
     o_hat = binarize(intermediate_obstacle(self_exp, self_obs, n, c, beta))
     new_exp = fused_exp | e_hat
     new_obs = (o_hat & e_hat) | (fused_obs & ~e_hat)
@@ -611,3 +634,53 @@ def _fuse_blocks(
         if not slots:  # the first block is the largest
             slots = [np.empty(shape, dtype=np.uint64) for _ in range(program.n_slots)]
         _run(program, inputs, dst, [s[: shape[0], : shape[1]] for s in slots])
+
+
+# --------------------------------------------------------------------------- soft neighbours
+
+
+def fuse_soft(
+    self_obs: np.ndarray,
+    self_exp: np.ndarray,
+    fused_obs: np.ndarray,
+    fused_exp: np.ndarray,
+    nbr_prob: np.ndarray,
+    nbr_exp: np.ndarray,
+    nbr_real: np.ndarray,
+    beta: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fuse_packed` with soft neighbour obstacle maps (decision (c)).
+
+    ``self_obs``/``self_exp``/``fused_obs``/``fused_exp``: (n, H, Wq) uint64 packed;
+    ``nbr_prob``: (n, M, H, W) float32/float64 obstacle probabilities in [0, 1] (the decoder's
+    output); ``nbr_exp``: (n, M, H, Wq) uint64 packed exploration maps; ``nbr_real``: (n, M)
+    bool; ``beta``: trust in [0, 1].  Returns new packed ``(O_f, E_f)``.  Robots without a
+    real neighbour go through :func:`fuse_packed` (their result cannot depend on ``c``); the
+    others through the float formula of :func:`fuse_reference`, on unpacked maps.
+    """
+    from . import bitmaps
+
+    n_nbr = nbr_exp.shape[1] if nbr_exp.ndim == 4 else 0
+    h = self_obs.shape[1] if self_obs.ndim == 3 else 0
+    if (not isinstance(nbr_prob, np.ndarray) or nbr_prob.dtype.kind != "f" or nbr_prob.ndim != 4
+            or nbr_prob.shape[:3] != (self_obs.shape[0], n_nbr, h)):
+        got = (nbr_prob.dtype, nbr_prob.shape) if isinstance(nbr_prob, np.ndarray) else type(nbr_prob).__name__
+        raise ValueError(f"nbr_prob must be float (n, M, H, W) matching the packed maps, got {got}")
+    w = nbr_prob.shape[-1]
+    if bitmaps.words_per_row(w) != self_obs.shape[-1]:
+        raise ValueError(f"nbr_prob is {w} cells wide, but the packed maps hold {self_obs.shape[-1]} words per row")
+    zeros = np.zeros_like(nbr_exp)
+    obs, exp = fuse_packed(self_obs, self_exp, fused_obs, fused_exp, zeros, zeros, np.zeros_like(nbr_real), beta)
+    rows = np.flatnonzero(np.asarray(nbr_real, dtype=bool).any(axis=1))
+    if rows.size == 0:
+        return obs, exp
+
+    def unpack(a: np.ndarray) -> np.ndarray:
+        return bitmaps.unpack(a, w)
+
+    new_obs, new_exp = fuse_reference(
+        unpack(self_obs[rows]), unpack(self_exp[rows]), unpack(fused_obs[rows]), unpack(fused_exp[rows]),
+        nbr_prob[rows], unpack(nbr_exp[rows]), np.ascontiguousarray(nbr_real[rows]), beta,
+    )
+    obs[rows], exp[rows] = bitmaps.pack(new_obs), bitmaps.pack(new_exp)
+    return obs, exp

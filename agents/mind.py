@@ -24,7 +24,7 @@ from sim.config import MindConfig
 
 from . import bitmaps
 from .codec import DecodeCache
-from .fusion import fuse_packed
+from .fusion import fuse_packed, fuse_soft
 from .neighbours import choose_neighbours, virtual_neighbours
 from .types import MapCodec, MindView, NeighbourSet, PeerMemory, SensorPatches, ShareMessage
 
@@ -69,6 +69,8 @@ class Minds:
         self.peers = PeerMemory.empty(n, self.team_size)
         self.rejected: Counter[str] = Counter()
         self._cache = DecodeCache(codec, self.shape)
+        self.soft = bool(getattr(cfg, "soft_fusion", False)) and self._cache.soft
+        """Neighbours' obstacle maps enter the fusion as probabilities (:func:`fuse_soft`)."""
         self._row = {int(r): i for i, r in enumerate(self.ids)}
 
     @property
@@ -114,26 +116,32 @@ class Minds:
                 return False
         return True
 
+    def _decode_pairs(self, msgs: list[ShareMessage]) -> tuple[np.ndarray, np.ndarray]:
+        """(obstacles, explored) of ``msgs``: packed, or float probabilities (obstacles, soft)."""
+        if self.soft:
+            return self._cache.decode_soft([m.obstacles for m in msgs]), self._cache.decode([m.explored for m in msgs])
+        maps = self._cache.decode([m.obstacles for m in msgs] + [m.explored for m in msgs])
+        return maps[: len(msgs)], maps[len(msgs):]
+
     def _decode(self, msgs: list[ShareMessage]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Decode both self maps of ``msgs``; ok (k,) marks the ones that decoded."""
-        payloads = [m.obstacles for m in msgs] + [m.explored for m in msgs]
         k = len(msgs)
         try:
-            maps = self._cache.decode(payloads)
-            return maps[:k], maps[k:], np.ones(k, dtype=bool)
+            obs, exp = self._decode_pairs(msgs)
+            return obs, exp, np.ones(k, dtype=bool)
         except ValueError:
             pass
-        wq = bitmaps.words_per_row(self.shape[1])
-        obs = np.zeros((k, self.shape[0], wq), dtype=np.uint64)
-        exp = np.zeros_like(obs)
+        h, w = self.shape
+        obs = np.zeros((k, h, w), np.float32) if self.soft else np.zeros((k, h, bitmaps.words_per_row(w)), np.uint64)
+        exp = np.zeros((k, h, bitmaps.words_per_row(w)), dtype=np.uint64)
         ok = np.zeros(k, dtype=bool)
         for j, m in enumerate(msgs):
             try:
-                pair = self._cache.decode([m.obstacles, m.explored])
+                o, e = self._decode_pairs([m])
             except ValueError as exc:
                 self._reject("bad_payload", f"robot {m.sender}: {exc}")
                 continue
-            obs[j], exp[j], ok[j] = pair[0], pair[1], True
+            obs[j], exp[j], ok[j] = o[0], e[0], True
         return obs, exp, ok
 
     def integrate(self, tick: int, pos: np.ndarray, deliveries: Sequence[Sequence[ShareMessage]]) -> NeighbourSet:
@@ -167,14 +175,15 @@ class Minds:
                     self.peers.position[i, s] = msg.position
                     self.peers.velocity[i, s] = msg.velocity
                     self.peers.target[i, s] = msg.target
-        h, wq = self.shape[0], self.self_obs.shape[-1]
-        nbr_obs = np.zeros((n, m_max, h, wq), dtype=np.uint64)
-        nbr_exp = np.zeros_like(nbr_obs)
+        (h, w), wq = self.shape, self.self_obs.shape[-1]
+        soft = self.soft and bool(chosen)  # nobody heard: the packed program, no float maps
+        nbr_exp = np.zeros((n, m_max, h, wq), dtype=np.uint64)
+        nbr_obs = np.zeros((n, m_max, h, w), np.float32) if soft else np.zeros_like(nbr_exp)
         for (i, j, _), o, e in zip(chosen, obs if chosen else [], exp if chosen else []):
             nbr_obs[i, j], nbr_exp[i, j] = o, e
-        real = nbrs.real
-        self.fused_obs, self.fused_exp = fuse_packed(
-            self.self_obs, self.self_exp, self.fused_obs, self.fused_exp, nbr_obs, nbr_exp, real, self.cfg.trust
+        fuse = fuse_soft if soft else fuse_packed
+        self.fused_obs, self.fused_exp = fuse(
+            self.self_obs, self.self_exp, self.fused_obs, self.fused_exp, nbr_obs, nbr_exp, nbrs.real, self.cfg.trust
         )
         return nbrs
 

@@ -29,6 +29,11 @@ noise to the dequantised vector and re-quantises with the sender's scale.
 **Validation.**  :meth:`LatentCodec.decode` raises ValueError naming the problem and the
 payload's index: not an ndarray, wrong shape, wrong dtype, NaN / inf values, a bad int8 scale.
 
+**Soft decoding.**  :meth:`decode_soft` returns the decoder's probabilities instead of
+thresholded maps; the minds use it for neighbours' obstacle maps (``MindConfig.soft_fusion``,
+paper Sec. 5: the fused intermediate maps are floating point, which is what lets ``beta``
+weigh uncertain neighbours against the robot's own observation).
+
 **Decode once.**  With a noiseless radio every receiver of a sender's message gets the same
 bytes: :meth:`decode` decodes each distinct payload (dtype + bytes) once per call and keeps
 the last ``cache_size`` results, so a tick's receivers share one decode; call
@@ -149,8 +154,8 @@ class LatentCodec:
             t = F.interpolate(t, size=(s, s), mode="nearest")
         return t[:, 0].numpy()
 
-    def from_model_output(self, probs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-        """Probabilities ``(n, S, S)`` -> bool ``(n, H, W)`` (resize to the padded square, crop, > 0.5)."""
+    def probabilities_at(self, probs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """Probabilities ``(n, S, S)`` -> float32 ``(n, H, W)`` (bilinear to the padded square, crop)."""
         h, w = shape
         s = self.size
         if (h, w) != (s, s):
@@ -158,7 +163,11 @@ class LatentCodec:
             t = torch.from_numpy(np.ascontiguousarray(probs, dtype=np.float32))[:, None]
             t = F.interpolate(t, size=(p, p), mode="bilinear", align_corners=False)
             probs = t[:, 0, :h, :w].numpy()
-        return probs >= 0.5
+        return np.clip(np.asarray(probs, dtype=np.float32), 0.0, 1.0)
+
+    def from_model_output(self, probs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """Probabilities ``(n, S, S)`` -> bool ``(n, H, W)`` (:meth:`probabilities_at`, >= 0.5)."""
+        return self.probabilities_at(probs, shape) >= 0.5
 
     # ------------------------------------------------------------------ payloads
     def _to_payload(self, z: np.ndarray) -> np.ndarray:
@@ -261,6 +270,25 @@ class LatentCodec:
         while len(self._cache) > max(self.cache_size, len(set(keys))):
             self._cache.popitem(last=False)
         return out
+
+    def decode_soft(self, payloads: Sequence[Payload], shape: tuple[int, int]) -> np.ndarray:
+        """n payloads -> float32 ``(n, H, W)`` obstacle/exploration *probabilities* (the
+        decoder's sigmoid output, resized like :meth:`decode`), for the soft fusion of
+        :func:`agents.fusion.fuse_soft`.  Validated like :meth:`decode` (ValueError); identical
+        payloads are decoded once per call."""
+        h, w = (int(v) for v in shape)
+        zs = [self.latent_of(p, i) for i, p in enumerate(payloads)]
+        if not zs:
+            return np.empty((0, h, w), dtype=np.float32)
+        keys = [self._key(p) for p in payloads]  # type: ignore[arg-type]
+        first: dict[bytes, int] = {}
+        for k, key in enumerate(keys):
+            first.setdefault(key, k)
+        self.decoded_count += len(first)
+        probs = self.model.decode(np.stack([zs[k] for k in first.values()]), self.batch_size)
+        probs = self.probabilities_at(probs, (h, w))
+        row = {key: j for j, key in enumerate(first)}
+        return probs[[row[key] for key in keys]]
 
     def clear_cache(self) -> None:
         self._cache.clear()

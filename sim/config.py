@@ -69,6 +69,10 @@ class MindConfig:
     """M: communicating neighbours per robot (Algorithm 2). Paper Table 1: 3."""
     trust: float = 0.8
     """beta: trust parameter of the weighted consensus (Sec. 5). Paper Table 1: 0.8."""
+    soft_fusion: bool = True
+    """With a codec that decodes to probabilities (the latent one), neighbours' obstacle maps
+    enter the fusion as the decoder's probabilities (Sec. 5's float intermediate maps);
+    False thresholds them first.  Lossless maps are binary either way."""
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("radio", help="distributed runtime: the radio medium",
                        description="The radio medium: range, loss, latency, noise, partitions per link.")
     add_node_args(p)
+    p.add_argument("--keys", default=None, metavar="DIR",
+                   help="the run's key directory, for --secure credentials (default RUN_DIR/keys)")
     p.set_defaults(func=_main_radio)
 
     p = sub.add_parser("agent", help="distributed runtime: one robot (mind + controller)",
@@ -69,7 +71,7 @@ def _main_sim(args: argparse.Namespace) -> int:
     from .nodes.common import options_from, setup_logging
     from .nodes.sim_node import run_sim
 
-    opts = options_from(args)
+    opts = options_from(args, role="sim")
     log = setup_logging("sim", args.verbose)
     return _run(run_sim(opts, Path(args.keys) if args.keys else None, frame_every=args.frame_every, log=log), "sim")
 
@@ -78,7 +80,7 @@ def _main_radio(args: argparse.Namespace) -> int:
     from .nodes.common import options_from, setup_logging
     from .nodes.radio_node import run_radio
 
-    opts = options_from(args)
+    opts = options_from(args, role="radio")
     log = setup_logging("radio", args.verbose)
     return _run(run_radio(opts, log=log), "radio")
 
@@ -87,7 +89,7 @@ def _main_agent(args: argparse.Namespace) -> int:
     from .nodes.agent_node import run_agent
     from .nodes.common import options_from, setup_logging
 
-    opts = options_from(args, dial_only=True)
+    opts = options_from(args, dial_only=True, role="agent", robot=args.robot)
     log = setup_logging(f"agent{args.robot}", args.verbose)
     return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
                           snapshot_every=args.snapshot_every, log=log), f"agent-{args.robot}")

@@ -74,6 +74,9 @@ def add_distributed_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--run-timeout", type=float, default=None, metavar="S", help="give up after S seconds of wall time")
     g.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
                    help="how long the nodes wait for each other before tick 0")
+    g.add_argument("--secure", action="store_true",
+                   help="zenoh user/password authentication + access control (swarm.acl): robot K may publish "
+                        "only its own keys; peer mode only (see docs/distributed.md, Security)")
     add_transport_args(p)
     try:  # --mqtt / --mavlink-udp: the launcher also starts `swarm telemetry`
         from .telemetry import add_telemetry_run_args
@@ -87,6 +90,7 @@ def distributed_options(**kw) -> argparse.Namespace:
     base = dict(clock="lockstep", deadline=None, hold=None, run_id=None, record=False, grace=5.0, run_timeout=None,
                 startup_timeout=120.0, zenoh_mode=None, connect=None, listen=None, zenoh_config=None, watch=0,
                 progress=False)
+    base["secure"] = False
     unknown = set(kw) - set(base)
     if unknown:
         raise TypeError(f"unknown options {sorted(unknown)}")

@@ -37,14 +37,14 @@ class Scenario:
             "preset": p.name, "difficulty": self.difficulty, "seed": self.seed, "n_agents": self.n_agents,
             "planner": self.planner, "codec": self.codec, "map_path": self.map_path, "unfamiliar": self.unfamiliar,
             "radio": {"loss": p.radio.loss, "latency_ticks": p.radio.latency_ticks, "noise_sigma": p.radio.noise_sigma},
-            "trust": p.mind.trust, "line_of_sight": p.world.line_of_sight, "max_steps": p.episode.max_steps,
+            "trust": p.mind.trust, "soft_fusion": p.mind.soft_fusion, "line_of_sight": p.world.line_of_sight, "max_steps": p.episode.max_steps,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "Scenario":
         preset = get_preset(d["preset"]).with_overrides(
             radio={"loss": d["radio"]["loss"], "latency_ticks": d["radio"]["latency_ticks"], "noise_sigma": d["radio"]["noise_sigma"]},
-            mind={"trust": d["trust"]},
+            mind={"trust": d["trust"], "soft_fusion": bool(d.get("soft_fusion", True))},
             world={"line_of_sight": d["line_of_sight"]},
             episode={"max_steps": d["max_steps"]},
         )

@@ -25,6 +25,7 @@ from ..transport import (
 __all__ = [
     "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
     "results_dir", "write_json", "read_json", "thread_cpu", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
+    "NodeSecurity", "security_from",
 ]
 
 CLOCKS = ("lockstep", "realtime")
@@ -50,6 +51,48 @@ class NodeOptions:
     supervised: bool
     transport: TransportSettings
     startup_timeout: Optional[float]
+    security: Optional["NodeSecurity"] = None  # --secure: zenoh usrpwd + ACL (swarm.acl)
+
+
+@dataclass(frozen=True)
+class NodeSecurity:
+    """What ``--secure`` gives one node process (see :mod:`swarm.acl`): its role (``sim`` and
+    ``radio`` listen and hold the dictionary and the ACL; ``agent`` only dials, with robot
+    ``robot``'s credential), the keys directory the credentials derive from, the run id and
+    team size the ACL is built for."""
+
+    role: str
+    keys_dir: Path
+    run_id: str
+    n_robots: int
+    robot: Optional[int] = None
+
+
+def security_from(args: argparse.Namespace, run_dir: Path, run_id: str, role: Optional[str],
+                  robot: Optional[int] = None) -> Optional[NodeSecurity]:
+    """The :class:`NodeSecurity` of ``--secure`` (None without it); the credential is loaded
+    here once, so a missing key or service secret is one usage error, not a traceback."""
+    from ..acl import LISTENER_ROLES, ensure_service_secret, load_credential
+    from ..cli import UsageError
+    from ..keystore import KeyStoreError
+
+    if not getattr(args, "secure", False):
+        return None
+    if role is None:
+        raise UsageError("--secure: this command does not say which node it is (options_from(..., role=...))")
+    from ..transport import settings_from
+
+    if settings_from(args).mode == "client":
+        raise UsageError("--secure works in peer mode only (in client mode the router would have to hold the ACL)")
+    keys_dir = Path(getattr(args, "keys", None) or Path(run_dir) / "keys")
+    try:
+        n = load_scenario(run_dir).n_agents
+        if role in LISTENER_ROLES:
+            ensure_service_secret(keys_dir)  # the launcher made it; by hand the first listener does
+        load_credential(keys_dir, role, robot)
+    except (KeyStoreError, OSError, ValueError) as exc:
+        raise UsageError(f"--secure: no credential for {role if robot is None else f'robot {robot}'}: {exc}") from None
+    return NodeSecurity(role=role, keys_dir=keys_dir, run_id=run_id, n_robots=n, robot=robot)
 
 
 def add_node_args(p: argparse.ArgumentParser) -> None:
@@ -63,13 +106,18 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
                    help="how long to wait for the other processes before tick 0 (0 = forever)")
     p.add_argument("--supervised", action="store_true", help="exit when the parent process (the launcher) dies")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--secure", action="store_true",
+                   help="zenoh user/password authentication and access control (swarm.acl) with the "
+                        "credentials derived from the keys in --keys / RUN_DIR/keys")
     add_transport_args(p)
 
 
-def options_from(args: argparse.Namespace, dial_only: bool = False) -> NodeOptions:
+def options_from(args: argparse.Namespace, dial_only: bool = False, role: Optional[str] = None,
+                 robot: Optional[int] = None) -> NodeOptions:
     """``dial_only`` (agents): listen on nothing unless ``--listen`` / ``SWARM_ZENOH_LISTEN``
     says otherwise, so nobody can open a link to a robot's process (it dials the sim, the radio
-    and any ``--connect`` extra itself)."""
+    and any ``--connect`` extra itself).  ``role`` (``sim``, ``radio``, ``agent`` with
+    ``robot``): whose credential ``--secure`` uses."""
     from ..cli import UsageError
 
     run_dir = Path(args.run_dir)
@@ -90,6 +138,7 @@ def options_from(args: argparse.Namespace, dial_only: bool = False) -> NodeOptio
         supervised=bool(args.supervised),
         transport=_transport(args, dial_only),
         startup_timeout=None if args.startup_timeout == 0 else float(args.startup_timeout),
+        security=security_from(args, run_dir, run_id, role, robot),
     )
 
 
@@ -175,16 +224,24 @@ def read_json(path: Path) -> Any:
         return None
 
 
-def node_config(settings: TransportSettings):
+def node_config(settings: TransportSettings, security: Optional[NodeSecurity] = None):
     """The zenoh config of a node: the transport settings with gossip off (unless a config file
     is given).  The run's links are explicit (agents connect to the sim and the radio, the radio
     to the sim): gossip would add links on its own, and two peers dialling each other at once
-    get one of the two links closed, losing what was in flight on it."""
+    get one of the two links closed, losing what was in flight on it.
+
+    With ``security`` (``--secure``): :func:`swarm.acl.secure_config` on top (the sim and the
+    radio: credential, dictionary, ACL; an agent: its robot's credential and no listener), and
+    gossip off even with a config file (gossip would open links the ACL was not planned for)."""
     from ..transport import build_config
 
     cfg = build_config(settings)
-    if not settings.config_file:
+    if not settings.config_file or security is not None:
         cfg.insert_json5("scouting/gossip/enabled", "false")
+    if security is not None:
+        from ..acl import secure_config
+
+        secure_config(cfg, security.keys_dir, security.run_id, security.n_robots, security.role, security.robot)
     return cfg
 
 
@@ -247,7 +304,7 @@ class NodeShell:
 
     async def __aenter__(self) -> "NodeShell":
         loop = asyncio.get_running_loop()
-        self._session_cm = open_session(node_config(self.opts.transport))
+        self._session_cm = open_session(node_config(self.opts.transport, self.opts.security))
         self.session = self._session_cm.__enter__()
         self.bridge = Bridge(self.session, loop)
         self.inbox = MergedInbox(self.bridge, self.name)

@@ -308,3 +308,85 @@ def test_bad_out_rejected():
         fuse_packed(*args, 0.8, out=(args[0], args[3]))  # would overwrite self_obs
     with pytest.raises(ValueError, match="out"):
         fuse_packed(*args, 0.8, out=(args[2].astype(np.int64), args[3]))
+
+
+# --------------------------------------------------------------------------- soft neighbours (decision (c))
+
+
+def _soft_case(self_o: bool, probs: list[float], beta: float) -> bool:
+    """Fused obstacle bit of one explored cell with neighbours' obstacle probabilities."""
+    one = np.ones((1, 1, 1), bool)
+    zero = np.zeros((1, 1, 1), bool)
+    m = len(probs)
+    p = np.asarray(probs, np.float32).reshape(1, m, 1, 1)
+    o, e = fuse_reference(one if self_o else zero, one, zero, zero, p, np.ones((1, m, 1, 1), bool), np.ones((1, m), bool), beta)
+    assert e.all()
+    return bool(o.ravel()[0])
+
+
+def test_soft_case4_by_hand_beta_decides():
+    # own obstacle, two unsure neighbours at 0.1: O_hat = (W + 0.2) / (W + 2), W = beta + 1
+    assert not _soft_case(True, [0.1, 0.1], 0.1)  # 1.3 / 3.1 = 0.419
+    assert _soft_case(True, [0.1, 0.1], 0.9)  # 2.1 / 3.9 = 0.538
+    # own free cell, two neighbours at 0.8: (0 + 1.6) / (W + 2)
+    assert _soft_case(False, [0.8, 0.8], 0.1)  # 1.6 / 3.1 = 0.516
+    assert not _soft_case(False, [0.8, 0.8], 0.9)  # 1.6 / 3.9 = 0.410
+    # one neighbour: W = 1 whatever beta, the mean of the two beliefs decides
+    for beta in (0.0, 0.5, 1.0):
+        assert _soft_case(True, [0.2], beta) and not _soft_case(False, [0.9], beta) and _soft_case(False, [1.0], beta)
+
+
+def test_soft_case3_mean_probability():
+    zero = np.zeros((1, 1, 1), bool)
+    p = np.array([0.3, 0.6, 0.65], np.float32).reshape(1, 3, 1, 1)
+    ne = np.ones((1, 3, 1, 1), bool)
+    o, e = fuse_reference(zero, zero, zero, zero, p, ne, np.ones((1, 3), bool), 0.8)
+    assert e.all() and o.all()  # mean 0.5167 >= 0.5
+    ne[0, 2] = False  # the 0.65 neighbour did not explore the cell: decision (a)
+    o, _ = fuse_reference(zero, zero, zero, zero, p, ne, np.ones((1, 3), bool), 0.8)
+    assert not o.any()  # mean of 0.3, 0.6 = 0.45
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.3, 0.8, 1.0])
+def test_soft_with_binary_probabilities_equals_packed(beta):
+    rng = np.random.default_rng(7)
+    n, m, h, w = 5, 3, 11, 70
+    se = rng.random((n, h, w)) < 0.6
+    so = (rng.random((n, h, w)) < 0.3) & se
+    fo, fe = rng.random((n, h, w)) < 0.3, rng.random((n, h, w)) < 0.5
+    no, ne = rng.random((n, m, h, w)) < 0.3, rng.random((n, m, h, w)) < 0.5
+    real = rng.random((n, m)) < 0.7
+    real[0] = False
+    P = bitmaps.pack
+    a = fuse_packed(P(so), P(se), P(fo), P(fe), P(no), P(ne), real, beta)
+    b = fusion.fuse_soft(P(so), P(se), P(fo), P(fe), no.astype(np.float32), P(ne), real, beta)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_soft_matches_reference_on_random_probabilities():
+    rng = np.random.default_rng(8)
+    n, m, h, w = 3, 3, 8, 40
+    se = rng.random((n, h, w)) < 0.6
+    so = (rng.random((n, h, w)) < 0.3) & se
+    fo, fe = rng.random((n, h, w)) < 0.3, rng.random((n, h, w)) < 0.5
+    prob, ne = rng.random((n, m, h, w)).astype(np.float32), rng.random((n, m, h, w)) < 0.5
+    real = np.ones((n, m), bool)
+    ref = fuse_reference(so, se, fo, fe, prob, ne, real, 0.7)
+    P = bitmaps.pack
+    got = fusion.fuse_soft(P(so), P(se), P(fo), P(fe), prob, P(ne), real, 0.7)
+    assert np.array_equal(bitmaps.unpack(got[0], w), ref[0]) and np.array_equal(bitmaps.unpack(got[1], w), ref[1])
+    # and the soft result is not simply the thresholded one somewhere (beta has room to act)
+    hard = fuse_reference(so, se, fo, fe, prob >= 0.5, ne, real, 0.7)
+    assert not np.array_equal(hard[0], ref[0])
+
+
+def test_soft_rejects_bad_probabilities():
+    one = np.ones((1, 1, 1), bool)
+    for bad in (np.nan, -0.1, 1.5):
+        p = np.full((1, 1, 1, 1), bad, np.float32)
+        with pytest.raises(ValueError, match="probabilities"):
+            fuse_reference(one, one, one, one, p, np.ones((1, 1, 1, 1), bool), np.ones((1, 1), bool), 0.5)
+    P = bitmaps.pack
+    with pytest.raises(ValueError, match="nbr_prob"):
+        fusion.fuse_soft(P(one), P(one), P(one), P(one), np.ones((1, 2, 1, 1), np.float32),
+                         P(np.ones((1, 1, 1, 1), bool)), np.ones((1, 1), bool), 0.5)

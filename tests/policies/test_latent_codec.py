@@ -222,3 +222,44 @@ def test_shipped_small_weights_load_if_present():
     m = load_autoencoder("small")
     assert m.input_size == get_preset("small").autoencoder.input_size and m.latent_dim == 2048
     assert path.stat().st_size < 20e6
+
+
+def test_decode_soft_gives_the_probabilities_decode_thresholds(model):
+    codec = LatentCodec(model)
+    maps = blobs(3, 32, np.random.default_rng(9))
+    payloads = codec.encode(bitmaps.pack(maps), SHAPE)
+    probs = codec.decode_soft(payloads + [payloads[0].copy()], SHAPE)
+    assert probs.shape == (4, 32, 32) and probs.dtype == np.float32
+    assert probs.min() >= 0 and probs.max() <= 1 and np.array_equal(probs[0], probs[3])
+    assert 0 < ((probs > 0.05) & (probs < 0.95)).mean() < 0.5  # real probabilities, not bits
+    hard = bitmaps.unpack(LatentCodec(model).decode(payloads, SHAPE), 32)
+    assert np.array_equal(probs[:3] >= 0.5, hard)
+    with pytest.raises(ValueError, match="NaN"):
+        codec.decode_soft([np.full(2048, np.nan, np.float32)], SHAPE)
+    odd = codec.decode_soft(codec.encode(bitmaps.pack(blobs(1, 40, np.random.default_rng(1), h=24)), (24, 40)), (24, 40))
+    assert odd.shape == (1, 24, 40)
+
+
+def test_minds_fuse_soft_latents_and_beta_acts(model):
+    """Two robots over the latent codec: the soft path runs and beta changes the fused map."""
+    from agents.mind import Minds
+    from agents.types import SensorPatches
+    from sim.config import MindConfig
+
+    rng = np.random.default_rng(2)
+    world = blobs(1, 32, rng)[0]
+    fused = {}
+    for beta in (0.0, 1.0):
+        for soft in (True, False):
+            codec = LatentCodec(model)
+            minds = Minds([0, 1, 2], 3, SHAPE, MindConfig(max_neighbours=2, trust=beta, soft_fusion=soft), codec)
+            assert minds.soft == soft
+            seen = np.ones((3, 32, 32), bool)
+            minds.sense(SensorPatches(origin=np.zeros((3, 2), np.int64), sensed=seen, obstacles=np.broadcast_to(world, (3, 32, 32)).copy()))
+            pos = np.array([[10.0, 10.0], [12.0, 10.0], [10.0, 12.0]])
+            out = minds.share(0, pos, np.zeros((3, 2)), pos)
+            minds.integrate(1, pos, [[out[1], out[2]], [out[0], out[2]], [out[0], out[1]]])
+            fused[beta, soft] = minds.fused_obs.copy()
+    # with soft neighbours, full trust in oneself (beta=1) keeps the robot's exact observation
+    assert np.array_equal(bitmaps.unpack(fused[1.0, True], 32), np.broadcast_to(world, (3, 32, 32)))
+    assert not np.array_equal(fused[0.0, True], fused[1.0, True])
