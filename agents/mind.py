@@ -254,17 +254,35 @@ class Minds:
         }
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Restore what :meth:`state_dict` returned; shapes must match this batch."""
+        """Restore what :meth:`state_dict` returned (a checkpoint): every array is checked
+        first (present, shape of this batch, dtype), then all are copied in, so a rejected
+        state leaves these minds exactly as they were.  Raises ValueError (one line)."""
+        n, (h, wq) = self.n, self.self_obs.shape[1:]
+        r = self.team_size
+        want = {
+            "ids": ((n,), np.int64), "self_obs": ((n, h, wq), np.uint64), "self_exp": ((n, h, wq), np.uint64),
+            "fused_obs": ((n, h, wq), np.uint64), "fused_exp": ((n, h, wq), np.uint64),
+            "peer_last_tick": ((n, r), np.int64), "peer_position": ((n, r, 2), np.float64),
+            "peer_velocity": ((n, r, 2), np.float64), "peer_target": ((n, r, 2), np.float64),
+        }
+        missing = [name for name in want if name not in state]
+        if missing:
+            raise ValueError(f"checkpoint lacks {', '.join(missing)}")
+        arrays = {name: np.asarray(state[name]) for name in want}
+        for name, (shape, dtype) in want.items():
+            a = arrays[name]
+            if a.shape != shape:
+                raise ValueError(f"checkpoint {name} has shape {a.shape}, expected {shape}")
+            if a.dtype != np.dtype(dtype):
+                raise ValueError(f"checkpoint {name} has dtype {a.dtype}, expected {np.dtype(dtype)}")
+        if not np.array_equal(arrays["ids"], self.ids):
+            raise ValueError(f"checkpoint is for robots {arrays['ids'].tolist()}, not {self.ids.tolist()}")
+        for name in ("peer_position", "peer_velocity", "peer_target"):
+            if not np.isfinite(arrays[name]).all():
+                raise ValueError(f"checkpoint {name} holds non-finite values")
         for name in ("self_obs", "self_exp", "fused_obs", "fused_exp"):
-            arr = np.asarray(state[name], dtype=np.uint64)
-            if arr.shape != self.self_obs.shape:
-                raise ValueError(f"checkpoint {name} has shape {arr.shape}, expected {self.self_obs.shape}")
-            setattr(self, name, arr.copy())
-        if not np.array_equal(np.asarray(state["ids"]), self.ids):
-            raise ValueError(f"checkpoint is for robots {np.asarray(state['ids']).tolist()}, not {self.ids.tolist()}")
+            setattr(self, name, arrays[name].copy())
         self.peers = PeerMemory(
-            last_tick=np.asarray(state["peer_last_tick"], dtype=np.int64).copy(),
-            position=np.asarray(state["peer_position"], dtype=np.float64).copy(),
-            velocity=np.asarray(state["peer_velocity"], dtype=np.float64).copy(),
-            target=np.asarray(state["peer_target"], dtype=np.float64).copy(),
+            last_tick=arrays["peer_last_tick"].copy(), position=arrays["peer_position"].copy(),
+            velocity=arrays["peer_velocity"].copy(), target=arrays["peer_target"].copy(),
         )

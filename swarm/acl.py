@@ -109,6 +109,8 @@ __all__ = [
     "apply_listener",
     "apply_connector",
     "secure_config",
+    "connector_config",
+    "service_zid",
     "LISTENER_ROLES",
 ]
 
@@ -230,8 +232,21 @@ def _rule(rid: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]
     return {"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages), "key_exprs": list(key_exprs)}
 
 
-def acl_section(run_id: str, n_robots: int) -> dict[str, Any]:
-    """The ``access_control`` section a listener of run ``run_id`` holds (see the module doc)."""
+def service_zid(run_id: str, role: str) -> str:
+    """The zenoh id a listening service of run ``run_id`` takes (32 hex digits, public:
+    anyone linked to it learns it).  The other listener's ACL names it (:func:`acl_section`
+    ``trusted_zids``): usrpwd tells only the *accepting* side who dialled, so the radio, which
+    dials the sim, cannot know the sim by user name."""
+    if role not in LISTENER_ROLES:
+        raise ValueError(f"only listeners ({', '.join(LISTENER_ROLES)}) have a fixed zid, not {role!r}")
+    digest = hashlib.sha256(f"swarm zenoh zid v1|{Keys(run_id).run_id}|{role}".encode()).hexdigest()
+    return "5" + digest[1:32]  # a non-zero leading digit: the zid's canonical text is these 32 digits
+
+
+def acl_section(run_id: str, n_robots: int, trusted_zids: Iterable[str] = ()) -> dict[str, Any]:
+    """The ``access_control`` section a listener of run ``run_id`` holds (see the module doc).
+    ``trusted_zids``: zenoh ids treated as a service whatever their user name (the listener
+    this one dials: the sim, for the radio)."""
     k = Keys(run_id)
     if not 1 <= n_robots <= 255:
         raise ValueError(f"n_robots must be in 1..255, got {n_robots}")
@@ -257,7 +272,12 @@ def acl_section(run_id: str, n_robots: int) -> dict[str, Any]:
                _rule("service-out", "egress", _ALL_MSGS, [everything])]
     rules += trusted
     subjects.append({"id": "services", "usernames": ["sim", "radio"]})
-    policies.append({"id": "services", "rules": [x["id"] for x in trusted], "subjects": ["services"]})
+    service_subjects = ["services"]
+    zids = [str(z) for z in trusted_zids]
+    if zids:
+        subjects.append({"id": "service-links", "zids": zids})
+        service_subjects.append("service-links")
+    policies.append({"id": "services", "rules": [x["id"] for x in trusted], "subjects": service_subjects})
     observe = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
     telemetry = [
         _rule("telemetry-in", "ingress", observe, [everything]),
@@ -290,13 +310,19 @@ def _set_credential(cfg, cred: Credential) -> None:
 def apply_listener(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: str = "sim",
                    dictionary: Optional[PathLike] = None):
     """Make ``cfg`` (a :class:`zenoh.Config`) a protected listener: its own credential, the
-    usrpwd dictionary (written when ``dictionary`` is None), the ACL.  Returns ``cfg``."""
+    usrpwd dictionary (written when ``dictionary`` is None), the ACL.  The sim and the radio
+    also take their fixed :func:`service_zid` and trust the other one's (the radio dials the
+    sim: on that link only the sim learns a user name).  Returns ``cfg``."""
     if role not in SERVICE_ROLES:
         raise ValueError(f"a listener is a service ({', '.join(SERVICE_ROLES)}), not {role!r}")
     path = Path(dictionary) if dictionary is not None else write_dictionary(keys_dir, n_robots)
     _set_credential(cfg, load_credential(keys_dir, role))
     cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(path).resolve())))
-    cfg.insert_json5("access_control", json.dumps(acl_section(run_id, n_robots)))
+    trusted: list[str] = []
+    if role in LISTENER_ROLES:
+        cfg.insert_json5("id", json.dumps(service_zid(run_id, role)))
+        trusted = [service_zid(run_id, other) for other in LISTENER_ROLES if other != role]
+    cfg.insert_json5("access_control", json.dumps(acl_section(run_id, n_robots, trusted)))
     return cfg
 
 
@@ -323,4 +349,16 @@ def secure_config(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: str
     listener = role in LISTENER_ROLES if listener is None else bool(listener)
     if listener:
         return apply_listener(cfg, keys_dir, run_id, n_robots, role)
+    return apply_connector(cfg, keys_dir, role, robot)
+
+
+def connector_config(settings, keys_dir: PathLike, role: str, robot: Optional[int] = None):
+    """A :class:`zenoh.Config` for a process that joins a secure run from outside the nodes
+    (the launcher's progress watcher, ``swarm faults``, ``swarm telemetry``): ``settings`` (a
+    :class:`swarm.transport.TransportSettings`) built, gossip off, ``role``'s credential
+    (:func:`apply_connector`: in peer mode no listener)."""
+    from .transport import build_config
+
+    cfg = build_config(settings)
+    cfg.insert_json5("scouting/gossip/enabled", "false")
     return apply_connector(cfg, keys_dir, role, robot)

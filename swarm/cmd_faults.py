@@ -10,7 +10,9 @@
 Commands go to ``ctl/faults``; the radio applies them from the next tick and appends each
 application to ``RUN_DIR/faults.jsonl``; ``show`` asks the radio's ``ctl/faults/state``.
 The run is found through ``--run-dir`` (its ``endpoints.json``) or ``--run-id`` plus
-``--connect ENDPOINT``.
+``--connect ENDPOINT``.  A ``--secure`` run (``endpoints.json`` says so, or ``--secure``) is
+joined with the ``launcher`` credential from ``--keys DIR`` (default ``RUN_DIR/keys``): the
+only identity besides the services that may put on ``ctl/faults``.
 """
 
 from __future__ import annotations
@@ -73,6 +75,10 @@ def _where_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the run's directory (reads DIR/endpoints.json)")
     p.add_argument("--run-id", default=None, help="the run id (with --connect, instead of --run-dir)")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="how long to look for the radio")
+    p.add_argument("--secure", action="store_true",
+                   help="the run uses zenoh authentication (implied when DIR/endpoints.json says secure)")
+    p.add_argument("--keys", default=None, metavar="DIR",
+                   help="the run's key directory for --secure (default RUN_DIR/keys)")
     add_transport_args(p)
 
 
@@ -160,12 +166,39 @@ async def send_fault(session, keys, cmd, timeout: float = 10.0) -> Optional[dict
     return None
 
 
+def _secured(args: argparse.Namespace, settings):
+    """``settings``, or for a secure run a zenoh config with the ``launcher`` credential."""
+    from .cli import UsageError
+    from .keystore import KeyStoreError
+
+    ep = {}
+    if args.run_dir:
+        try:
+            ep = json.loads((Path(args.run_dir) / "endpoints.json").read_text())
+        except (OSError, ValueError):
+            ep = {}
+    if not (args.secure or ep.get("secure")):
+        return settings
+    keys_dir = args.keys or (Path(args.run_dir) / "keys" if args.run_dir else None)
+    if keys_dir is None:
+        raise UsageError("--secure with --run-id needs --keys DIR (the run's key directory)")
+    if settings.mode == "client":
+        raise UsageError("--secure works in peer mode only")
+    from .acl import connector_config
+
+    try:
+        return connector_config(settings, keys_dir, "launcher")
+    except (KeyStoreError, OSError, ValueError) as exc:
+        raise UsageError(f"--secure: no launcher credential: {exc}") from None
+
+
 def main(args: argparse.Namespace) -> int:
     from .cli import UsageError
     from .transport import TransportError, open_session
     from .wire import FaultCommand, WireError
 
     keys, settings = _locate(args)
+    settings = _secured(args, settings)
     op = args.faults_command
     cmd = None
     if op == "set":

@@ -14,7 +14,21 @@ from pathlib import Path
 
 from .args import nonneg_int
 
-__all__ = ["register"]
+__all__ = ["register", "DEFAULT_SIM_GRACE_S"]
+
+DEFAULT_SIM_GRACE_S = 10.0
+"""Default ``--sim-grace`` (s) of the radio and the agents; equals ``radio_node.DEFAULT_SIM_GRACE_S``
+and ``agent_node.DEFAULT_SIM_GRACE_S`` (not imported here: the CLI would load numpy to print help)."""
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: need a finite number of seconds >= 0")
+    return v
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_node_args(p)
     p.add_argument("--keys", default=None, metavar="DIR", help="signing keys of every robot (default RUN_DIR/keys)")
     p.add_argument("--frame-every", type=nonneg_int, default=0, help="ticks between animation snapshots (0: none)")
+    p.add_argument("--checkpoint-every", type=nonneg_int, default=10, metavar="T", dest="sim_checkpoint_every",
+                   help="ticks between sim checkpoints RUN_DIR/nodes/sim.ckpt (default 10 = 1 s at dt 0.1 s; 0: none)")
+    p.add_argument("--resume", action="store_true", dest="sim_resume",
+                   help="restart: continue this run from RUN_DIR/nodes/sim.ckpt (one of another run is refused)")
     p.set_defaults(func=_main_sim)
 
     p = sub.add_parser("radio", help="distributed runtime: the radio medium",
@@ -32,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_node_args(p)
     p.add_argument("--keys", default=None, metavar="DIR",
                    help="the run's key directory, for --secure credentials (default RUN_DIR/keys)")
+    _add_sim_grace(p)
     p.set_defaults(func=_main_radio)
 
     p = sub.add_parser("agent", help="distributed runtime: one robot (mind + controller)",
@@ -42,7 +61,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", action="store_true",
                    help="record this robot's inputs per tick to RUN_DIR/nodes/agent-K.rec (replay offline)")
     p.add_argument("--snapshot-every", type=nonneg_int, default=0, help="ticks between map snapshots (animation)")
+    p.add_argument("--checkpoint-every", type=nonneg_int, default=10, metavar="T",
+                   help="ticks between checkpoints RUN_DIR/nodes/agent-K.ckpt (default 10 = 1 s at dt 0.1 s; 0: none)")
+    p.add_argument("--resume", action="store_true",
+                   help="restart: continue from this robot's checkpoint of this run (a fresh mind if it has none "
+                        "yet; one of another run or robot is refused) and rejoin at the current tick")
+    _add_sim_grace(p)
     p.set_defaults(func=_main_agent)
+
+
+def _add_sim_grace(p: argparse.ArgumentParser) -> None:
+    """``--sim-grace S`` of the radio and the agents (what they do when the sim vanishes)."""
+    p.add_argument("--sim-grace", type=_seconds, default=DEFAULT_SIM_GRACE_S, metavar="S",
+                   help=f"seconds to wait for a vanished sim to come back (swarm sim --resume) before stopping with "
+                        f"status sim_lost (default {DEFAULT_SIM_GRACE_S:g}; 0: stop at once)")
 
 
 def _run(coro, name: str = "node") -> int:
@@ -73,7 +105,8 @@ def _main_sim(args: argparse.Namespace) -> int:
 
     opts = options_from(args, role="sim")
     log = setup_logging("sim", args.verbose)
-    return _run(run_sim(opts, Path(args.keys) if args.keys else None, frame_every=args.frame_every, log=log), "sim")
+    return _run(run_sim(opts, Path(args.keys) if args.keys else None, frame_every=args.frame_every, log=log,
+                        checkpoint_every=args.sim_checkpoint_every, resume=args.sim_resume), "sim")
 
 
 def _main_radio(args: argparse.Namespace) -> int:
@@ -82,7 +115,7 @@ def _main_radio(args: argparse.Namespace) -> int:
 
     opts = options_from(args, role="radio")
     log = setup_logging("radio", args.verbose)
-    return _run(run_radio(opts, log=log), "radio")
+    return _run(run_radio(opts, log=log, sim_grace=args.sim_grace), "radio")
 
 
 def _main_agent(args: argparse.Namespace) -> int:
@@ -92,4 +125,5 @@ def _main_agent(args: argparse.Namespace) -> int:
     opts = options_from(args, dial_only=True, role="agent", robot=args.robot)
     log = setup_logging(f"agent{args.robot}", args.verbose)
     return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
-                          snapshot_every=args.snapshot_every, log=log), f"agent-{args.robot}")
+                          snapshot_every=args.snapshot_every, log=log, checkpoint_every=args.checkpoint_every,
+                          resume=args.resume, sim_grace=args.sim_grace), f"agent-{args.robot}")

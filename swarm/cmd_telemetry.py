@@ -7,7 +7,9 @@ Per-robot pose (``swarm/RUN/robot/ID/pose``), link statistics (``.../link``), co
 retained swarm summary (``swarm/RUN/summary``); with ``--mavlink-udp`` every robot's MAVLink
 downlink goes to a ground station as one vehicle per robot (system id = robot id + 1).
 ``--endpoints DIR/endpoints.json`` (written by ``swarm run --runtime distributed``) supplies the
-run id and the endpoints to connect to.  Ends cleanly on SIGINT / SIGTERM.
+run id and the endpoints to connect to.  A ``--secure`` run (the endpoints file says so, or
+``--secure``) is joined with the read-only ``telemetry`` credential from ``--keys DIR``
+(default: ``keys/`` beside the endpoints file).  Ends cleanly on SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
@@ -59,6 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="end (after a last flush) when the run stops (the sim's ctl/run stop)")
     p.add_argument("--supervised", action="store_true", help="exit when the parent process (the launcher) dies")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    p.add_argument("--secure", action="store_true",
+                   help="the run uses zenoh authentication (implied when the endpoints file says secure)")
+    p.add_argument("--keys", default=None, metavar="DIR",
+                   help="the run's key directory for --secure (default: keys/ beside the endpoints file)")
     add_transport_args(p)
     p.set_defaults(func=main)
 
@@ -102,8 +108,13 @@ def config_from_args(args: argparse.Namespace):
     from .transport import TransportError, settings_from
 
     run_id, connect = args.run_id, None
+    secure, keys_dir = bool(getattr(args, "secure", False)), getattr(args, "keys", None)
     if args.endpoints:
         data = _read_endpoints(args.endpoints)
+        secure = secure or bool(data.get("secure"))
+        if keys_dir is None:
+            f = Path(args.endpoints)
+            keys_dir = (f if f.is_dir() else f.parent) / "keys"
         run_id = run_id or data.get("run_id") or data.get("run")
         if not getattr(args, "connect", None):
             connect = tuple(_endpoint_list(data)) or None
@@ -111,6 +122,8 @@ def config_from_args(args: argparse.Namespace):
         raise UsageError("give --run-id ID (or --endpoints DIR/endpoints.json)")
     try:
         transport = settings_from(args, connect=connect) if connect else settings_from(args)
+        if secure:
+            transport = _secured(transport, keys_dir)
         return TelemetryConfig(run_id=run_id, mqtt=args.mqtt, mavlink_udp=args.mavlink_udp, prefix=args.prefix,
                                period=args.period, stats_period=args.stats_period,
                                radio_stats=not args.no_radio_stats, duration=args.duration,
@@ -118,6 +131,22 @@ def config_from_args(args: argparse.Namespace):
                                exit_on_stop=args.exit_on_stop, supervised=args.supervised)
     except (ValueError, TransportError) as exc:
         raise UsageError(str(exc)) from None
+
+
+def _secured(transport, keys_dir):
+    """A zenoh config with the ``telemetry`` credential (read-only in the run's ACL)."""
+    from .acl import connector_config
+    from .cli import UsageError
+    from .keystore import KeyStoreError
+
+    if keys_dir is None:
+        raise UsageError("--secure needs --keys DIR (the run's key directory) or --endpoints")
+    if transport.mode == "client":
+        raise UsageError("--secure works in peer mode only")
+    try:
+        return connector_config(transport, keys_dir, "telemetry")
+    except (KeyStoreError, OSError) as exc:
+        raise UsageError(f"--secure: no telemetry credential: {exc}") from None
 
 
 def main(args: argparse.Namespace) -> int:

@@ -13,6 +13,11 @@ client (a watcher that listens there, a router) can join the run.
 (e.g. under a debugger; also in ``DIR/hold.json``): the world waits for it before tick 0 and,
 unless ``--deadline`` is given, at every tick.
 
+``--restart-agents [N]`` (:class:`AgentRestarter`): an agent that crashes after tick 0 is
+started again with ``--resume`` (maps from its last checkpoint), at most N times per robot;
+each restart is logged and listed in ``DIR/restarts.json``.  Without it a crashed robot stays
+lost and the run goes on.
+
 Ctrl-C or the end: SIGTERM to every process group (each node writes what it has), SIGKILL
 after ``--grace`` seconds.  The outputs are those of the embedded run: the metrics of
 :meth:`agents.team.EmbeddedTeam.summary` rebuilt from the sim's per-tick record, the radio's
@@ -41,7 +46,7 @@ import numpy as np
 from .scenario import Scenario
 
 __all__ = ["add_distributed_args", "run_distributed", "node_commands", "distributed_options", "collect_results",
-           "ProcessGroup", "DistributedRunError"]
+           "ProcessGroup", "DistributedRunError", "AgentRestarter", "DEFAULT_AGENT_RESTARTS"]
 
 log = logging.getLogger("swarm.launcher")
 
@@ -53,11 +58,16 @@ one worker thread.  With N + 2 processes on a few cores this saves ~10-15 % CPU 
 (fewer threads to wake per message); a node does little work on zenoh's threads."""
 
 
+DEFAULT_AGENT_RESTARTS = 3
+"""``--restart-agents`` without a number: restarts per robot before it is left lost."""
+
+
 class DistributedRunError(RuntimeError):
     """The distributed run could not complete (a process failed, a timeout)."""
 
 
 def add_distributed_args(p: argparse.ArgumentParser) -> None:
+    from .args import nonneg_int
     from .nodes.common import CLOCKS
     from .transport import add_transport_args
 
@@ -74,6 +84,11 @@ def add_distributed_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--run-timeout", type=float, default=None, metavar="S", help="give up after S seconds of wall time")
     g.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
                    help="how long the nodes wait for each other before tick 0")
+    g.add_argument("--restart-agents", type=nonneg_int, nargs="?", const=DEFAULT_AGENT_RESTARTS, default=0, metavar="N",
+                   help=f"restart a crashed agent (non-zero exit or signal, after tick 0) with --resume, at most N "
+                        f"times per robot (default N {DEFAULT_AGENT_RESTARTS}): it restores its maps from its last "
+                        f"checkpoint (every 10 ticks) and rejoins; each restart is logged and listed in "
+                        f"DIR/restarts.json. Without it a crashed robot stays lost and the run goes on")
     g.add_argument("--secure", action="store_true",
                    help="zenoh user/password authentication + access control (swarm.acl): robot K may publish "
                         "only its own keys; peer mode only (see docs/distributed.md, Security)")
@@ -91,6 +106,7 @@ def distributed_options(**kw) -> argparse.Namespace:
                 startup_timeout=120.0, zenoh_mode=None, connect=None, listen=None, zenoh_config=None, watch=0,
                 progress=False)
     base["secure"] = False
+    base["restart_agents"] = 0
     unknown = set(kw) - set(base)
     if unknown:
         raise TypeError(f"unknown options {sorted(unknown)}")
@@ -102,13 +118,14 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str],
                   radio_hub: Optional[str] = None, clock: str = "lockstep", deadline: Optional[float] = None,
                   startup_timeout: Optional[float] = 120.0, record: bool = False, frame_every: int = 0, watch: int = 0,
                   supervised: bool = True, python: Optional[str] = None,
-                  zenoh_config: Optional[str] = None) -> dict[str, list[str]]:
+                  zenoh_config: Optional[str] = None, secure: bool = False) -> dict[str, list[str]]:
     """The command of every process of a run: ``{"sim": [...], "radio": [...], "agent-0": [...], ...}``.
 
     ``hub``: the endpoint the sim listens on; ``radio_hub``: the one the radio listens on.  The
     radio connects to the sim, every agent to both (explicit links, no gossip).  ``connect``:
     more endpoints every process connects to (a router, an outside watcher).  In client mode
-    (``hub`` None) every process connects to ``connect`` only.
+    (``hub`` None) every process connects to ``connect`` only.  ``secure``: every node gets
+    ``--secure`` (its credential from ``RUN_DIR/keys``, see :mod:`swarm.acl`).
     """
     py = python or sys.executable
     base = [py, "-m", "swarm.cli"]
@@ -121,6 +138,8 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str],
         common += ["--zenoh-config", zenoh_config]
     if supervised:
         common += ["--supervised"]
+    if secure:
+        common += ["--secure"]
     extra: list[str] = []
     for ep in connect:
         extra += ["--connect", ep]
@@ -150,8 +169,9 @@ class ProcessGroup:
         self.cmds: dict[str, list[str]] = {}
         self.reported: set[str] = set()
 
-    def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
-        logf = open(self.logs / f"{name}.log", "wb")
+    def start(self, name: str, cmd: list[str], append_log: bool = False) -> subprocess.Popen:
+        """Start ``cmd`` as ``name`` (``append_log``: a restart, after the old process's log)."""
+        logf = open(self.logs / f"{name}.log", "ab" if append_log else "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1", SWARM_SUPERVISOR_PID=str(os.getpid()))
         if not env.get("ZENOH_RUNTIME"):
             env["ZENOH_RUNTIME"] = NODE_ZENOH_RUNTIME
@@ -241,6 +261,18 @@ def _wait_ready(group: ProcessGroup, role: str, flag: Path, timeout: float) -> b
     return False
 
 
+def _ensure_credentials(keys_dir: Path, n: int, mode: Optional[str]) -> Path:
+    """``--secure``: the service secret and the usrpwd dictionary of a run of ``n`` robots in
+    ``keys_dir`` (the listeners rewrite the same dictionary; see :mod:`swarm.acl`)."""
+    from . import acl
+    from .cli import UsageError
+
+    if mode == "client":
+        raise UsageError("--secure works in peer mode only (in client mode the router would have to hold the ACL)")
+    acl.ensure_service_secret(keys_dir)
+    return acl.write_dictionary(keys_dir, n)
+
+
 def _ensure_keys(out: Path, n: int) -> Path:
     from .keystore import key_path, load_key, write_keys
 
@@ -294,10 +326,13 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     # clean outputs of an earlier run in the same directory
     for stale in list((out / "nodes").glob("*")) if (out / "nodes").is_dir() else []:
         stale.unlink()
-    for name in ("faults.jsonl", "endpoints.json", "hold.json"):
+    for name in ("faults.jsonl", "endpoints.json", "hold.json", "restarts.json"):
         (out / name).unlink(missing_ok=True)
     (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
-    _ensure_keys(out, n)
+    keys_dir = _ensure_keys(out, n)
+    secure = bool(opt("secure", False))
+    if secure:
+        _ensure_credentials(keys_dir, n, mode)
     clock = opt("clock", "lockstep")
     group = ProcessGroup(out)
     t0 = time.monotonic()
@@ -313,7 +348,8 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
             hub, radio_hub = eps["sim"], eps["radio"]
             cmds = node_commands(out, run_id, n, hub, connect, mode=mode, radio_hub=radio_hub, clock=clock,
                                  deadline=deadline, startup_timeout=startup_timeout, record=bool(opt("record")),
-                                 frame_every=frame_every, watch=watch, zenoh_config=opt("zenoh_config"))
+                                 frame_every=frame_every, watch=watch, zenoh_config=opt("zenoh_config"),
+                                 secure=secure)
             for role in ("sim", "radio"):
                 group.start(role, cmds[role])
             failed = [role for role in ("sim", "radio") if not _wait_ready(group, role, out / "nodes" / f"{role}.ready", 60.0)]
@@ -334,9 +370,13 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
             "mode": mode or "peer", "n_agents": n, "clock": clock, "deadline_s": deadline,
             "join": (f"connect a zenoh session to {' and '.join(watch_eps)} (sim: world, sensors, MAVLink, progress; "
                      f"radio: faults); agents do not accept connections: to hear them, listen and pass your "
-                     f"endpoint to swarm run --connect; keys under swarm/{run_id}/"),
+                     f"endpoint to swarm run --connect; keys under swarm/{run_id}/"
+                     + (f"; --secure: authenticate with a credential from {keys_dir} (swarm.acl)" if secure else "")),
+            "secure": secure,
         })
         telemetry = _telemetry_command(run_id, opt, hub, [ep for ep in [radio_hub] if ep] + connect, mode)
+        if telemetry is not None and secure:
+            telemetry += ["--secure", "--keys", str(keys_dir)]
         if telemetry is not None:
             group.start("telemetry", telemetry)
         for r in range(n):
@@ -345,7 +385,8 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
         if hold is not None:
             held = [c for c in cmds[f"agent-{hold}"] if c != "--supervised"]
             text = shlex.join(held)
-            write_json(out / "hold.json", {"robot": hold, "command": held, "shell": text})
+            write_json(out / "hold.json", {"robot": hold, "command": held, "shell": text,
+                                           "resume_command": held + ["--resume"]})  # after a crash of it
             print(f"holding robot {hold}: the world waits for it. Start it with:\n  {text}", flush=True)
         status = _supervise(group, sc, out, watch_eps, mode, opt, t0)
     except BaseException:
@@ -362,10 +403,52 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     return result
 
 
+class AgentRestarter:
+    """``--restart-agents N``: the supervisor's restart policy for agent processes.
+
+    An agent that exits with a non-zero code or is killed by a signal while the run goes on
+    (after tick 0) is started again with its command plus ``--resume`` (it restores its
+    checkpoint and rejoins), at most ``limit`` times per robot; then it stays lost.  Every
+    restart is logged (the new process appends to the same ``logs/agent-K.log``) and appended
+    to ``DIR/restarts.json`` (``{"events": [...]}``: name, robot, attempt, exit code, signal,
+    the run's tick, old and new pid, wall time)."""
+
+    def __init__(self, group: ProcessGroup, out: Path, limit: int) -> None:
+        self.group, self.out, self.limit = group, Path(out), max(0, int(limit))
+        self.count: dict[str, int] = {}
+        self.events: list[dict] = []
+
+    def maybe_restart(self, name: str, code: int, tick: int) -> bool:
+        """Restart ``name`` (exited with ``code``, negative = signal) if the policy says so."""
+        from .nodes.common import write_json
+
+        if not self.limit or not name.startswith("agent-") or code == 0 or tick <= 0:
+            return False
+        done = self.count.get(name, 0)
+        if done >= self.limit:
+            log.warning("%s exited with code %s: not restarted (%d restarts already)", name, code, done)
+            return False
+        old = self.group.procs[name]
+        cmd = list(self.group.cmds[name])
+        if "--resume" not in cmd:
+            cmd.append("--resume")
+        self.count[name] = done + 1
+        new = self.group.start(name, cmd, append_log=True)
+        event = {"name": name, "robot": int(name.split("-", 1)[1]), "attempt": done + 1, "exit_code": code,
+                 "signal": signal.Signals(-code).name if code < 0 and -code in signal.valid_signals() else None,
+                 "tick": int(tick), "old_pid": old.pid, "pid": new.pid, "wall": time.time()}
+        self.events.append(event)
+        write_json(self.out / "restarts.json", {"limit": self.limit, "events": self.events})
+        log.warning("%s exited with code %s at tick ~%d: restarted with --resume (attempt %d of %d, pid %d)", name,
+                    code, tick, done + 1, self.limit, new.pid)
+        return True
+
+
 def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mode, opt, t0: float) -> str:
     """Wait for the sim to finish; progress bar; report processes that die.  Returns "ok" or why not."""
     timeout = opt("run_timeout")
     show = bool(opt("progress", True))
+    restarter = AgentRestarter(group, out, int(opt("restart_agents", 0) or 0))
 
     async def main() -> str:
         from tqdm import tqdm
@@ -380,6 +463,10 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                    leave=False)
         settings = TransportSettings(mode="client" if mode == "client" else "peer", connect=tuple(eps),
                                      listen=() if mode == "client" else None)
+        if opt("secure", False):
+            from .acl import connector_config
+
+            settings = connector_config(settings, out / "keys", "launcher")
         done_ticks = 0
         finished = False
         try:
@@ -408,6 +495,10 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                     for name, code in rc.items():
                         if (code is not None and name != "sim" and name not in group.reported and rc["sim"] is None
                                 and not (finished and code == 0)):
+                            if restarter.maybe_restart(name, code, done_ticks):
+                                if show:
+                                    bar.write(f"{name} exited with code {code}: restarted with --resume")
+                                continue
                             group.reported.add(name)
                             log.warning("%s exited with code %s while the run goes on (see %s)", name, code,
                                         group.logs / f"{name}.log")
@@ -488,6 +579,9 @@ def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 
         "wire_bytes_out": int(simj.get("bytes_out", 0)) + int(radj.get("bytes_out", 0))
         + int(sum(j.get("bytes_out", 0) for j in agent_json.values())),
         "faults_applied": len(radj.get("faults_applied", [])),
+        "restarts": (read_json(Path(out) / "restarts.json") or {}).get("events", []),
+        "agent_restarts": {r: j.get("restarts", 0) for r, j in agent_json.items()},
+        "restored_tick": {r: j.get("restored_tick") for r, j in agent_json.items() if j.get("restarts")},
     }
     frames = []
     if frame_every and len(simz.get("frame_tick", [])):

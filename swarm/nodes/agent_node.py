@@ -21,10 +21,26 @@ final maps, :meth:`Minds.state_dict`, plus targets per tick and frame snapshots)
 ``--record`` appends every tick's inputs (the raw sensor frame and bundles) and outputs to
 ``nodes/agent-K.rec``; :func:`replay` re-runs the mind offline from it and checks it gives the
 same outputs (:func:`verify_recording`).
+
+Checkpoints and restart (issue 6): every ``--checkpoint-every T`` ticks (default 10 = 1 s;
+0: none), after the tick's outputs are out, the node writes ``nodes/agent-K.ckpt`` atomically
+(:func:`write_checkpoint`: ``np.savez`` bytes, fsync, ``os.replace``): the mind
+(:meth:`Minds.state_dict`), the tick, counters and per-tick history, tagged with
+:data:`CHECKPOINT_FORMAT`, the run id and the robot id.  ``swarm agent --id K ... --resume``
+(what the launcher's ``--restart-agents`` adds) restores it (one of another run or robot, or
+a damaged file, is refused in one line, exit 2, the file left as it is), resets the controller
+with :func:`restart_seed` (run seed, robot, restored tick), declares its liveliness token again
+and rejoins at the tick the sim sends: frames older than the restored tick are stale, and the
+first frame of a rejoin is acted on without waiting for a bundle (the radio bundles a tick for
+the robots live at the tick before).  Without ``--resume`` an existing checkpoint is ignored
+(and overwritten).  A restarted robot records to ``nodes/agent-K.restart-N.rec`` (its header
+holds the checkpoint, so :func:`replay` restores it first).
 """
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -47,9 +63,16 @@ from ..wire import (
 from .common import thread_cpu, STOP, NodeOptions, NodeShell, grid_shape, load_scenario, results_dir, write_json
 
 __all__ = ["AgentCore", "StepOutput", "Recorder", "read_recording", "replay", "verify_recording", "run_agent",
-           "HEARTBEAT_EVERY"]
+           "HEARTBEAT_EVERY", "CHECKPOINT_EVERY", "CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError",
+           "checkpoint_path", "encode_checkpoint", "decode_checkpoint", "write_checkpoint", "read_checkpoint",
+           "restart_seed"]
 
 HEARTBEAT_EVERY = 10
+DEFAULT_SIM_GRACE_S = 10.0
+"""How long (s) an agent waits for a vanished sim to come back (``swarm sim --resume``) before it
+stops with status ``sim_lost`` (0: at once).  A resumed sim may send ticks this robot already did
+(its checkpoint is older than the kill): the robot then rewinds its clock to the sim's tick and
+keeps its maps (what it sensed is true of the static world; see docs/distributed.md)."""
 
 
 @dataclass
@@ -121,6 +144,141 @@ class AgentCore:
     def state_dict(self) -> dict[str, np.ndarray]:
         return self.minds.state_dict()
 
+    def restore(self, ckpt: "Checkpoint") -> None:
+        """Continue from checkpoint ``ckpt`` (a restarted process): its maps and radio memory
+        into the mind (ValueError, mind untouched, when they do not fit), and the controller
+        reset again with :func:`restart_seed` of the run seed, this robot and the restored
+        tick (deterministic: replaying the same checkpoint draws the same numbers)."""
+        if ckpt.robot != self.robot:
+            raise CheckpointError(f"checkpoint is robot {ckpt.robot}'s, not robot {self.robot}'s")
+        self.minds.load_state_dict(ckpt.state)
+        self.controller.reset(self.minds.ids, restart_seed(int(self.sc.seed), self.robot, ckpt.tick))
+        self.nonfinite = int(ckpt.counters.get("nonfinite_setpoints", self.nonfinite))
+        self.minds.rejected.clear()
+        self.minds.rejected.update({str(k): int(v) for k, v in ckpt.counters.get("mind_rejected", {}).items()})
+
+
+# ----------------------------------------------------------------------------------------------
+# checkpoints
+
+
+CHECKPOINT_FORMAT = "swarm-agent-checkpoint/1"
+CHECKPOINT_EVERY = 10
+"""Default ticks between an agent's checkpoints (1 s at dt = 0.1 s): a restart loses at most
+that many ticks of map data."""
+_HISTORY = ("ticks", "targets", "sent")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (unreadable, another run's or robot's, wrong shapes)."""
+
+
+def restart_seed(seed: int, robot: int, tick: int) -> int:
+    """Seed of a restarted robot's controller: from the run ``seed``, the ``robot`` id and the
+    restored ``tick`` (-1: restarted without a checkpoint); never the run's own streams."""
+    ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x52535452, int(robot), int(tick) + 1])
+    return int(ss.generate_state(1, np.uint32)[0])
+
+
+def checkpoint_path(run_dir: Path, robot: int) -> Path:
+    """``RUN_DIR/nodes/agent-K.ckpt``."""
+    return Path(run_dir) / "nodes" / f"agent-{int(robot)}.ckpt"
+
+
+@dataclass
+class Checkpoint:
+    """What a restarted agent continues from: the mind after acting on ``tick``.
+
+    ``state``: :meth:`agents.mind.Minds.state_dict`; ``counters``: the node's counters (JSON
+    values); ``history``: ``ticks`` (T,) int64, ``targets`` and ``sent`` (T, 2) float64 per
+    tick acted on; ``restarts``: how many times the robot was restarted before this state;
+    ``restores``: one dict per earlier restore (``restored_tick``, ``first_tick``, ``wall``)."""
+
+    run_id: str
+    robot: int
+    tick: int
+    state: dict[str, np.ndarray]
+    counters: dict = field(default_factory=dict)
+    history: dict[str, np.ndarray] = field(default_factory=dict)
+    restarts: int = 0
+    restores: list = field(default_factory=list)
+
+
+def encode_checkpoint(ckpt: Checkpoint) -> bytes:
+    """``np.savez`` (uncompressed) bytes: the arrays plus a ``meta`` JSON record (format tag,
+    run id, robot, tick, counters)."""
+    meta = {"format": CHECKPOINT_FORMAT, "run_id": ckpt.run_id, "robot": int(ckpt.robot), "tick": int(ckpt.tick),
+            "restarts": int(ckpt.restarts), "counters": ckpt.counters, "restores": ckpt.restores,
+            "state": sorted(ckpt.state), "history": sorted(ckpt.history)}
+    arrays = {f"state.{k}": v for k, v in ckpt.state.items()}
+    arrays.update({f"history.{k}": v for k, v in ckpt.history.items()})
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_json_value).encode(), np.uint8), **arrays)
+    return buf.getvalue()
+
+
+def _json_value(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    raise TypeError(f"{type(o).__name__} in a checkpoint record")
+
+
+def write_checkpoint(path: Path, ckpt: Checkpoint) -> int:
+    """Write ``ckpt`` to ``path`` atomically (temporary file, fsync, ``os.replace``): a reader,
+    or a process restarted after a crash at any instant, sees the old checkpoint or the new
+    one, never half of one.  Returns the size in bytes."""
+    data = encode_checkpoint(ckpt)
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return len(data)
+
+
+def decode_checkpoint(data: bytes, run_id: Optional[str] = None, robot: Optional[int] = None,
+                      where: str = "checkpoint") -> Checkpoint:
+    """Parse checkpoint bytes; with ``run_id`` / ``robot``, one of another run or robot is
+    refused.  Raises :class:`CheckpointError` with a one-line reason."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            files = {name: z[name] for name in z.files}
+    except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, OSError, ...
+        raise CheckpointError(f"{where} is unreadable (truncated or not a checkpoint: "
+                              f"{type(exc).__name__}: {exc})") from None
+    try:
+        meta = json.loads(files.pop("meta").tobytes().decode())
+        assert isinstance(meta, dict)
+    except Exception:
+        raise CheckpointError(f"{where} has no valid meta record (not a checkpoint)") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{where} has format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+    if run_id is not None and meta.get("run_id") != run_id:
+        raise CheckpointError(f"{where} is of run {meta.get('run_id')!r}, not of this run {run_id!r}")
+    if robot is not None and meta.get("robot") != int(robot):
+        raise CheckpointError(f"{where} is robot {meta.get('robot')!r}'s, not robot {robot}'s")
+    state = {k: files.get(f"state.{k}") for k in meta.get("state", [])}
+    history = {k: files.get(f"history.{k}") for k in meta.get("history", [])}
+    lost = [k for k, v in {**state, **history}.items() if v is None]
+    if lost or not isinstance(meta.get("tick"), int):
+        raise CheckpointError(f"{where} is incomplete (missing {', '.join(lost) or 'tick'})")
+    return Checkpoint(run_id=str(meta["run_id"]), robot=int(meta["robot"]), tick=int(meta["tick"]), state=state,
+                      counters=dict(meta.get("counters") or {}), history=history,
+                      restarts=int(meta.get("restarts", 0)), restores=list(meta.get("restores") or []))
+
+
+def read_checkpoint(path: Path, run_id: Optional[str] = None, robot: Optional[int] = None) -> Checkpoint:
+    """:func:`decode_checkpoint` of the file ``path`` (never modifies it)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from None
+    return decode_checkpoint(data, run_id, robot, where=f"checkpoint {path}")
+
 
 # ----------------------------------------------------------------------------------------------
 # recording and replay
@@ -129,11 +287,16 @@ class AgentCore:
 class Recorder:
     """Appends one msgpack record per tick to ``path`` (a header record first)."""
 
-    def __init__(self, path: Path, core: AgentCore) -> None:
+    def __init__(self, path: Path, core: AgentCore, checkpoint: Optional[bytes] = None) -> None:
+        """``checkpoint``: the bytes of the checkpoint a restarted robot continued from (kept in
+        the header, so :func:`replay` restores the same mind first)."""
         self.path = Path(path)
         self.fh = open(self.path, "wb")
-        self._write({"v": 1, "t": "agent_recording", "robot": core.robot, "scenario": core.sc.to_dict(),
-                     "shape": list(core.shape)})
+        header = {"v": 1, "t": "agent_recording", "robot": core.robot, "scenario": core.sc.to_dict(),
+                  "shape": list(core.shape)}
+        if checkpoint is not None:
+            header["checkpoint"] = checkpoint
+        self._write(header)
 
     def _write(self, obj: dict) -> None:
         self.fh.write(msgpack.packb(obj, use_bin_type=True))
@@ -192,6 +355,8 @@ def replay(path: Path, scenario: Optional[Scenario] = None, controller=None, cod
     header, records = read_recording(path)
     sc = scenario if scenario is not None else _Sc.from_dict(header["scenario"])
     core = AgentCore(sc, header["robot"], codec=codec, controller=controller, shape=tuple(header["shape"]))
+    if header.get("checkpoint") is not None:  # a restarted robot's recording: from its checkpoint on
+        core.restore(decode_checkpoint(header["checkpoint"], robot=core.robot, where=f"checkpoint in {path}"))
     result = ReplayResult(robot=core.robot, core=core)
     for rec in records:
         frame, msgs = core.decode_inputs(rec["sensor"], rec["rx"])
@@ -220,8 +385,18 @@ def verify_recording(path: Path) -> ReplayResult:
 
 
 class _Agent:
+    # the sim vanished / came back (set after construction by run_agent; see DEFAULT_SIM_GRACE_S)
+    sim_grace: float = DEFAULT_SIM_GRACE_S
+    sim_lost_at: Optional[float] = None      # monotonic time the sim's token vanished
+    rewind_pending: bool = False             # the sim came back: its first frame sets the clock
+    rewind_bundles: Optional[dict] = None    # bundles of the resumed run received before that frame
+
     def __init__(self, opts: NodeOptions, shell: NodeShell, core: AgentCore, key: bytes, log,
-                 record: bool = False, snapshot_every: int = 0) -> None:
+                 record: bool = False, snapshot_every: int = 0, checkpoint_every: int = CHECKPOINT_EVERY,
+                 resumed: Optional[Checkpoint] = None, restarts: int = 0, checkpoint_bytes: Optional[bytes] = None) -> None:
+        """``resumed``: the checkpoint ``core`` was restored from (already loaded into it);
+        ``restarts``: how many times this robot was restarted, this start included (0: a first
+        start); ``checkpoint_every``: ticks between checkpoints (0: none)."""
         self.opts, self.shell, self.core, self.log = opts, shell, core, log
         k = self.k = shell.keys
         r = self.robot = core.robot
@@ -245,9 +420,34 @@ class _Agent:
         self.snapshot_every = int(snapshot_every)
         self.snap_ticks: list[int] = []
         self.snaps: list[np.ndarray] = []
-        self.recorder = Recorder(results_dir(opts.run_dir) / f"agent-{r}.rec", core) if record else None
+        rec_name = f"agent-{r}.rec" if not restarts else f"agent-{r}.restart-{restarts}.rec"
+        self.recorder = Recorder(results_dir(opts.run_dir) / rec_name, core, checkpoint_bytes) if record else None
         self.step_s = 0.0
         self.cpu0: Optional[float] = None
+        # checkpoints and restarts
+        self.checkpoint_every = int(checkpoint_every)
+        self.ckpt_path = checkpoint_path(opts.run_dir, r)
+        self.ckpt_tick = 0  # the first checkpoint after tick 0 is at tick checkpoint_every
+        self.ckpt_s: list[float] = []
+        self.ckpt_bytes = 0
+        self.restarts = int(restarts)
+        self.restored_tick: Optional[int] = None
+        self.restores: list[dict] = []
+        self.restored_maps: dict[str, np.ndarray] = {}
+        self.joining = restarts > 0  # the first frame of a rejoin comes without a bundle (see ready_tick)
+        if resumed is not None:
+            self.done_tick = self.ckpt_tick = self.restored_tick = int(resumed.tick)
+            self.counts.update({k: int(v) for k, v in resumed.counters.get("counts", {}).items() if k in self.counts})
+            hist = resumed.history
+            if "ticks" in hist:
+                self.ticks = [int(t) for t in hist["ticks"]]
+                self.targets = [np.asarray(t, np.float64) for t in hist["targets"]]
+                self.sent = [np.asarray(t, np.float64) for t in hist["sent"]]
+            self.restores = list(resumed.restores)
+            self.restored_maps = {k: resumed.state[k] for k in ("self_obs", "self_exp", "fused_obs", "fused_exp")}
+        if restarts:
+            self.restores.append({"restart": self.restarts, "restored_tick": self.restored_tick, "first_tick": None,
+                                  "wall": time.time()})
 
     def handle(self, item) -> None:
         if item is STOP:
@@ -255,11 +455,21 @@ class _Agent:
             return
         if isinstance(item, AliveEvent):
             if item.key == self.sim_alive_key:
+                back = item.alive and self.sim_seen and not self.sim_alive
                 self.sim_alive = item.alive
                 self.sim_seen |= item.alive
-                if not item.alive and self.stop is None:
-                    self.log.warning("the sim vanished: stopping")
-                    self.stop = "sim_lost"
+                if back:
+                    self.sim_lost_at, self.rewind_pending, self.rewind_bundles = None, True, {}
+                    self.counts["sim_restarts"] = self.counts.get("sim_restarts", 0) + 1
+                    self.log.warning("the sim is back (done tick %d): following its ticks", self.done_tick)
+                elif not item.alive and self.stop is None:
+                    if self.sim_grace <= 0:
+                        self.log.warning("the sim vanished: stopping")
+                        self.stop = "sim_lost"
+                    else:
+                        self.sim_lost_at = time.monotonic()
+                        self.log.warning("the sim vanished (done tick %d): waiting %.0f s for it to come back",
+                                         self.done_tick, self.sim_grace)
             elif item.key == self.radio_alive_key:
                 self.radio_alive = item.alive
             return
@@ -272,6 +482,8 @@ class _Agent:
             except WireError as exc:
                 self.rejects.reject(exc)
                 return
+            if self.rewind_pending:
+                self.rewind(frame.tick)
             if frame.tick <= self.done_tick or frame.tick in self.sensors:
                 self.counts["stale_frames"] += 1
                 return
@@ -281,6 +493,9 @@ class _Agent:
                 bundle = decode_bundle(item.payload, expect_id=self.robot)
             except WireError as exc:
                 self.rejects.reject(exc)
+                return
+            if self.rewind_pending and self.rewind_bundles is not None:  # the resumed run's, kept for rewind()
+                self.rewind_bundles.setdefault(bundle.tick, (item.payload, bundle.messages))
                 return
             if bundle.tick <= self.done_tick or bundle.tick in self.bundles:
                 self.counts["stale_bundles"] += 1
@@ -298,12 +513,40 @@ class _Agent:
             if isinstance(cmd, RunCommand) and cmd.op == "stop":
                 self.stop = self.stop or ("terminated" if cmd.reason == "terminated" else "stopped")
 
+    def rewind(self, tick: int) -> None:
+        """The first frame (of ``tick``) of a sim that came back.  A resumed sim restarts at its
+        checkpoint, possibly before ticks this robot already did: the clock goes back to
+        ``tick`` (frames and bundles of the abandoned ticks are dropped, the ones the resumed run
+        sent are kept) and the mind keeps its maps, fused maps included: what the robot sensed
+        and heard is true of the static world, and the robot's restored position makes it
+        re-explore nothing it would not anyway.  Peer memory ticks are clamped below ``tick`` so
+        the neighbours' rewound messages are taken again."""
+        self.rewind_pending = False
+        fresh, self.rewind_bundles = self.rewind_bundles or {}, None
+        old = self.done_tick
+        self.sensors = {t: v for t, v in self.sensors.items() if t < tick}  # the old sim's, not acted on
+        if tick <= old:
+            self.counts["rewound_ticks"] = self.counts.get("rewound_ticks", 0) + old - tick + 1
+            self.done_tick = tick - 1
+            self.bundles = {t: v for t, v in self.bundles.items() if t < tick}
+            peers = self.core.minds.peers
+            np.minimum(peers.last_tick, tick - 1, out=peers.last_tick)
+            self.log.warning("the sim resumed at tick %d, this robot had done %d: rewound %d ticks", tick, old,
+                             old - tick + 1)
+        for t, v in fresh.items():
+            if t > self.done_tick:
+                self.bundles.setdefault(t, v)
+
     def ready_tick(self) -> tuple[Optional[int], Optional[float]]:
         """(tick to act on now, None) or (None, seconds to wait for its bundle)."""
         if not self.sensors:
             return None, None
         s = max(self.sensors)
         if self.opts.clock == "realtime" or s in self.bundles or not self.radio_alive:
+            return s, None
+        if self.joining and s > 0:
+            # rejoining mid-run: the radio bundles tick s for the robots live at s - 1 only, so
+            # none comes for the first frame; the next ones come as usual
             return s, None
         if self.opts.deadline is None:
             return None, None
@@ -345,6 +588,35 @@ class _Agent:
             m = self.core.minds
             self.snap_ticks.append(s)
             self.snaps.append(np.stack([m.fused_obs[0], m.fused_exp[0], m.self_obs[0], m.self_exp[0]]))
+        if self.joining:
+            self.joining = False
+            self.restores[-1]["first_tick"] = s
+            self.log.info("robot %d rejoined at tick %d (restored tick %s)", self.robot, s, self.restored_tick)
+        if self.checkpoint_every and s - self.ckpt_tick >= self.checkpoint_every:
+            self.save_checkpoint(s)
+
+    def checkpoint(self, tick: int) -> Checkpoint:
+        """The state after acting on ``tick`` (the mind, counters, per-tick history)."""
+        return Checkpoint(
+            run_id=self.opts.run_id, robot=self.robot, tick=int(tick), state=self.core.state_dict(),
+            counters={"counts": dict(self.counts), "nonfinite_setpoints": self.core.nonfinite,
+                      "mind_rejected": dict(self.core.minds.rejected)},
+            history={"ticks": np.asarray(self.ticks, np.int64),
+                     "targets": np.asarray(self.targets, np.float64).reshape(-1, 2),
+                     "sent": np.asarray(self.sent, np.float64).reshape(-1, 2)},
+            restarts=self.restarts, restores=self.restores)
+
+    def save_checkpoint(self, tick: int) -> None:
+        """Write ``nodes/agent-K.ckpt`` (after the tick's outputs are out: the world does not
+        wait for it).  A failed write is logged and the run goes on with the older one."""
+        t0 = time.perf_counter()
+        try:
+            self.ckpt_bytes = write_checkpoint(self.ckpt_path, self.checkpoint(tick))
+        except OSError as exc:
+            self.log.error("checkpoint of tick %d not written: %s", tick, exc)
+            return
+        self.ckpt_s.append(time.perf_counter() - t0)
+        self.ckpt_tick = int(tick)
 
     async def run(self) -> str:
         while self.stop is None:
@@ -352,6 +624,13 @@ class _Agent:
             if s is not None:
                 self.act(s)
                 continue
+            if self.sim_lost_at is not None:  # waiting for the sim to come back
+                left = self.sim_lost_at + self.sim_grace - time.monotonic()
+                if left <= 0:
+                    self.log.warning("the sim did not come back within %.0f s: stopping", self.sim_grace)
+                    self.stop = "sim_lost"
+                    break
+                wait = left if wait is None else min(wait, left)
             item = await self.shell.next(wait)  # None: until something arrives (STOP included)
             if item is not None:
                 self.handle(item)
@@ -367,6 +646,8 @@ class _Agent:
         arrays["snap_ticks"] = np.asarray(self.snap_ticks, np.int64)
         if self.snaps:
             arrays["snaps"] = np.asarray(self.snaps)
+        for name, arr in self.restored_maps.items():  # what the last restart restored
+            arrays[f"restored_{name}"] = arr
         tmp = out / f"agent-{r}.tmp.npz"
         np.savez_compressed(tmp, **arrays)
         tmp.replace(out / f"agent-{r}.npz")
@@ -378,11 +659,47 @@ class _Agent:
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
             "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0, "thread_cpu_s": thread_cpu(),
             "recording": str(self.recorder.path) if self.recorder else None,
+            "restarts": self.restarts, "restored_tick": self.restored_tick, "restores": self.restores,
+            "checkpoint": {"every": self.checkpoint_every, "path": str(self.ckpt_path) if self.ckpt_s else None,
+                           "written": len(self.ckpt_s), "last_tick": self.ckpt_tick if self.ckpt_s else None,
+                           "bytes": self.ckpt_bytes,
+                           "ms_mean": round(1000 * float(np.mean(self.ckpt_s)), 3) if self.ckpt_s else None,
+                           "ms_max": round(1000 * float(np.max(self.ckpt_s)), 3) if self.ckpt_s else None},
         })
 
 
+def resume_core(core: AgentCore, run_dir: Path, run_id: str, log) -> tuple[Optional[Checkpoint], Optional[bytes], int]:
+    """``--resume``: restore ``core`` from ``RUN_DIR/nodes/agent-K.ckpt`` of run ``run_id``.
+
+    Returns (checkpoint, its bytes, restarts including this one).  No checkpoint (the robot
+    died before its first one): a fresh mind, the controller reset with :func:`restart_seed`
+    of tick -1.  Raises :class:`CheckpointError` (the file is left as it is) for one that is
+    unreadable, of another run or robot, or does not fit this mind."""
+    path = checkpoint_path(run_dir, core.robot)
+    if not path.is_file():
+        log.warning("--resume: no checkpoint %s (the robot had none yet): starting with a fresh mind", path)
+        core.controller.reset(core.minds.ids, restart_seed(int(core.sc.seed), core.robot, -1))
+        return None, None, 1
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from None
+    ckpt = decode_checkpoint(data, run_id, core.robot, where=f"checkpoint {path}")
+    try:
+        core.restore(ckpt)
+    except CheckpointError:
+        raise
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {path} does not fit robot {core.robot}'s mind: {exc}") from None
+    return ckpt, data, ckpt.restarts + 1
+
+
 async def run_agent(opts: NodeOptions, robot: int, keys_dir: Optional[Path] = None, record: bool = False,
-                    snapshot_every: int = 0, log=None) -> int:
+                    snapshot_every: int = 0, log=None, checkpoint_every: int = CHECKPOINT_EVERY,
+                    resume: bool = False, sim_grace: float = DEFAULT_SIM_GRACE_S) -> int:
+    """The agent process (see the module docstring).  ``checkpoint_every``: ticks between
+    checkpoints (0: none); ``resume``: continue from this robot's checkpoint of this run
+    (:func:`resume_core`).  Returns the exit code (2: bad robot, key or checkpoint)."""
     import logging
 
     log = log or logging.getLogger(f"swarm.agent{robot}")
@@ -396,9 +713,25 @@ async def run_agent(opts: NodeOptions, robot: int, keys_dir: Optional[Path] = No
         log.error("%s", exc)
         return 2
     core = AgentCore(sc, robot)
+    ckpt, ckpt_bytes, restarts = None, None, 0
+    if resume:
+        try:
+            ckpt, ckpt_bytes, restarts = resume_core(core, opts.run_dir, opts.run_id, log)
+        except CheckpointError as exc:
+            log.error("%s", exc)
+            return 2
+        if ckpt is not None:
+            log.info("robot %d restored from its checkpoint of tick %d (restart %d)", robot, ckpt.tick, restarts)
+    elif checkpoint_path(opts.run_dir, robot).is_file():
+        log.warning("a checkpoint of robot %d exists (%s): starting fresh; pass --resume to continue from it", robot,
+                    checkpoint_path(opts.run_dir, robot))
     core.warm_up()
     async with NodeShell(opts, f"agent{robot}", log) as shell:
-        agent = _Agent(opts, shell, core, key, log, record=record, snapshot_every=snapshot_every)
+        agent = _Agent(opts, shell, core, key, log, record=record, snapshot_every=snapshot_every,
+                       checkpoint_every=checkpoint_every, resumed=ckpt, restarts=restarts, checkpoint_bytes=ckpt_bytes)
+        agent.sim_grace = float(sim_grace)
+        if ckpt is not None and checkpoint_every:
+            agent.save_checkpoint(ckpt.tick)  # the same state, counting this restart
         k = shell.keys
         inbox = shell.inbox
         for key_expr in (agent.sensor_key, agent.rx_key, agent.down_key, k.run):

@@ -306,7 +306,11 @@ class NodeShell:
         loop = asyncio.get_running_loop()
         self._session_cm = open_session(node_config(self.opts.transport, self.opts.security))
         self.session = self._session_cm.__enter__()
-        self.bridge = Bridge(self.session, loop)
+        # express=False lets zenoh batch what a node puts on one link in one tick (a sensor frame and
+        # the MAVLink stream of a robot; the radio's bundles): measured 15-20 % more lockstep ticks/s
+        # for N = 20 than express=True.  A batch goes out when the link's transmit task runs;
+        # zenoh holds messages back for batching only under back-pressure (its 1 ms time limit).
+        self.bridge = Bridge(self.session, loop, express=False)
         self.inbox = MergedInbox(self.bridge, self.name)
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:

@@ -19,12 +19,24 @@ apply from the messages sent at tick j + 1 (before tick 0: from tick 0).  Each a
 appended to ``RUN_DIR/faults.jsonl`` (tick, command, resulting faults, counters before); the
 current faults are served on the queryable ``ctl/faults/state`` (JSON).
 Results: ``nodes/radio.json`` and ``nodes/radio.npz`` (bytes per tick, per-link counters).
+
+Restarts (``docs/distributed.md`` "Radio and sim restarts"): the faults in force and the
+pending commands are persisted in ``RUN_DIR/nodes/radio-faults.json`` (atomically, whenever they
+change, and when the run's first world arrives); the last scheduled tick in
+``RUN_DIR/nodes/radio.progress`` (three int64, rewritten in place every tick).  A radio started
+while the run goes on (same command) finds them, restores the faults, and rejoins at the newest
+world it holds once it reaches every live robot (the sim republishes the current world when the
+radio's token comes back).  What the previous radio held (queued deliveries, shares of the ticks
+no radio scheduled) is lost: counted in ``lost_in_flight``, not as errors.  When the sim
+vanishes the radio waits ``--sim-grace`` seconds for it; a resumed sim's older ticks rewind the
+radio's schedule (queued deliveries dropped, counted).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -44,7 +56,22 @@ from ..wire import (
 )
 from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
 
-__all__ = ["RadioCore", "faults_after", "faults_state", "run_radio"]
+__all__ = ["RadioCore", "faults_after", "faults_state", "faults_from_state", "run_radio", "load_radio_state",
+           "FAULTS_FILE", "PROGRESS_FILE", "DEFAULT_SIM_GRACE_S", "REJOIN_WAIT_S", "REJOIN_SHARE_WAIT_S"]
+
+FAULTS_FILE = "radio-faults.json"
+"""``RUN_DIR/nodes/`` file with the faults in force, the pending commands and the incarnation."""
+PROGRESS_FILE = "radio.progress"
+"""``RUN_DIR/nodes/`` file: int64 incarnation, last scheduled tick, deliveries queued (little endian)."""
+_PROGRESS = struct.Struct("<qqq")
+DEFAULT_SIM_GRACE_S = 10.0
+"""How long (s) the radio waits for a vanished sim to come back before it stops (``sim_lost``)."""
+REJOIN_WAIT_S = 5.0
+"""A restarted radio waits at most this long (s) to see every live robot's token and ``radio/rx``
+subscriber (their zenoh sessions dial it again, 0.1-1 s apart) before it schedules."""
+REJOIN_SHARE_WAIT_S = 1.0
+"""A restarted radio waits at most this long (s) for the share messages of its first tick: a robot
+that acted before it saw the radio sent its message to nobody."""
 
 
 def faults_after(current: LinkFaults, cmd: FaultCommand, n: int) -> LinkFaults:
@@ -98,6 +125,57 @@ def faults_state(f: LinkFaults) -> dict:
     }
 
 
+def faults_from_state(d: dict) -> LinkFaults:
+    """Inverse of :func:`faults_state` (ValueError on a malformed one)."""
+    try:
+        per = {}
+        for key, p in dict(d.get("per_link", {})).items():
+            a, b = (int(v) for v in str(key).split(":"))
+            per[(a, b)] = LinkParams(loss=p.get("loss"), latency_ticks=p.get("latency"), noise_sigma=p.get("noise"))
+        return LinkFaults(loss=d.get("loss"), latency_ticks=d.get("latency"), noise_sigma=d.get("noise"),
+                          down=frozenset((int(a), int(b)) for a, b in d.get("down", [])),
+                          partition=tuple(frozenset(int(r) for r in g) for g in d.get("partition", [])),
+                          per_link=per)
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"bad faults state {d!r}: {exc}") from None
+
+
+def _command_from_dict(d: dict) -> FaultCommand:
+    d = dict(d)
+    if d.get("link") is not None:
+        d["link"] = tuple(int(v) for v in d["link"])
+    if d.get("partition") is not None:
+        d["partition"] = tuple(tuple(int(r) for r in g) for g in d["partition"])
+    return FaultCommand(**d)
+
+
+def load_radio_state(run_dir: Path, run_id: str) -> Optional[dict]:
+    """The persisted radio state of this run (``nodes/radio-faults.json``), or None when there is
+    none (a fresh run).  ValueError (one line) when it is unreadable or from another run."""
+    path = Path(run_dir) / "nodes" / FAULTS_FILE
+    if not path.is_file():
+        return None
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path} is not readable radio state: {exc}") from None
+    if not isinstance(state, dict) or state.get("v") != 1 or state.get("t") != "radio_state":
+        raise ValueError(f"{path} is not radio state (v 1)")
+    if state.get("run_id") != run_id:
+        raise ValueError(f"{path} is from run {state.get('run_id')!r}, not {run_id!r}")
+    faults_from_state(state.get("faults", {}))  # validates
+    state["progress"] = None
+    prog = Path(run_dir) / "nodes" / PROGRESS_FILE
+    try:
+        raw = prog.read_bytes()
+        if len(raw) == _PROGRESS.size:
+            inc, last, queued = _PROGRESS.unpack(raw)
+            state["progress"] = {"incarnation": inc, "last_tick": last, "queued": queued}
+    except OSError:
+        pass
+    return state
+
+
 class RadioCore:
     """The medium of one run: pure (no I/O), deterministic given the order of calls."""
 
@@ -146,6 +224,12 @@ class RadioCore:
         due = self.model.pop_due(tick)
         return {r: [self._encoded.pop(id(d)) for d in ds] for r, ds in due.items()}
 
+    def drop_queued(self) -> int:
+        """Forget every queued delivery (a rewind of the clock); returns how many there were."""
+        dropped = self.model.pop_due(2 ** 62)
+        self._encoded.clear()
+        return int(sum(len(v) for v in dropped.values()))
+
     def bundles(self, tick: int, receivers: np.ndarray) -> dict[int, bytes]:
         """One bundle per receiver in ``receivers`` (N,) bool, empty ones included."""
         due = self.deliveries(tick)
@@ -157,8 +241,10 @@ class RadioCore:
 
 
 class _Radio:
-    def __init__(self, opts: NodeOptions, shell: NodeShell, core: RadioCore, log) -> None:
+    def __init__(self, opts: NodeOptions, shell: NodeShell, core: RadioCore, log, sim_grace: float = DEFAULT_SIM_GRACE_S,
+                 previous: Optional[dict] = None) -> None:
         self.opts, self.shell, self.core, self.log = opts, shell, core, log
+        self.sim_grace = float(sim_grace)
         self.k = shell.keys
         n = self.n = core.n
         self.rejects = RejectCounter("radio", log)
@@ -186,8 +272,61 @@ class _Radio:
         self.terminated = False
         self.cpu0: Optional[float] = None
         self.faults_log = Path(opts.run_dir) / "faults.jsonl"
+        self.state_path = results_dir(opts.run_dir) / FAULTS_FILE
+        self.progress_path = results_dir(opts.run_dir) / PROGRESS_FILE
+        self._progress_fd: Optional[int] = None
+        # restarts: this radio's incarnation (0: the run's first radio) and what it inherited
+        self.previous = previous
+        self.restarts = int(previous.get("incarnation", 0)) + 1 if previous else 0
+        self.previous_last_tick: Optional[int] = None
+        self.resumed_at_tick: Optional[int] = None
+        self.rejoin_since: Optional[float] = None   # monotonic: first world seen, waiting to reach everyone
+        self.first_tick: Optional[int] = None       # the first tick this radio scheduled (its shares: short wait)
+        self.last_world_raw: Optional[bytes] = None
+        self.lost_in_flight = {"queued_by_previous": 0, "unscheduled_ticks": 0, "unscheduled_shares": 0,
+                               "late_shares": 0, "first_tick_missing": 0, "rewound_queued": 0, "rewound_shares": 0}
+        self.world_repeats = 0
+        self.sim_lost_at: Optional[float] = None
+        self.sim_restarts = 0
+        self.rewind_pending = False
+        self.rewinds: list[dict] = []
+        if previous:
+            self.core.faults = faults_from_state(previous.get("faults", {}))
+            self.core.model.set_faults(self.core.faults)
+            self.pending = [(int(p["received_at_tick"]), _command_from_dict(p["command"]), float(p.get("wall", 0.0)))
+                            for p in previous.get("pending", [])]
+            self.applied_before = int(previous.get("applied", 0))
+            prog = previous.get("progress") or {}
+            self.previous_last_tick = prog.get("last_tick")
+            self.lost_in_flight["queued_by_previous"] = int(prog.get("queued", 0) or 0)
+            log.warning("radio restart %d: faults restored %s, %d pending command(s); the previous radio scheduled "
+                        "up to tick %s", self.restarts, faults_state(self.core.faults), len(self.pending),
+                        self.previous_last_tick)
+        else:
+            self.applied_before = 0
         self._state_bytes = b"{}"
         self._refresh_state()
+
+    # -- persistence (restarts) -------------------------------------------------------------
+    def persist(self) -> None:
+        """Write the faults in force and the pending commands (atomically) for a restarted radio."""
+        write_json(self.state_path, {
+            "v": 1, "t": "radio_state", "run_id": self.opts.run_id, "incarnation": self.restarts, "pid": os.getpid(),
+            "faults": faults_state(self.core.faults), "applied": self.applied_before + len(self.applied),
+            "last_seq": self.applied[-1]["seq"] if self.applied else (self.previous or {}).get("last_seq"),
+            "pending": [{"received_at_tick": t, "command": _command_dict(c), "wall": w} for t, c, w in self.pending],
+            "tick": self.latest_world, "wall": time.time()})
+
+    def mark_progress(self, tick: int) -> None:
+        """Record the last scheduled tick (16-byte in-place write, ~us: survives SIGKILL)."""
+        if self._progress_fd is None:
+            self._progress_fd = os.open(self.progress_path, os.O_RDWR | os.O_CREAT, 0o644)
+        os.pwrite(self._progress_fd, _PROGRESS.pack(self.restarts, tick, self.core.model.pending()), 0)
+
+    def close(self) -> None:
+        if self._progress_fd is not None:
+            os.close(self._progress_fd)
+            self._progress_fd = None
 
     # -- fault state ----------------------------------------------------------------------
     def _refresh_state(self) -> None:
@@ -196,6 +335,7 @@ class _Radio:
         state["last_seq"] = self.applied[-1]["seq"] if self.applied else None
         state["pending"] = [{"seq": c.seq, "received_at_tick": t} for t, c, _ in self.pending]
         state["tick"] = self.latest_world
+        state["restarts"] = self.restarts
         self._state_bytes = json.dumps(state).encode()
 
     def on_query(self, query) -> None:  # zenoh thread: reply with the last snapshot only
@@ -224,7 +364,10 @@ class _Radio:
             self.applied.append(record)
             with open(self.faults_log, "a") as fh:
                 fh.write(json.dumps(record, default=str) + "\n")
+        changed = len(keep) != len(self.pending)
         self.pending = keep
+        if changed:
+            self.persist()
         self._refresh_state()
 
     # -- inputs ------------------------------------------------------------------------------
@@ -237,6 +380,16 @@ class _Radio:
             if r is not None:
                 self.alive[r] = item.alive
             elif item.key == self.k.alive_service("sim"):
+                if item.alive and self.sim_seen and not self.sim_alive:
+                    self.sim_restarts += 1
+                    self.rewind_pending = True
+                    self.log.warning("the sim is back (restart %d) after %.1f s: following its ticks", self.sim_restarts,
+                                     time.monotonic() - (self.sim_lost_at or time.monotonic()))
+                    self.sim_lost_at = None
+                elif not item.alive and self.sim_alive:
+                    self.sim_lost_at = time.monotonic()
+                    self.log.warning("the sim vanished (world at tick %d): waiting %.0f s for it", self.latest_world,
+                                     self.sim_grace)
                 self.sim_alive = item.alive
                 self.sim_seen |= item.alive
             return
@@ -248,6 +401,10 @@ class _Radio:
                 msg = decode_share(item.payload, expect_id=r)
             except WireError as exc:
                 self.rejects.reject(exc)
+                return
+            if self.restarts and (self.next_sched is None or (self.first_tick is None and msg.tick < self.next_sched)
+                                  or (self.resumed_at_tick is not None and msg.tick < self.resumed_at_tick)):
+                self.lost_in_flight["late_shares"] += 1  # sent before this radio was scheduling: lost
                 return
             floor = self.next_sched if self.next_sched is not None else 0
             if self.opts.clock == "realtime":
@@ -270,15 +427,30 @@ class _Radio:
             except WireError as exc:
                 self.rejects.reject(exc)
                 return
+            if self.rewind_pending and self.next_sched is not None:
+                self.rewind(w.tick)  # the first world of a resumed sim
+            self.rewind_pending = False
+            if item.payload == self.last_world_raw:
+                self.world_repeats += 1  # the sim repeats its world for a radio that (re)joined
+                return
             if w.tick in self.worlds or (self.next_sched is not None and w.tick < self.next_sched):
                 self.rejects.count("stale_world", f"world of tick {w.tick} again")
                 return
+            self.last_world_raw = item.payload
             self.worlds[w.tick] = (w, time.monotonic())
             self.latest_world = max(self.latest_world, w.tick)
             self.last_pos = w.pos
             if self.next_sched is None:
                 self.next_sched = w.tick
                 self.cpu0 = sum(os.times()[:2])
+                if self.restarts or w.tick > 0:
+                    self.restarts = max(self.restarts, 1)  # a tick > 0 first: the run went on without a radio
+                    if self.opts.clock == "lockstep":
+                        self.rejoin_since = time.monotonic()
+                    self.log.warning("radio restart %d: first world is tick %d; rejoining", self.restarts, w.tick)
+                    self.persist()
+                else:
+                    self.persist()  # the run started: a radio started later is a restart
             return
         if item.key == self.k.faults:
             try:
@@ -291,6 +463,7 @@ class _Radio:
                 return
             self.log.info("fault command seq %d received at tick %d: %s", cmd.seq, self.latest_world, _command_dict(cmd))
             self.pending.append((self.latest_world, cmd, time.time()))
+            self.persist()  # before the state says it holds the command: `faults set` returns on that
             self._refresh_state()
             return
         if item.key == self.k.run:
@@ -306,6 +479,56 @@ class _Radio:
                     self.stop_since = time.monotonic()
             return
 
+    # -- restarts -------------------------------------------------------------------------------
+    def rewind(self, tick: int) -> None:
+        """A resumed sim publishes ``tick`` (its checkpoint, possibly older than what was
+        scheduled): drop what belongs to the abandoned ticks >= ``tick`` (worlds, shares and,
+        when the schedule was past ``tick``, every queued delivery), and publish the bundles of
+        ``tick`` again (a robot that rewinds waits for them)."""
+        old = self.next_sched if self.next_sched is not None else tick
+        queued = self.core.drop_queued() if tick < old else 0
+        shares = sum(len(v) for t, v in self.shares.items() if t >= tick)
+        self.lost_in_flight["rewound_queued"] += queued
+        self.lost_in_flight["rewound_shares"] += shares
+        self.shares = {t: v for t, v in self.shares.items() if t < tick}
+        self.worlds = {t: v for t, v in self.worlds.items() if t < tick}
+        self.last_world_raw = None
+        self.next_sched = min(old, tick)
+        self.bundled = min(self.bundled, tick - 1)
+        self.latest_world = max(self.worlds) if self.worlds else tick - 1
+        self.pending = [(min(t, tick - 1), c, w) for t, c, w in self.pending]
+        self.rewinds.append({"from_tick": old, "to_tick": tick, "dropped_queued": queued, "dropped_shares": shares,
+                             "wall": time.time()})
+        self.log.warning("the sim resumed at tick %d (the radio was at %d): %d queued deliveries and %d shares dropped",
+                         tick, old, queued, shares)
+
+    def rejoin_wait(self, w) -> Optional[float]:
+        """A restarted radio: seconds to wait until it reaches every live robot of ``w`` (None:
+        go).  Then it resumes at the newest world it holds; older ones are skipped (lost)."""
+        if self.rejoin_since is None:
+            return None
+        need = np.flatnonzero(w.live)
+        missing = [int(r) for r in need if not (self.alive[r] and self.shell.bridge.has_subscribers(self.rx_key[r]))]
+        left = self.rejoin_since + REJOIN_WAIT_S - time.monotonic()
+        if missing and left > 0:
+            return min(left, 0.05)
+        if missing:
+            self.log.warning("radio restart: robots %s unreachable after %.0f s; going on", missing, REJOIN_WAIT_S)
+        self.rejoin_since = None
+        newest = max(self.worlds)
+        for t in [t for t in self.worlds if t < newest]:
+            del self.worlds[t]
+        self.lost_in_flight["late_shares"] += sum(len(v) for t, v in self.shares.items() if t < newest)
+        self.shares = {t: v for t, v in self.shares.items() if t >= newest}
+        self.next_sched = self.resumed_at_tick = newest
+        prev = self.previous_last_tick
+        gap_from = (prev + 1) if prev is not None and prev >= 0 else newest
+        self.lost_in_flight["unscheduled_ticks"] = max(0, newest - gap_from)
+        self.lost_in_flight["unscheduled_shares"] = max(0, newest - gap_from) * int(self.worlds[newest][0].live.sum())
+        self.log.warning("radio restart %d: resuming at tick %d (previous radio scheduled up to %s)", self.restarts,
+                         newest, prev)
+        return None
+
     # -- advancing --------------------------------------------------------------------------------
     def publish_bundles(self, tick: int, receivers: np.ndarray) -> None:
         for r, data in self.core.bundles(tick, receivers).items():
@@ -316,10 +539,17 @@ class _Radio:
         self.apply_pending(tick)
         got = self.shares.pop(tick, {})
         self.bytes_per_tick[tick] = self.core.schedule(tick, pos, got, receivers=live)
+        if self.first_tick is None:
+            self.first_tick = tick
+        self.mark_progress(tick)
 
     def advance_lockstep(self) -> Optional[float]:
         """Do what can be done now; returns seconds until the current deadline (None: none)."""
         while self.next_sched is not None:
+            if self.rejoin_since is not None and self.worlds:
+                wait = self.rejoin_wait(self.worlds[max(self.worlds)][0])
+                if wait is not None:
+                    return wait
             k = self.next_sched
             if self.bundled < k and k in self.worlds:
                 w = self.worlds[k][0]
@@ -331,10 +561,17 @@ class _Radio:
             got = self.shares.get(k, {})
             missing = [r for r in np.flatnonzero(expected) if int(r) not in got]
             if missing:
-                left = None if self.opts.deadline is None else arrived + self.opts.deadline - time.monotonic()
+                first = self.restarts and self.first_tick is None  # shares sent before it could hear them
+                limit = self.opts.deadline
+                if first:
+                    limit = REJOIN_SHARE_WAIT_S if limit is None else min(limit, REJOIN_SHARE_WAIT_S)
+                left = None if limit is None else arrived + limit - time.monotonic()
                 if left is None or left > 0:
                     return left
                 for r in missing:
+                    if first:
+                        self.lost_in_flight["first_tick_missing"] += 1
+                        continue
                     self.missing[r] += 1
                     if self.missing[r] == 1:
                         self.log.warning("robot %d sent no share message for tick %d (deadline)", r, k)
@@ -357,10 +594,16 @@ class _Radio:
             self.publish_bundles(k, w.live & self.alive)
             self.next_sched = k
 
+    def sim_gone(self) -> bool:
+        """The sim vanished and did not come back within ``sim_grace`` seconds."""
+        if not self.sim_seen or self.sim_alive:
+            return False
+        return self.sim_lost_at is None or time.monotonic() - self.sim_lost_at >= self.sim_grace
+
     def finished(self) -> bool:
         if self.terminated:
             return True
-        if self.sim_seen and not self.sim_alive:
+        if self.sim_gone():
             return True
         if self.stop_tick is not None:
             if self.next_sched is None or self.next_sched >= self.stop_tick or self.opts.clock == "realtime":
@@ -399,7 +642,7 @@ class _Radio:
                     self.handle(item)
         if self.terminated:
             return "terminated"
-        if self.sim_seen and not self.sim_alive and self.stop_tick is None:
+        if self.sim_gone() and self.stop_tick is None:
             return "sim_lost"
         return "ok"
 
@@ -414,6 +657,9 @@ class _Radio:
             "faults_pending": [_command_dict(c) for _, c, _ in self.pending],
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
             "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0, "thread_cpu_s": thread_cpu(),
+            "restarts": self.restarts, "resumed_at_tick": self.resumed_at_tick, "first_tick": self.first_tick,
+            "previous_last_tick": self.previous_last_tick, "lost_in_flight": dict(self.lost_in_flight),
+            "world_repeats": self.world_repeats, "sim_restarts": self.sim_restarts, "rewinds": self.rewinds,
         }
 
 
@@ -433,14 +679,21 @@ def write_results(run_dir: Path, radio: _Radio, summary: dict) -> None:
     write_json(out / "radio.json", summary)
 
 
-async def run_radio(opts: NodeOptions, log=None) -> int:
+async def run_radio(opts: NodeOptions, log=None, sim_grace: float = DEFAULT_SIM_GRACE_S) -> int:
+    """The radio node; ``sim_grace``: seconds to wait for a vanished sim (0: stop at once).
+    A radio started while its run goes on (``nodes/radio-faults.json`` present) rejoins it."""
     import logging
 
     log = log or logging.getLogger("swarm.radio")
     sc = load_scenario(opts.run_dir)
     core = RadioCore(sc)
+    try:
+        previous = load_radio_state(opts.run_dir, opts.run_id)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
     async with NodeShell(opts, "radio", log) as shell:
-        radio = _Radio(opts, shell, core, log)
+        radio = _Radio(opts, shell, core, log, sim_grace=sim_grace, previous=previous)
         k = shell.keys
         inbox = shell.inbox
         inbox.add(k.all_radio_tx)
@@ -458,6 +711,7 @@ async def run_radio(opts: NodeOptions, log=None) -> int:
             status = await radio.run()
         finally:
             queryable.undeclare()
+            radio.close()
         log.info("radio done (%s): %s", status, core.model.totals())
         write_results(opts.run_dir, radio, radio.summary(status))
     return 0

@@ -21,14 +21,32 @@ The node (:func:`run_sim`), per tick k (``docs/distributed.md``):
 At the end it publishes ``ctl/run`` stop (tick = ticks done) until the radio and the agents
 are gone, and writes ``nodes/sim.npz`` (trajectory per tick, coverage curve, collisions, frames)
 and ``nodes/sim.json`` (summary, counters, lost robots, failsafes, rejects).
+
+Restarts (``docs/distributed.md`` "Radio and sim restarts"): every ``--checkpoint-every T``
+ticks (default 10, 0: never) the sim writes ``nodes/sim.ckpt`` atomically (tick, robot states and
+counters, self exploration maps, coverage, its own counters and events, a fingerprint of the
+run) after appending the per-tick record since the previous checkpoint to ``nodes/sim.journal``
+(so a checkpoint costs what the state costs, not what the history costs).  The world draws no
+random numbers after the spawn (kinematics and sensing are deterministic), so no generator state
+is needed: a world restored from a checkpoint and given the same setpoints continues bit for bit
+(``tests/swarm/faults/test_restart_services.py``).  ``swarm sim ... --resume`` restores it and goes
+on from its tick (a clear one-line error, exit code 2, for a missing, damaged or foreign file).
+While the radio is gone the sim goes on (it never waits for the radio), counting
+``ticks_without_radio``; when the radio's token comes back it publishes the current world again.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import os
 import time
+import zipfile
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
+
+import msgpack
 
 import numpy as np
 
@@ -47,12 +65,27 @@ from ..wire import (
 )
 from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
 
-__all__ = ["SimWorld", "run_sim", "STALE_TICKS", "HEARTBEAT_EVERY"]
+__all__ = ["SimWorld", "run_sim", "STALE_TICKS", "HEARTBEAT_EVERY", "CheckpointError", "Checkpointer",
+           "load_checkpoint", "CHECKPOINT_FILE", "JOURNAL_FILE", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
 
 STALE_TICKS = 10
 """Real-time mode: a setpoint older than this many ticks is not used (failsafe)."""
 HEARTBEAT_EVERY = 10
 """Ticks between MAVLink heartbeats (1 Hz at dt = 0.1 s)."""
+CHECKPOINT_FILE = "sim.ckpt"
+"""``RUN_DIR/nodes/`` file: the latest sim checkpoint (npz, written atomically)."""
+JOURNAL_FILE = "sim.journal"
+"""``RUN_DIR/nodes/`` file: the per-tick record, appended in chunks at each checkpoint (msgpack)."""
+DEFAULT_CHECKPOINT_EVERY = 10
+"""Ticks between sim checkpoints (1 s of simulated time at dt = 0.1 s)."""
+RESUME_WAIT_S = 30.0
+"""A resumed sim waits at most this long (s) for the robots live at its checkpoint and the radio."""
+_ROW_FIELDS = ("accel", "moved", "obstacle_hit", "robot_hit", "rejected", "coverage", "live", "failsafe")
+_STATE_FIELDS = ("pos", "vel", "distance", "obstacle_collisions", "robot_collisions", "rejected_commands")
+
+
+class CheckpointError(ValueError):
+    """A sim checkpoint that cannot be used (missing, damaged, another run's); one-line message."""
 
 
 class SimWorld:
@@ -135,6 +168,58 @@ class SimWorld:
         self.tick += 1
         return result
 
+    # -- checkpoints ------------------------------------------------------------------------
+    def fingerprint(self) -> str:
+        """sha256 of the scenario and the grid: a checkpoint of another world is refused."""
+        h = hashlib.sha256(json.dumps(self.sc.to_dict(), sort_keys=True, default=str).encode())
+        h.update(np.packbits(self.grid).tobytes())
+        return h.hexdigest()
+
+    def rows(self, start: int, stop: int) -> dict[str, Any]:
+        """The per-tick record of steps ``start <= k < stop`` (a journal chunk; msgpack-able)."""
+        out: dict[str, Any] = {"t0": int(start), "t1": int(stop)}
+        for name in _ROW_FIELDS:
+            out[name] = _pack_rows(self.rec[name][start:stop])
+        for name in ("pos", "vel"):  # rec[name][0] is the spawn: step k's result is row k + 1
+            out[name] = _pack_rows(self.rec[name][start + 1: stop + 1])
+        keep = [i for i, t in enumerate(self.frames["tick"]) if start <= t < stop]
+        out["frames"] = {"tick": [self.frames["tick"][i] for i in keep],
+                         "union": _pack_rows([self.frames["union"][i] for i in keep]),
+                         "pos": _pack_rows([self.frames["pos"][i] for i in keep])}
+        return out
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """The state at the current tick (before it is sensed): what a checkpoint holds."""
+        out = {f"state_{name}": np.asarray(getattr(self.state, name)).copy() for name in _STATE_FIELDS}
+        out["self_exp"] = self.self_exp
+        return out
+
+    def restore(self, tick: int, coverage: float, arrays: dict[str, np.ndarray], chunks: list[dict]) -> None:
+        """Back to ``tick`` (a fresh world of the same scenario): the state and maps of
+        ``arrays`` and the per-tick record of ``chunks`` (consecutive, from tick 0)."""
+        self.state = kinematics.RobotState(**{name: np.array(arrays[f"state_{name}"]) for name in _STATE_FIELDS})
+        self.self_exp = np.array(arrays["self_exp"], dtype=np.uint64)
+        if self.self_exp.shape != (self.n, self.grid.shape[0], bitmaps.words_per_row(self.grid.shape[1])):
+            raise CheckpointError(f"checkpoint maps have shape {self.self_exp.shape}, this world needs another")
+        rec = {name: [] for name in self.rec}
+        rec["pos"], rec["vel"] = [self.rec["pos"][0]], [self.rec["vel"][0]]
+        frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
+        expect = 0
+        for c in chunks:
+            if int(c["t0"]) != expect:
+                raise CheckpointError(f"journal chunk starts at tick {c['t0']}, expected {expect}")
+            expect = int(c["t1"])
+            for name in _ROW_FIELDS + ("pos", "vel"):
+                rec[name].extend(_unpack_rows(c[name]))
+            frames["tick"].extend(int(t) for t in c["frames"]["tick"])
+            frames["union"].extend(_unpack_rows(c["frames"]["union"]))
+            frames["pos"].extend(_unpack_rows(c["frames"]["pos"]))
+        if expect != tick or len(rec["accel"]) != tick:
+            raise CheckpointError(f"the journal holds ticks 0..{expect - 1}, the checkpoint is at tick {tick}")
+        self.rec, self.frames = rec, frames
+        self.tick, self.coverage = int(tick), float(coverage)
+        self._patches = None
+
     def done(self) -> Optional[str]:
         ep = self.sc.preset.episode
         if self.coverage >= ep.stop_coverage and self.tick > 0:
@@ -162,6 +247,123 @@ class SimWorld:
             out["frame_union"] = np.asarray(self.frames["union"])
             out["frame_pos"] = np.asarray(self.frames["pos"])
         return out
+
+
+def _pack_rows(rows: list) -> dict:
+    a = np.asarray(rows) if len(rows) else np.zeros((0,))
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": np.ascontiguousarray(a).tobytes()}
+
+
+def _unpack_rows(d: dict) -> list:
+    a = np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"])
+    return [np.array(row) if a.ndim > 1 else a[i].item() for i, row in enumerate(a)] if len(a) else []
+
+
+class Checkpointer:
+    """Writes ``RUN_DIR/nodes/sim.ckpt`` (atomic: a temporary file, then ``os.replace``) after
+    appending the record since the last checkpoint to ``sim.journal``; a crash between the two
+    leaves a journal longer than the checkpoint says, cut back on resume."""
+
+    def __init__(self, run_dir: Path, run_id: str, world: SimWorld) -> None:
+        self.dir = results_dir(run_dir)
+        self.path = self.dir / CHECKPOINT_FILE
+        self.journal = self.dir / JOURNAL_FILE
+        self.run_id, self.world = run_id, world
+        self.fingerprint = world.fingerprint()
+        self.written_to = 0           # ticks already in the journal
+        self.journal_bytes = 0
+        self.count = 0
+        self.ms: list[float] = []
+        self.bytes = 0
+
+    def start(self, journal_bytes: int = 0, written_to: int = 0) -> None:
+        """A fresh journal (or one cut back to what the restored checkpoint covers)."""
+        with open(self.journal, "ab") as fh:
+            fh.truncate(journal_bytes)
+        self.journal_bytes, self.written_to = journal_bytes, written_to
+
+    def write(self, counters: dict, tick_wall: list[float]) -> None:
+        """Checkpoint the world at its current tick with the node's ``counters`` (JSON-able) and
+        its wall time per tick (s; journalled with the record)."""
+        t0 = time.perf_counter()
+        w = self.world
+        rows = w.rows(self.written_to, w.tick)
+        rows["tick_wall"] = [float(v) for v in tick_wall[self.written_to: w.tick]]
+        chunk = msgpack.packb(rows, use_bin_type=True)
+        with open(self.journal, "ab") as fh:
+            fh.write(chunk)
+        self.journal_bytes += len(chunk)
+        self.written_to = w.tick
+        meta = {"v": 1, "t": "sim_checkpoint", "run_id": self.run_id, "fingerprint": self.fingerprint, "n": w.n,
+                "tick": w.tick, "coverage": w.coverage, "journal_bytes": self.journal_bytes, "counters": counters,
+                "wall": time.time()}
+        buf = io.BytesIO()
+        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_jsonable).encode(), np.uint8), **w.state_arrays())
+        data = buf.getvalue()
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, self.path)
+        self.count += 1
+        self.bytes = len(data) + len(chunk)
+        self.ms.append(1000 * (time.perf_counter() - t0))
+
+    def summary(self) -> dict:
+        ms = np.asarray(self.ms)
+        return {"count": self.count, "ms_median": float(np.median(ms)) if len(ms) else None,
+                "ms_max": float(ms.max()) if len(ms) else None, "last_bytes": self.bytes,
+                "checkpoint_file_bytes": self.path.stat().st_size if self.path.is_file() else None,
+                "journal_bytes": self.journal_bytes}
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def load_checkpoint(run_dir: Path, run_id: str, world: SimWorld) -> dict:
+    """Restore ``world`` (fresh, of this run's scenario) from ``RUN_DIR/nodes/sim.ckpt``; returns
+    the checkpoint's meta (tick, counters, journal size).  :class:`CheckpointError` (one line)
+    when it is missing, damaged, or of another run or world."""
+    path = results_dir(run_dir) / CHECKPOINT_FILE
+    if not path.is_file():
+        raise CheckpointError(f"no sim checkpoint {path} to resume from")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(arrays.pop("meta").tobytes())
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise CheckpointError(f"{path} is not a sim checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict) or meta.get("t") != "sim_checkpoint" or meta.get("v") != 1:
+        raise CheckpointError(f"{path} is not a sim checkpoint (v 1)")
+    if meta.get("run_id") != run_id:
+        raise CheckpointError(f"{path} is from run {meta.get('run_id')!r}, not {run_id!r}")
+    if meta.get("fingerprint") != world.fingerprint() or meta.get("n") != world.n:
+        raise CheckpointError(f"{path} is of another world (scenario or map differs from RUN_DIR/scenario.json)")
+    missing = [k for k in [f"state_{n}" for n in _STATE_FIELDS] + ["self_exp"] if k not in arrays]
+    if missing:
+        raise CheckpointError(f"{path} lacks {missing}")
+    journal = results_dir(run_dir) / JOURNAL_FILE
+    size = int(meta["journal_bytes"])
+    try:
+        raw = journal.read_bytes()[:size]
+    except OSError as exc:
+        raise CheckpointError(f"the sim journal {journal} is not readable: {exc}") from None
+    if len(raw) != size:
+        raise CheckpointError(f"the sim journal {journal} is shorter ({len(raw)} B) than the checkpoint says ({size} B)")
+    try:
+        chunks = list(msgpack.Unpacker(io.BytesIO(raw), raw=False, max_buffer_size=max(size, 1 << 20)))
+        world.restore(int(meta["tick"]), float(meta["coverage"]), arrays, chunks)
+        meta["counters"]["tick_wall"] = [float(v) for c in chunks for v in c.get("tick_wall", [])]
+    except CheckpointError:
+        raise
+    except (ValueError, KeyError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+        raise CheckpointError(f"{path} / {journal.name} do not restore ({type(exc).__name__}: {exc})") from None
+    return meta
 
 
 # ----------------------------------------------------------------------------------------------
@@ -196,6 +398,26 @@ class _Sim:
         self.stop_request: Optional[str] = None
         self.started = False
         self.tick_wall: list[float] = []
+        self.world_msg: Optional[bytes] = None    # the current tick's ctl/world (repeated for a rejoining radio)
+        self.ticks_without_radio = 0
+        self.restarts = 0
+        self.resumed_from: Optional[int] = None
+        self.ckpt: Optional[Checkpointer] = None
+        self.checkpoint_every = 0
+
+    def counters(self) -> dict:
+        """What a checkpoint keeps of the node (the world keeps the rest)."""
+        return {"failsafe": self.failsafe.tolist(), "stale": self.stale.tolist(), "future": self.future.tolist(),
+                "heartbeats": self.heartbeats.tolist(), "events": self.events, "restarts": self.restarts,
+                "ticks_without_radio": self.ticks_without_radio}
+
+    def restore_counters(self, c: dict) -> None:
+        for name in ("failsafe", "stale", "future", "heartbeats"):
+            getattr(self, name)[:] = np.asarray(c[name], np.int64)
+        self.events = list(c.get("events", []))
+        self.restarts = int(c.get("restarts", 0)) + 1
+        self.ticks_without_radio = int(c.get("ticks_without_radio", 0))
+        self.tick_wall = [float(v) for v in c.get("tick_wall", [])]  # load_checkpoint puts the journal's here
 
     # -- inputs ---------------------------------------------------------------------------
     def handle(self, item) -> None:
@@ -258,6 +480,11 @@ class _Sim:
             return
         role = self.alive_service.get(ev.key)
         if role == "radio":
+            if ev.alive and not self.radio_alive and self.started:
+                self.log.warning("the radio is back at tick %d: repeating the world of this tick for it", self.world.tick)
+                self.events.append({"tick": self.world.tick, "role": "radio", "event": "rejoined", "wall": time.time()})
+                if self.world_msg is not None:
+                    self.shell.put(self.k.world, self.world_msg)
             self.radio_alive = ev.alive
             if not ev.alive:
                 self.radio_ready = set()
@@ -298,6 +525,33 @@ class _Sim:
             await self.pump(0.05)
         return False
 
+    async def resume_startup(self) -> bool:
+        """After ``--resume``: wait (at most ``RESUME_WAIT_S`` or the startup timeout) for the
+        robots live at the checkpoint and the radio, and for their subscribers; then go on with
+        whoever is there (a missing robot is lost, a missing radio is waited for by nobody)."""
+        w = self.world
+        want = np.asarray(w.rec["live"][-1], bool) if w.rec["live"] else np.ones(self.n, bool)
+        limit = RESUME_WAIT_S if self.opts.startup_timeout is None else min(RESUME_WAIT_S, self.opts.startup_timeout)
+        t0 = time.monotonic()
+        while self.stop_request is None:
+            if (self.alive >= want).all() and self.radio_alive:
+                subs = [self.sensor_key[r] for r in np.flatnonzero(want)] + [self.k.world]
+                if await self.shell.bridge.wait_subscribers(subs, timeout=0.5):
+                    break
+            if time.monotonic() - t0 > limit:
+                self.log.warning("resume: robots %s%s missing after %.0f s: going on without them",
+                                 np.flatnonzero(want & ~self.alive).tolist(), "" if self.radio_alive else " and the radio",
+                                 limit)
+                break
+            await self.pump(0.05)
+        if self.stop_request is not None:
+            return False
+        self.log.info("resumed at tick %d (restart %d) after %.2f s: robots %s, radio %s", w.tick, self.restarts,
+                      time.monotonic() - t0, np.flatnonzero(self.alive).tolist(), "up" if self.radio_alive else "missing")
+        self.events.append({"tick": w.tick, "role": "sim", "event": "resumed", "restart": self.restarts,
+                            "wall": time.time()})
+        return True
+
     # -- the loop ---------------------------------------------------------------------------
     def publish_tick(self) -> None:
         w = self.world
@@ -310,7 +564,8 @@ class _Sim:
         # what the agents wait for first (their frames), then the radio's world, then MAVLink
         for r in live:
             put(self.sensor_key[r], encode_sensor(k, r, pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
-        put(self.k.world, encode_world(k, pos, self.live))
+        self.world_msg = encode_world(k, pos, self.live)
+        put(self.k.world, self.world_msg)
         beat = k % HEARTBEAT_EVERY == 0
         for r in live:
             enc = self.encoders[r]
@@ -387,8 +642,12 @@ class _Sim:
                 reason = self.stop_request
                 break
             w.step(accel, live, failsafe)
+            if not self.radio_alive:
+                self.ticks_without_radio += 1
             self.tick_wall.append(time.monotonic() - t0)
             reason = w.done()
+            if self.ckpt is not None and reason is None and w.tick % self.checkpoint_every == 0:
+                self.ckpt.write(self.counters(), self.tick_wall)
             self.shell.put(self.k.progress, encode_progress(Progress(
                 tick=w.tick, coverage=w.coverage, live=tuple(np.flatnonzero(live).tolist()),
                 lost=tuple(np.flatnonzero(~self.alive).tolist()), failsafe=int(self.failsafe.sum()),
@@ -433,6 +692,9 @@ class _Sim:
             "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": getattr(self, "cpu0", None), "thread_cpu_s": thread_cpu(),
             "ticks_per_s": float(len(ticks) / ticks.sum()) if len(ticks) and ticks.sum() > 0 else None,
             "tick_ms_median": float(np.median(ticks) * 1000) if len(ticks) else None,
+            "restarts": self.restarts, "resumed_from_tick": self.resumed_from,
+            "ticks_without_radio": self.ticks_without_radio,
+            "checkpoints": self.ckpt.summary() if self.ckpt is not None else None,
         }
 
 
@@ -444,12 +706,22 @@ def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=()) -
     write_json(out / "sim.json", summary)
 
 
-async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_every: int = 0, log=None) -> int:
+async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_every: int = 0, log=None,
+                  checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY, resume: bool = False) -> int:
+    """The sim node.  ``checkpoint_every``: ticks between checkpoints (0: none); ``resume``: go on
+    from ``nodes/sim.ckpt`` (exit code 2 and one line when it cannot be used)."""
     import logging
 
     log = log or logging.getLogger("swarm.sim")
     sc = load_scenario(opts.run_dir)
     world = SimWorld(sc, frame_every=frame_every)
+    meta = None
+    if resume:
+        try:
+            meta = load_checkpoint(opts.run_dir, opts.run_id, world)
+        except CheckpointError as exc:
+            log.error("%s", exc)
+            return 2
     try:
         store = KeyStore(keys_dir or opts.run_dir / "keys")
         store.keys(range(world.n))
@@ -458,6 +730,14 @@ async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_ever
         return 2
     async with NodeShell(opts, "sim", log) as shell:
         sim = _Sim(opts, shell, world, store, log)
+        if checkpoint_every:
+            sim.checkpoint_every = int(checkpoint_every)
+            sim.ckpt = Checkpointer(opts.run_dir, opts.run_id, world)
+            sim.ckpt.start(int(meta["journal_bytes"]) if meta else 0, world.tick)
+        if meta is not None:
+            sim.restore_counters(meta["counters"])
+            sim.resumed_from = world.tick
+            log.warning("resuming from the checkpoint of tick %d (restart %d)", world.tick, sim.restarts)
         k = shell.keys
         shell.inbox.add(k.all_mavlink_up)
         shell.inbox.add(k.ready)
@@ -469,7 +749,7 @@ async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_ever
             shell.bridge.publisher(key)
         log.info("sim up: run %s, %d robots, %s, deadline %s, listening %s", opts.run_id, world.n, opts.clock,
                  "none" if opts.deadline is None else f"{opts.deadline:g} s", list(opts.transport.listen or ()))
-        ok = await sim.startup()
+        ok = await (sim.resume_startup() if meta is not None else sim.startup())
         reason = await sim.run() if ok else (sim.stop_request or "startup_failed")
         log.info("stopping after %d ticks (%s), coverage %.1f%%", world.tick, reason, 100 * world.coverage)
         summary = sim.summary(reason)

@@ -21,7 +21,8 @@ import numpy as np
 from ..scenario import Scenario, build_grid, make_codec, make_controller
 
 __all__ = ["embedded_reference", "load_run", "compare_with_reference", "BackgroundRun", "wait_for_progress",
-           "wait_for_file", "pids_alive", "small_scenario", "MAP_FIELDS"]
+           "wait_for_file", "pids_alive", "small_scenario", "MAP_FIELDS", "ManualRun", "wait_until", "maps_accuracy",
+           "restart_command"]
 
 MAP_FIELDS = ("self_obs", "self_exp", "fused_obs", "fused_exp", "peer_last_tick", "peer_position", "peer_velocity",
               "peer_target")
@@ -183,3 +184,132 @@ def pids_alive(out: Path) -> list[int]:
         except OSError:
             pass
     return alive
+
+
+# ----------------------------------------------------------------------------------------------
+# runs without the launcher's supervision (restarting the sim), waiting for conditions
+
+
+def wait_until(cond, timeout: float, what: str, poll: float = 0.05):
+    """Poll ``cond()`` until it returns something truthy (returned) or ``timeout`` s pass
+    (TimeoutError naming ``what``)."""
+    end = time.monotonic() + timeout
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() >= end:
+            raise TimeoutError(f"{what} within {timeout:g} s")
+        time.sleep(poll)
+
+
+def restart_command(cmd: list[str], *extra: str) -> list[str]:
+    """A process's command from ``processes.json`` to start it again by hand: without
+    ``--supervised`` (the launcher is not its parent), plus ``extra`` flags."""
+    return [c for c in cmd if c != "--supervised"] + list(extra)
+
+
+def maps_accuracy(out: Path, sc: Scenario) -> Optional[float]:
+    """Map accuracy (paper Sec. 7.3) of the agents' collective fused maps in ``out/nodes`` against
+    the ground truth, as :func:`swarm.launcher.collect_results` computes it (None: no maps);
+    for runs whose sim wrote no results."""
+    from agents import bitmaps
+    from sim.metrics import map_accuracy
+
+    grid = np.asarray(build_grid(sc), bool)
+    h, w = grid.shape
+    obs = np.zeros((h, bitmaps.words_per_row(w)), np.uint64)
+    exp = np.zeros_like(obs)
+    found = False
+    for r in range(sc.n_agents):
+        f = Path(out) / "nodes" / f"agent-{r}.npz"
+        if f.is_file():
+            a = np.load(f)
+            obs |= a["fused_obs"][0]
+            exp |= a["fused_exp"][0]
+            found = True
+    return float(map_accuracy(grid, bitmaps.unpack(obs, w), bitmaps.unpack(exp, w))) if found else None
+
+
+class ManualRun:
+    """The processes of a distributed run started the launcher's way (same commands, logs,
+    ``processes.json``, ``endpoints.json``) but not supervised by it: a test may SIGKILL and
+    restart any of them, the sim included (the launcher ends a run when its sim exits).
+
+    ``node_args``: extra flags per role (``{"sim": [...], "radio": [...], "agent": [...]}``).
+    """
+
+    def __init__(self, sc: Scenario, out: Path, clock: str = "lockstep", deadline: Optional[float] = 10.0,
+                 node_args: Optional[dict[str, list[str]]] = None) -> None:
+        from ..launcher import ProcessGroup
+
+        self.sc, self.out = sc, Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.clock, self.deadline = clock, deadline
+        self.node_args = node_args or {}
+        self.group = ProcessGroup(self.out)
+        self.cmds: dict[str, list[str]] = {}
+        self.run_id = f"manual-{int(time.time() * 1000) % 10**8}"
+
+    def start(self, timeout: float = 60.0) -> "ManualRun":
+        from ..keystore import write_keys
+        from ..launcher import node_commands
+        from ..transport import free_tcp_port, tcp_endpoint
+        from .common import write_json
+
+        (self.out / "scenario.json").write_text(json.dumps(self.sc.to_dict(), indent=2) + "\n")
+        write_keys(self.out / "keys", self.sc.n_agents, overwrite=True)
+        hub, radio_hub = tcp_endpoint(free_tcp_port()), tcp_endpoint(free_tcp_port())
+        self.cmds = node_commands(self.out, self.run_id, self.sc.n_agents, hub, radio_hub=radio_hub, clock=self.clock,
+                                  deadline=self.deadline, startup_timeout=120.0, supervised=False)
+        for name, cmd in self.cmds.items():
+            cmd += self.node_args.get(name.split("-")[0], [])
+        for role in ("sim", "radio"):
+            self.group.start(role, self.cmds[role])
+        for role in ("sim", "radio"):
+            wait_until(lambda: (self.out / "nodes" / f"{role}.ready").is_file() or self._died(role), timeout,
+                       f"the {role} did not get ready")
+            if self._died(role):
+                raise RuntimeError(f"the {role} exited: {self.group.tail(role)}")
+        write_json(self.out / "endpoints.json", {"run_id": self.run_id, "hub": hub, "radio": radio_hub,
+                                                 "connect": [hub, radio_hub], "n_agents": self.sc.n_agents})
+        for r in range(self.sc.n_agents):
+            self.group.start(f"agent-{r}", self.cmds[f"agent-{r}"])
+        return self
+
+    def _died(self, name: str) -> bool:
+        return self.group.procs[name].poll() is not None
+
+    def wait_tick(self, tick: int, timeout: float = 90.0) -> int:
+        return wait_for_progress(self.out, tick, timeout=timeout, alive=lambda: not self._died("sim"))
+
+    def kill(self, name: str) -> int:
+        """SIGKILL ``name``'s process group; returns its exit code (-9)."""
+        import os
+        import signal
+
+        p = self.group.procs[name]
+        os.killpg(p.pid, signal.SIGKILL)
+        return p.wait(timeout=30)
+
+    def restart(self, name: str, *extra: str):
+        """Start ``name`` again with its command plus ``extra`` flags (e.g. ``--resume``)."""
+        return self.group.start(name, restart_command(self.cmds[name], *extra))
+
+    def wait(self, timeout: float) -> dict[str, Optional[int]]:
+        """Wait until every process exited (TimeoutError naming the ones still running)."""
+        if not self.group.wait(list(self.group.procs), timeout):
+            raise TimeoutError(f"still running after {timeout:g} s: {self.group.running()} (logs in {self.group.logs})")
+        return self.group.returncodes()
+
+    def results(self):
+        """(grid, metrics, curve, frames) of :func:`swarm.launcher.collect_results`."""
+        from ..launcher import collect_results
+
+        return collect_results(self.out, self.sc)
+
+    def cleanup(self) -> list[str]:
+        """Stop whatever still runs (SIGTERM, then SIGKILL); returns their names."""
+        left = self.group.running()
+        self.group.stop(grace=2.0)
+        return left
