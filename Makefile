@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= runs/demo
 
-.PHONY: setup demo demo-embedded test test-all bench clean
+.PHONY: setup demo demo-embedded test test-all bench soak clean
 
 $(BIN)/swarm: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -22,6 +22,11 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -m "not soak" --timeout=600
+
+# Soak (several minutes): 50 agent processes, 5000 lockstep ticks, RSS of every process sampled
+# (bench/soak.py; the report is printed and written as JSON under pytest's tmp dir).
+soak: setup
+	$(BIN)/python -m pytest tests/swarm/test_soak.py -m soak --timeout=3600 -s
 
 bench: setup
 	$(BIN)/python bench/mapgen.py

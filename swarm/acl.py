@@ -38,9 +38,27 @@ How it is applied (:func:`secure_config`)
     endpoint** (``listen/endpoints = []``), because an unprotected listener is a way around
     the hubs (below).  In client mode nothing but the router listens anyway.
 
+    The link between the two listeners: the radio dials the sim.  usrpwd authenticates the
+    *dialler* to the *acceptor* only, so the sim knows that face as user ``radio``, but the
+    radio learns no user name for its face to the sim.  Each listener therefore takes a fixed
+    zenoh id (:func:`service_zid`, derived from the run id) and trusts the other listener's id
+    as a service (subject ``service-links``, by ``zids``).
+
+Wiring into the runtime (``swarm run --runtime distributed --secure``, peer mode only)
+    The launcher writes ``DIR/keys/services.key`` and ``DIR/keys/zenoh-users.txt`` beside the
+    robots' keys and passes ``--secure`` to every node (:func:`swarm.launcher.node_commands`);
+    each node builds its config with :func:`swarm.nodes.common.node_config` (role ``sim``,
+    ``radio``, or ``agent`` with its id; gossip forced off).  The launcher's progress watcher,
+    ``swarm faults`` (role ``launcher``) and ``swarm telemetry`` (role ``telemetry``) join with
+    :func:`connector_config`; ``endpoints.json`` says ``"secure": true`` so the CLIs pick it up.
+    ``--secure`` with ``--zenoh-mode client`` is refused (one line): a router would have to hold
+    the ACL, and ``compose.yaml`` (client mode, a stock router) has no secure variant.
+
 What is enforced (tested in ``tests/swarm/test_acl.py`` with real sessions over TCP loopback,
 zenoh-python 1.10.2, a peer hub, robots as peers and as clients of it, one robot in its own
-OS process)
+OS process; and end to end in ``tests/swarm/test_secure.py``: a secure run attacked by a
+rogue process holding robot 1's key only, and ``tests/swarm/test_netns.py`` across network
+namespaces)
     * Authentication: a session without credentials or with a wrong password gets no link to a
       listener (client mode: ``zenoh.open`` raises; peer mode: ``zenoh.open`` returns, the
       link is refused and retried, nothing it puts arrives).  zenoh's usrpwd is two-sided: a
@@ -64,6 +82,14 @@ What is NOT enforced
       dictionary it would refuse everyone anyway).  In client mode (robots clients of a
       router) a client links to its router only; the router must hold the ACL.
     * Gossip and multicast scouting must stay off (the nodes turn gossip off).
+    * **The radio's trust in the sim is by zenoh id, which is public** (every peer of the sim
+      learns it).  While the radio's link to the sim is up, zenoh refuses a second transport
+      with the same id, so a session claiming the sim's id is not linked (tested); but a
+      process holding *any* valid credential (a robot's) that dials the radio claiming the
+      sim's id *before* the radio has linked to the sim, or while that link is down, is a
+      service to the radio (tested, ``test_secure.py``: the documented window).  The launcher
+      starts the agents only after the sim and the radio are up, which narrows the window at
+      start-up; it does not close it.
     * Content: whatever a subject may put, it may put with *any content*: robot k may publish a
       well-formed but false setpoint or share message on its own keys.  Content checks stay with
       the receivers: MAVLink 2 signatures with robot k's key on ``mavlink/up`` (the sim rejects

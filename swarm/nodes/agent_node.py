@@ -24,7 +24,7 @@ same outputs (:func:`verify_recording`).
 
 Checkpoints and restart (issue 6): every ``--checkpoint-every T`` ticks (default 10 = 1 s;
 0: none), after the tick's outputs are out, the node writes ``nodes/agent-K.ckpt`` atomically
-(:func:`write_checkpoint`: ``np.savez`` bytes, fsync, ``os.replace``): the mind
+(:func:`write_checkpoint`: ``np.savez`` bytes, ``os.replace``): the mind
 (:meth:`Minds.state_dict`), the tick, counters and per-tick history, tagged with
 :data:`CHECKPOINT_FORMAT`, the run id and the robot id.  ``swarm agent --id K ... --resume``
 (what the launcher's ``--restart-agents`` adds) restores it (one of another run or robot, or
@@ -226,16 +226,17 @@ def _json_value(o):
 
 
 def write_checkpoint(path: Path, ckpt: Checkpoint) -> int:
-    """Write ``ckpt`` to ``path`` atomically (temporary file, fsync, ``os.replace``): a reader,
+    """Write ``ckpt`` to ``path`` atomically (temporary file, ``os.replace``): a reader,
     or a process restarted after a crash at any instant, sees the old checkpoint or the new
-    one, never half of one.  Returns the size in bytes."""
+    one, never half of one.  Returns the size in bytes.
+
+    No fsync: the fault model is a process dying (its written pages stay in the page cache),
+    not the machine; an fsync cost 5-15 ms here, once a second per robot, on the tick's path."""
     data = encode_checkpoint(ckpt)
     path = Path(path)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
     os.replace(tmp, path)
     return len(data)
 
@@ -437,7 +438,7 @@ class _Agent:
         self.joining = restarts > 0  # the first frame of a rejoin comes without a bundle (see ready_tick)
         if resumed is not None:
             self.done_tick = self.ckpt_tick = self.restored_tick = int(resumed.tick)
-            self.counts.update({k: int(v) for k, v in resumed.counters.get("counts", {}).items() if k in self.counts})
+            self.counts.update({str(k): int(v) for k, v in resumed.counters.get("counts", {}).items()})
             hist = resumed.history
             if "ticks" in hist:
                 self.ticks = [int(t) for t in hist["ticks"]]
@@ -592,7 +593,8 @@ class _Agent:
             self.joining = False
             self.restores[-1]["first_tick"] = s
             self.log.info("robot %d rejoined at tick %d (restored tick %s)", self.robot, s, self.restored_tick)
-        if self.checkpoint_every and s - self.ckpt_tick >= self.checkpoint_every:
+        # (s below the last checkpoint: a resumed sim rewound the clock; replace that checkpoint now)
+        if self.checkpoint_every and (s - self.ckpt_tick >= self.checkpoint_every or s < self.ckpt_tick):
             self.save_checkpoint(s)
 
     def checkpoint(self, tick: int) -> Checkpoint:

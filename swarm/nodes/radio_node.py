@@ -289,6 +289,7 @@ class _Radio:
         self.sim_lost_at: Optional[float] = None
         self.sim_restarts = 0
         self.rewind_pending = False
+        self.rewound_early = False
         self.rewinds: list[dict] = []
         if previous:
             self.core.faults = faults_from_state(previous.get("faults", {}))
@@ -382,7 +383,9 @@ class _Radio:
             elif item.key == self.k.alive_service("sim"):
                 if item.alive and self.sim_seen and not self.sim_alive:
                     self.sim_restarts += 1
-                    self.rewind_pending = True
+                    # the resumed sim's first world may have come before its token: rewound already
+                    self.rewind_pending = not self.rewound_early
+                    self.rewound_early = False
                     self.log.warning("the sim is back (restart %d) after %.1f s: following its ticks", self.sim_restarts,
                                      time.monotonic() - (self.sim_lost_at or time.monotonic()))
                     self.sim_lost_at = None
@@ -427,8 +430,10 @@ class _Radio:
             except WireError as exc:
                 self.rejects.reject(exc)
                 return
-            if self.rewind_pending and self.next_sched is not None:
+            sim_gone = self.sim_seen and not self.sim_alive  # its token's return may still be on the way
+            if (self.rewind_pending or sim_gone) and self.next_sched is not None:
                 self.rewind(w.tick)  # the first world of a resumed sim
+                self.rewound_early = sim_gone
             self.rewind_pending = False
             if item.payload == self.last_world_raw:
                 self.world_repeats += 1  # the sim repeats its world for a radio that (re)joined

@@ -151,10 +151,7 @@ def test_agents_in_their_own_network_namespaces(lab, tmp_path, secure):
     (out / "logs").mkdir(parents=True)
     (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
     keys = out / "keys"
-    write_keys(keys, N_AGENTS, overwrite=True)
-    if secure:
-        acl.ensure_service_secret(keys)
-        acl.write_dictionary(keys, N_AGENTS)
+    write_keys(keys, N_AGENTS, overwrite=True)  # secure: the sim and the radio make services.key + dictionary
     hub = f"tcp/{lab.hub_ip}:{free_tcp_port(lab.hub_ip)}"
     radio_hub = f"tcp/{lab.hub_ip}:{free_tcp_port(lab.hub_ip)}"
     (out / "endpoints.json").write_text(json.dumps({"run_id": run_id, "hub": hub, "radio": radio_hub,
@@ -192,6 +189,8 @@ def test_agents_in_their_own_network_namespaces(lab, tmp_path, secure):
     for k in range(N_AGENTS):
         assert run["agents_json"][k]["status"] == "stopped", (k, run["agents_json"][k]["status"])
     assert compare_with_reference(embedded_reference(sc), run) == []
+    if secure:
+        assert (keys / acl.SERVICE_SECRET_FILE).is_file() and (keys / acl.DICTIONARY_FILE).is_file()
 
 
 def _netns_of(pid: int) -> str | None:

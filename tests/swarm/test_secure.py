@@ -142,7 +142,7 @@ def test_secure_needs_peer_mode_and_keys(tmp_path, capsys):
 
 
 def test_secure_run_matches_insecure_and_resists_a_rogue_robot(tmp_path):
-    sc = small_scenario(n=3, steps=250, planner="random")
+    sc = small_scenario(n=3, steps=400, planner="random")
     insecure = BackgroundRun(sc, tmp_path / "plain", run_timeout=150).start().join(160)
 
     out = tmp_path / "secure"
@@ -153,17 +153,22 @@ def test_secure_run_matches_insecure_and_resists_a_rogue_robot(tmp_path):
     rogue_keys.mkdir(mode=0o700)
     shutil.copy2(out / "keys" / "robot-1.key", rogue_keys / "robot-1.key")
     spec = {"run_id": ep["run_id"], "connect": [ep["hub"], ep["radio"]], "keys": str(rogue_keys)}
-    rogue = subprocess.run([sys.executable, "-c", ROGUE.format(root=str(ROOT), rounds=ROUNDS), json.dumps(spec)],
-                           capture_output=True, text=True, timeout=120)
-    wrong = _wrong_password_sessions([ep["hub"], ep["radio"]], ep["run_id"])
-    shown = {}
+    shown: dict = {}
+    wrong: dict = {}
 
-    def show() -> None:
+    def show() -> None:  # the operator, while the run goes on (the radio's queryable is up from the start)
         shown["rc"] = cli.main(["faults", "show", "--run-dir", str(out), "--timeout", "10"])
 
-    t = threading.Thread(target=show)
-    t.start()
-    t.join(30)
+    def try_wrong_password() -> None:
+        wrong.update(_wrong_password_sessions([ep["hub"], ep["radio"]], ep["run_id"]))
+
+    threads = [threading.Thread(target=show), threading.Thread(target=try_wrong_password)]
+    for t in threads:
+        t.start()
+    rogue = subprocess.run([sys.executable, "-c", ROGUE.format(root=str(ROOT), rounds=ROUNDS), json.dumps(spec)],
+                           capture_output=True, text=True, timeout=120)
+    for t in threads:
+        t.join(60)
     result = bg.join(160)
 
     assert rogue.returncode == 0, rogue.stderr[-3000:]
@@ -199,3 +204,56 @@ def test_listener_zids_are_fixed_and_trusted_by_the_other_listener(tmp_path):
     assert acl.service_zid("z1", "sim") != acl.service_zid("z2", "sim") != acl.service_zid("z1", "radio")
     with pytest.raises(ValueError):
         acl.service_zid("z1", "agent")
+
+
+def _peer(listen, connect, zid=None):
+    c = zenoh.Config()
+    for name, v in {"mode": "peer", "scouting/multicast/enabled": False, "scouting/gossip/enabled": False,
+                    "listen/endpoints": listen, "connect/endpoints": connect,
+                    "connect/retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}}.items():
+        c.insert_json5(name, json.dumps(v))
+    if zid:
+        c.insert_json5("id", json.dumps(zid))
+    return c
+
+
+@pytest.mark.parametrize("sim_linked", [True, False], ids=["sim-linked", "before-the-sim"])
+def test_a_robot_claiming_the_sims_zid(tmp_path, sim_linked):
+    """The radio trusts the sim by zid (documented limit): refused while the real sim is linked,
+    a service to the radio before that (the start-up window the docs describe)."""
+    from swarm.keys import Keys
+    from swarm.transport import free_tcp_port
+
+    keys, run = tmp_path / "keys", "zspoof"
+    assert cli.main(["keys", "--agents", "3", "--out", str(keys)]) == 0
+    k = Keys(run)
+    sim_ep, radio_ep = (f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(2))
+    sessions = []
+    try:
+        if sim_linked:
+            sessions.append(zenoh.open(acl.secure_config(_peer([sim_ep], []), keys, run, 3, "sim")))
+        radio = zenoh.open(acl.secure_config(_peer([radio_ep], [sim_ep]), keys, run, 3, "radio"))
+        sessions.append(radio)
+        seen: list[bytes] = []
+        sessions.append(radio.declare_subscriber(k.everything, lambda s: seen.append(s.payload.to_bytes())))
+        if sim_linked:
+            end = time.monotonic() + 10
+            while not list(radio.info.peers_zid()) and time.monotonic() < end:
+                time.sleep(0.05)
+            assert [str(z) for z in radio.info.peers_zid()] == [acl.service_zid(run, "sim")]
+        rogue = zenoh.open(acl.apply_connector(_peer([], [radio_ep], acl.service_zid(run, "sim")), keys, "agent", 1))
+        sessions.insert(0, rogue)
+        time.sleep(1.0)
+        rogue.put(k.radio_tx(0), b"spoof-tx0")
+        rogue.put(k.faults, b"spoof-faults")
+        time.sleep(0.5)
+        if sim_linked:
+            assert list(rogue.info.peers_zid()) == [] and seen == []
+        else:
+            assert b"spoof-tx0" in seen and b"spoof-faults" in seen, "the window closed? update the docs"
+    finally:
+        for s in sessions:
+            try:
+                s.undeclare() if hasattr(s, "undeclare") else s.close()
+            except Exception:
+                pass

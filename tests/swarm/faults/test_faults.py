@@ -4,7 +4,7 @@ until the end and exiting cleanly, a status per robot, and the final map accurac
 (``runs/faults-report.jsonl``).  ``pytest -m faults tests/swarm/faults``.
 
 SIGKILL of an agent / the radio with restart and checkpoint restore, and sim restart, need the
-nodes' restart support (issue 6, part 1, not there yet); they are added when it lands."""
+nodes' restart support: see test_restart_agent.py and test_restart_services.py."""
 
 import pytest
 
