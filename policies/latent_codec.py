@@ -128,6 +128,7 @@ class LatentCodec:
         self.batch_size = int(batch_size)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._soft_cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.decoded_count = 0
         """How many latents went through the decoder network (cache hits excluded)."""
 
@@ -275,23 +276,34 @@ class LatentCodec:
         """n payloads -> float32 ``(n, H, W)`` obstacle/exploration *probabilities* (the
         decoder's sigmoid output, resized like :meth:`decode`), for the soft fusion of
         :func:`agents.fusion.fuse_soft`.  Validated like :meth:`decode` (ValueError); identical
-        payloads are decoded once per call."""
+        payloads are decoded once and kept (at most ``cache_size`` maps and 128 MiB), so minds
+        that share this codec and hear the same bytes share the decode."""
         h, w = (int(v) for v in shape)
         zs = [self.latent_of(p, i) for i, p in enumerate(payloads)]
         if not zs:
             return np.empty((0, h, w), dtype=np.float32)
-        keys = [self._key(p) for p in payloads]  # type: ignore[arg-type]
-        first: dict[bytes, int] = {}
+        keys = [self._key(p) + f"|soft|{h}x{w}".encode() for p in payloads]  # type: ignore[arg-type]
+        todo: dict[bytes, int] = {}
         for k, key in enumerate(keys):
-            first.setdefault(key, k)
-        self.decoded_count += len(first)
-        probs = self.model.decode(np.stack([zs[k] for k in first.values()]), self.batch_size)
-        probs = self.probabilities_at(probs, (h, w))
-        row = {key: j for j, key in enumerate(first)}
-        return probs[[row[key] for key in keys]]
+            if key not in self._soft_cache and key not in todo:
+                todo[key] = k
+        if todo:
+            self.decoded_count += len(todo)
+            probs = self.model.decode(np.stack([zs[k] for k in todo.values()]), self.batch_size)
+            for key, p in zip(todo, self.probabilities_at(probs, (h, w))):
+                self._soft_cache[key] = p
+        out = np.stack([self._soft_cache[key] for key in keys])
+        for key in keys:
+            self._soft_cache.move_to_end(key)
+        # bounded in bytes (float maps are 32x a packed one): at least this call's maps
+        keep = max(len(set(keys)), min(self.cache_size, (128 << 20) // max(1, 4 * h * w)))
+        while len(self._soft_cache) > keep:
+            self._soft_cache.popitem(last=False)
+        return out
 
     def clear_cache(self) -> None:
         self._cache.clear()
+        self._soft_cache.clear()
 
     def payload_nbytes(self) -> int:
         """Bytes of one payload on the radio."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -24,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .args import difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name
+from .noise_paired import run_paired_episode
 from .scenario import CODECS, PLANNERS, Scenario
 
 __all__ = ["register", "run_episode", "aggregate"]
@@ -63,6 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     n.add_argument("--sigma", type=float_list, default=[0.0, 0.001, 0.002, 0.003, 0.004])
     n.add_argument("--agents", type=positive_int, default=10)
     n.add_argument("--difficulty", type=difficulty_list, default=[0.35])
+    n.add_argument("--paired", action="store_true",
+                   help="one episode per sigma and seed, driven with --drive-beta; every beta fuses the same "
+                        "deliveries beside it (removes the trajectory's share of the differences; see swarm/noise_paired.py)")
+    n.add_argument("--drive-beta", type=float, default=None, help="trust of the minds that drive a paired episode (default: the preset's)")
     common(n)
     n.set_defaults(func=main_noise, codec="latent")
 
@@ -84,16 +90,19 @@ def run_episode(sc_dict: dict) -> dict:
     return metrics
 
 
-def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str) -> list[dict]:
+def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str, episode=None) -> list[dict]:
+    """Run every scenario with ``episode`` (default :func:`run_episode`; a picklable function of
+    the scenario dict), in ``workers`` processes; logs each result to ``out/episodes.jsonl``."""
+    episode = episode or run_episode
     out.mkdir(parents=True, exist_ok=True)
     results: list[dict] = []
     with open(out / "episodes.jsonl", "w") as log, tqdm(total=len(scenarios), desc=desc, unit="episode") as bar:
         if workers <= 1:
-            it = map(run_episode, (s.to_dict() for s in scenarios))
+            it = map(episode, (s.to_dict() for s in scenarios))
             pool = None
         else:
             pool = ProcessPoolExecutor(max_workers=workers)
-            it = pool.map(run_episode, [s.to_dict() for s in scenarios])
+            it = pool.map(episode, [s.to_dict() for s in scenarios])
         try:
             for r in it:
                 results.append(r)
@@ -205,20 +214,41 @@ def _mean_curve(curves: list[list[float]]) -> np.ndarray:
 
 
 def main_noise(args: argparse.Namespace) -> int:
+    from sim.config import get_preset
+
+    from .cli import UsageError
     from .plots import plt
 
     out = Path(args.out)
-    cells = [lambda s, b=b, sg=sg, d=d: replace(s, n_agents=args.agents, difficulty=d,
-                                                 preset=s.preset.with_overrides(mind={"trust": b}, radio={"noise_sigma": sg}))
-             for b in args.beta for sg in args.sigma for d in args.difficulty]
-    md = [f"# Noise test: accuracy over beta x sigma, N={args.agents}, d={args.difficulty}, codec {args.codec}, {args.episodes} episodes", ""]
+    for b in args.beta + ([args.drive_beta] if args.drive_beta is not None else []):
+        if not 0.0 <= b <= 1.0:
+            raise UsageError(f"trust beta must lie in [0, 1], got {b}")
+    if args.paired:
+        drive = args.drive_beta if args.drive_beta is not None else get_preset(args.preset).mind.trust
+        cells = [lambda s, sg=sg, d=d: replace(s, n_agents=args.agents, difficulty=d,
+                                                preset=s.preset.with_overrides(mind={"trust": drive}, radio={"noise_sigma": sg}))
+                 for sg in args.sigma for d in args.difficulty]
+        episode = functools.partial(run_paired_episode, betas=list(args.beta))
+        how = f"paired (driven with beta={drive:g}, every beta fused on the same deliveries)"
+    else:
+        cells = [lambda s, b=b, sg=sg, d=d: replace(s, n_agents=args.agents, difficulty=d,
+                                                     preset=s.preset.with_overrides(mind={"trust": b}, radio={"noise_sigma": sg}))
+                 for b in args.beta for sg in args.sigma for d in args.difficulty]
+        episode, how = None, "one episode per cell (the paper's protocol)"
+    md = [f"# Noise test: accuracy over beta x sigma, N={args.agents}, d={args.difficulty}, codec {args.codec}, "
+          f"{args.episodes} episodes, {how}", ""]
     for planner in args.planner:
-        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"noise {planner}")
-        acc = {}
+        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"noise {planner}", episode)
+        acc: dict[tuple, list] = {}
         for r in results:
-            key = (r["scenario"]["trust"], r["scenario"]["radio"]["noise_sigma"])
-            acc.setdefault(key, []).append(r["accuracy"])
-        grid = np.array([[np.mean(acc[(b, s)]) for s in args.sigma] for b in args.beta])
+            sigma = r["scenario"]["radio"]["noise_sigma"]
+            if args.paired:
+                for b, a in r["paired_accuracy"].items():
+                    acc.setdefault((float(b), sigma), []).append(a)
+            else:
+                acc.setdefault((r["scenario"]["trust"], sigma), []).append(r["accuracy"])
+        grid = np.array([[np.mean(acc[(float(b), s)]) for s in args.sigma] for b in args.beta])
+        spread = np.array([[np.std(acc[(float(b), s)]) for s in args.sigma] for b in args.beta])
         with open(out / planner / "accuracy.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["beta"] + [f"sigma={s:g}" for s in args.sigma])
@@ -226,8 +256,8 @@ def main_noise(args: argparse.Namespace) -> int:
                 w.writerow([b] + [f"{v:.5f}" for v in row])
         md.append(f"## {planner}\n\n| beta / sigma | " + " | ".join(f"{s:g}" for s in args.sigma) + " |")
         md.append("|" + "---|" * (len(args.sigma) + 1))
-        for b, row in zip(args.beta, grid):
-            md.append(f"| {b:g} | " + " | ".join(f"{100 * v:.2f} %" for v in row) + " |")
+        for b, row, sd in zip(args.beta, grid, spread):
+            md.append(f"| {b:g} | " + " | ".join(f"{100 * v:.2f} % ± {100 * e:.2f}" for v, e in zip(row, sd)) + " |")
         md.append("")
         if len(args.beta) >= 2 and len(args.sigma) >= 2:
             fig, ax = plt.subplots(figsize=(5, 4), dpi=110)

@@ -24,6 +24,11 @@ local launcher starts, plus ``--zenoh-mode client --connect tcp/router:7447`` in
 launcher's loopback peer endpoints: the command lines come from the launcher's own
 :func:`swarm.launcher.node_commands` (:func:`service_commands`), minus ``--supervised``.
 
+There is no secure variant: ``swarm run --secure`` (zenoh usrpwd + ACL, :mod:`swarm.acl`) is
+peer mode only, and here every process is a client of a stock router, which would have to
+hold the ACL itself; :func:`service_commands` therefore asks the launcher for its default,
+insecure commands.
+
 The committed ``compose.yaml`` at the repository root is ``swarm compose --agents 3`` (a test
 keeps them equal).  The YAML is written by a small deterministic emitter (no PyYAML needed).
 """

@@ -9,6 +9,10 @@ nothing (zenoh peers do not forward for each other, and gossip is off in the nod
 is explicit).  ``--connect ENDPOINT`` is passed to every process too, so an outside zenoh
 client (a watcher that listens there, a router) can join the run.
 
+``--secure`` (peer mode only): the launcher writes the service secret and the zenoh usrpwd
+dictionary into ``DIR/keys`` and every node gets ``--secure`` (its own credential; the sim and
+the radio hold the ACL; see :mod:`swarm.acl` and docs/distributed.md, "Security").
+
 ``--hold K`` starts everything but robot K and prints the exact command to start it by hand
 (e.g. under a debugger; also in ``DIR/hold.json``): the world waits for it before tick 0 and,
 unless ``--deadline`` is given, at every tick.
