@@ -147,7 +147,7 @@ def aggregate(results: list[dict], keys: tuple[str, ...]) -> dict[tuple, dict[st
 
 
 def _markdown_table(title: str, rows: list, cols: list, cell) -> str:
-    head = f"| N / d | " + " | ".join(f"{c:.2f}" for c in cols) + " |"
+    head = "| N / d | " + " | ".join(f"{c:.2f}" for c in cols) + " |"
     sep = "|" + "---|" * (len(cols) + 1)
     body = [f"| {r} | " + " | ".join(cell(r, c) for c in cols) + " |" for r in rows]
     return "\n".join([f"**{title}**", "", head, sep, *body, ""])

@@ -39,30 +39,30 @@ holds the checkpoint, so :func:`replay` restores it first).
 
 from __future__ import annotations
 
-import io
-import json
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Optional
 
-import msgpack
 import numpy as np
 
-from agents.mind import Minds
 from agents.types import ShareMessage
 
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, PositionReport
-from ..scenario import Scenario, make_codec, make_controller
 from ..transport import AliveEvent, Received
 from ..wire import (
     RejectCounter, RunCommand, SensorFrame, WireError, decode_bundle, decode_control, decode_sensor, encode_share,
 )
-from .common import thread_cpu, STOP, NodeOptions, NodeShell, grid_shape, load_scenario, results_dir, write_json
+from .agent_checkpoint import (
+    CHECKPOINT_EVERY, CHECKPOINT_FORMAT, Checkpoint, CheckpointError, checkpoint_path, decode_checkpoint,
+    encode_checkpoint, read_checkpoint, restart_seed, write_checkpoint,
+)
+from .agent_core import AgentCore, StepOutput
+from .agent_replay import Recorder, ReplayResult, read_recording, replay, verify_recording
+from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
 
-__all__ = ["AgentCore", "StepOutput", "Recorder", "read_recording", "replay", "verify_recording", "run_agent",
+__all__ = ["AgentCore", "StepOutput", "Recorder", "ReplayResult", "read_recording", "replay", "verify_recording", "run_agent",
            "HEARTBEAT_EVERY", "CHECKPOINT_EVERY", "CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError",
            "checkpoint_path", "encode_checkpoint", "decode_checkpoint", "write_checkpoint", "read_checkpoint",
            "restart_seed"]
@@ -73,312 +73,6 @@ DEFAULT_SIM_GRACE_S = 10.0
 stops with status ``sim_lost`` (0: at once).  A resumed sim may send ticks this robot already did
 (its checkpoint is older than the kill): the robot then rewinds its clock to the sim's tick and
 keeps its maps (what it sensed is true of the static world; see docs/distributed.md)."""
-
-
-@dataclass
-class StepOutput:
-    """What robot K decided at ``tick``: the controller's ``accel``, the setpoint ``sent``
-    (float64 of float32, zero when not finite), its ``target`` and its share message."""
-
-    tick: int
-    accel: np.ndarray
-    sent: np.ndarray
-    target: np.ndarray
-    share: ShareMessage
-    nonfinite: bool
-
-
-class AgentCore:
-    """Robot ``robot``'s mind + controller for scenario ``sc`` (pure, deterministic)."""
-
-    def __init__(self, sc: Scenario, robot: int, codec=None, controller=None,
-                 shape: Optional[tuple[int, int]] = None) -> None:
-        self.sc = sc
-        self.robot = int(robot)
-        if not 0 <= self.robot < sc.n_agents:
-            raise ValueError(f"robot {robot} is not in a team of {sc.n_agents}")
-        self.shape = tuple(shape) if shape is not None else grid_shape(sc)
-        self.codec = codec if codec is not None else make_codec(sc)
-        self.controller = controller if controller is not None else make_controller(sc)
-        ids = np.array([self.robot], dtype=np.int64)
-        self.minds = Minds(ids, sc.n_agents, self.shape, sc.preset.mind, self.codec, comm_range=None)
-        self.controller.reset(ids, int(sc.seed))
-        self.window = 2 * int(np.ceil(sc.preset.world.sensing_radius)) + 1
-        self.nonfinite = 0
-
-    def step(self, frame: SensorFrame, deliveries: list[ShareMessage]) -> StepOutput:
-        if frame.robot != self.robot:
-            raise ValueError(f"sensor frame of robot {frame.robot} given to robot {self.robot}")
-        k = int(frame.tick)
-        pos, vel = frame.pos.reshape(1, 2), frame.vel.reshape(1, 2)
-        minds = self.minds
-        minds.sense(frame.patch)
-        nbrs = minds.integrate(k, pos, [list(deliveries)])
-        view = minds.view(k, pos, vel, nbrs)
-        accel, targets = self.controller.act(view)
-        targets = np.asarray(targets, dtype=np.float64).reshape(1, 2)
-        share = minds.share(k, pos, vel, targets)[0]
-        accel = np.asarray(accel, dtype=np.float64).reshape(1, 2)[0]
-        sent = accel.astype(np.float32).astype(np.float64)
-        bad = not np.isfinite(sent).all()
-        if bad:
-            self.nonfinite += 1
-            sent = np.zeros(2)
-        return StepOutput(k, accel, sent, targets[0].copy(), share, bad)
-
-    def warm_up(self) -> None:
-        """Pay one-time costs (the fusion program is built on first use) before the run, on a
-        scratch mind: the first tick then costs what every tick costs."""
-        scratch = Minds(self.minds.ids, self.sc.n_agents, self.shape, self.sc.preset.mind, self.codec, comm_range=None)
-        scratch.integrate(0, np.zeros((1, 2)), [[]])
-        scratch.share(0, np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)))
-
-    def decode_inputs(self, sensor: bytes, bundles: list[bytes], rejects: Optional[RejectCounter] = None):
-        """Decode one tick's raw inputs as the node does (WireError on a bad one)."""
-        frame = decode_sensor(sensor, expect_id=self.robot, window=self.window)
-        msgs: list[ShareMessage] = []
-        for raw in bundles:
-            msgs.extend(decode_bundle(raw, expect_id=self.robot).messages)
-        return frame, msgs
-
-    def state_dict(self) -> dict[str, np.ndarray]:
-        return self.minds.state_dict()
-
-    def restore(self, ckpt: "Checkpoint") -> None:
-        """Continue from checkpoint ``ckpt`` (a restarted process): its maps and radio memory
-        into the mind (ValueError, mind untouched, when they do not fit), and the controller
-        reset again with :func:`restart_seed` of the run seed, this robot and the restored
-        tick (deterministic: replaying the same checkpoint draws the same numbers)."""
-        if ckpt.robot != self.robot:
-            raise CheckpointError(f"checkpoint is robot {ckpt.robot}'s, not robot {self.robot}'s")
-        self.minds.load_state_dict(ckpt.state)
-        self.controller.reset(self.minds.ids, restart_seed(int(self.sc.seed), self.robot, ckpt.tick))
-        self.nonfinite = int(ckpt.counters.get("nonfinite_setpoints", self.nonfinite))
-        self.minds.rejected.clear()
-        self.minds.rejected.update({str(k): int(v) for k, v in ckpt.counters.get("mind_rejected", {}).items()})
-
-
-# ----------------------------------------------------------------------------------------------
-# checkpoints
-
-
-CHECKPOINT_FORMAT = "swarm-agent-checkpoint/1"
-CHECKPOINT_EVERY = 10
-"""Default ticks between an agent's checkpoints (1 s at dt = 0.1 s): a restart loses at most
-that many ticks of map data."""
-_HISTORY = ("ticks", "targets", "sent")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used (unreadable, another run's or robot's, wrong shapes)."""
-
-
-def restart_seed(seed: int, robot: int, tick: int) -> int:
-    """Seed of a restarted robot's controller: from the run ``seed``, the ``robot`` id and the
-    restored ``tick`` (-1: restarted without a checkpoint); never the run's own streams."""
-    ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x52535452, int(robot), int(tick) + 1])
-    return int(ss.generate_state(1, np.uint32)[0])
-
-
-def checkpoint_path(run_dir: Path, robot: int) -> Path:
-    """``RUN_DIR/nodes/agent-K.ckpt``."""
-    return Path(run_dir) / "nodes" / f"agent-{int(robot)}.ckpt"
-
-
-@dataclass
-class Checkpoint:
-    """What a restarted agent continues from: the mind after acting on ``tick``.
-
-    ``state``: :meth:`agents.mind.Minds.state_dict`; ``counters``: the node's counters (JSON
-    values); ``history``: ``ticks`` (T,) int64, ``targets`` and ``sent`` (T, 2) float64 per
-    tick acted on; ``restarts``: how many times the robot was restarted before this state;
-    ``restores``: one dict per earlier restore (``restored_tick``, ``first_tick``, ``wall``)."""
-
-    run_id: str
-    robot: int
-    tick: int
-    state: dict[str, np.ndarray]
-    counters: dict = field(default_factory=dict)
-    history: dict[str, np.ndarray] = field(default_factory=dict)
-    restarts: int = 0
-    restores: list = field(default_factory=list)
-
-
-def encode_checkpoint(ckpt: Checkpoint) -> bytes:
-    """``np.savez`` (uncompressed) bytes: the arrays plus a ``meta`` JSON record (format tag,
-    run id, robot, tick, counters)."""
-    meta = {"format": CHECKPOINT_FORMAT, "run_id": ckpt.run_id, "robot": int(ckpt.robot), "tick": int(ckpt.tick),
-            "restarts": int(ckpt.restarts), "counters": ckpt.counters, "restores": ckpt.restores,
-            "state": sorted(ckpt.state), "history": sorted(ckpt.history)}
-    arrays = {f"state.{k}": v for k, v in ckpt.state.items()}
-    arrays.update({f"history.{k}": v for k, v in ckpt.history.items()})
-    buf = io.BytesIO()
-    np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_json_value).encode(), np.uint8), **arrays)
-    return buf.getvalue()
-
-
-def _json_value(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    raise TypeError(f"{type(o).__name__} in a checkpoint record")
-
-
-def write_checkpoint(path: Path, ckpt: Checkpoint) -> int:
-    """Write ``ckpt`` to ``path`` atomically (temporary file, ``os.replace``): a reader,
-    or a process restarted after a crash at any instant, sees the old checkpoint or the new
-    one, never half of one.  Returns the size in bytes.
-
-    No fsync: the fault model is a process dying (its written pages stay in the page cache),
-    not the machine; an fsync cost 5-15 ms here, once a second per robot, on the tick's path."""
-    data = encode_checkpoint(ckpt)
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-    return len(data)
-
-
-def decode_checkpoint(data: bytes, run_id: Optional[str] = None, robot: Optional[int] = None,
-                      where: str = "checkpoint") -> Checkpoint:
-    """Parse checkpoint bytes; with ``run_id`` / ``robot``, one of another run or robot is
-    refused.  Raises :class:`CheckpointError` with a one-line reason."""
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            files = {name: z[name] for name in z.files}
-    except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, OSError, ...
-        raise CheckpointError(f"{where} is unreadable (truncated or not a checkpoint: "
-                              f"{type(exc).__name__}: {exc})") from None
-    try:
-        meta = json.loads(files.pop("meta").tobytes().decode())
-        assert isinstance(meta, dict)
-    except Exception:
-        raise CheckpointError(f"{where} has no valid meta record (not a checkpoint)") from None
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{where} has format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
-    if run_id is not None and meta.get("run_id") != run_id:
-        raise CheckpointError(f"{where} is of run {meta.get('run_id')!r}, not of this run {run_id!r}")
-    if robot is not None and meta.get("robot") != int(robot):
-        raise CheckpointError(f"{where} is robot {meta.get('robot')!r}'s, not robot {robot}'s")
-    state = {k: files.get(f"state.{k}") for k in meta.get("state", [])}
-    history = {k: files.get(f"history.{k}") for k in meta.get("history", [])}
-    lost = [k for k, v in {**state, **history}.items() if v is None]
-    if lost or not isinstance(meta.get("tick"), int):
-        raise CheckpointError(f"{where} is incomplete (missing {', '.join(lost) or 'tick'})")
-    return Checkpoint(run_id=str(meta["run_id"]), robot=int(meta["robot"]), tick=int(meta["tick"]), state=state,
-                      counters=dict(meta.get("counters") or {}), history=history,
-                      restarts=int(meta.get("restarts", 0)), restores=list(meta.get("restores") or []))
-
-
-def read_checkpoint(path: Path, run_id: Optional[str] = None, robot: Optional[int] = None) -> Checkpoint:
-    """:func:`decode_checkpoint` of the file ``path`` (never modifies it)."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise CheckpointError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from None
-    return decode_checkpoint(data, run_id, robot, where=f"checkpoint {path}")
-
-
-# ----------------------------------------------------------------------------------------------
-# recording and replay
-
-
-class Recorder:
-    """Appends one msgpack record per tick to ``path`` (a header record first)."""
-
-    def __init__(self, path: Path, core: AgentCore, checkpoint: Optional[bytes] = None) -> None:
-        """``checkpoint``: the bytes of the checkpoint a restarted robot continued from (kept in
-        the header, so :func:`replay` restores the same mind first)."""
-        self.path = Path(path)
-        self.fh = open(self.path, "wb")
-        header = {"v": 1, "t": "agent_recording", "robot": core.robot, "scenario": core.sc.to_dict(),
-                  "shape": list(core.shape)}
-        if checkpoint is not None:
-            header["checkpoint"] = checkpoint
-        self._write(header)
-
-    def _write(self, obj: dict) -> None:
-        self.fh.write(msgpack.packb(obj, use_bin_type=True))
-
-    def tick(self, sensor: bytes, bundles: list[bytes], out: StepOutput, share: bytes) -> None:
-        self._write({"tick": out.tick, "sensor": sensor, "rx": list(bundles),
-                     "sent": out.sent.astype("<f8").tobytes(), "target": out.target.astype("<f8").tobytes(),
-                     "share": share})
-        self.fh.flush()
-
-    def close(self) -> None:
-        self.fh.close()
-
-
-def read_recording(path: Path) -> tuple[dict, Iterator[dict]]:
-    """(header, iterator over tick records) of a recording; a record cut off by a crash ends it."""
-    fh = open(path, "rb")
-    unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=64 * 1024 * 1024)
-    try:
-        header = next(unpacker)
-    except StopIteration:
-        fh.close()
-        raise ValueError(f"{path} is empty") from None
-    if not isinstance(header, dict) or header.get("t") != "agent_recording":
-        fh.close()
-        raise ValueError(f"{path} is not an agent recording")
-
-    def records() -> Iterator[dict]:
-        try:
-            for rec in unpacker:
-                yield rec
-        except (msgpack.OutOfData, ValueError):
-            return
-        finally:
-            fh.close()
-
-    return header, records()
-
-
-@dataclass
-class ReplayResult:
-    robot: int
-    ticks: list[int] = field(default_factory=list)
-    outputs: list[StepOutput] = field(default_factory=list)
-    mismatches: list[tuple[int, str]] = field(default_factory=list)
-    core: Optional[AgentCore] = None
-
-
-def replay(path: Path, scenario: Optional[Scenario] = None, controller=None, codec=None) -> ReplayResult:
-    """Re-run a robot's mind offline from its recording; compares every output (setpoint,
-    target, share message bytes) with what the process sent and lists the mismatches.
-    ``scenario`` defaults to the one stored in the recording; pass ``controller`` to debug a
-    changed one against the same inputs."""
-    from ..scenario import Scenario as _Sc
-
-    header, records = read_recording(path)
-    sc = scenario if scenario is not None else _Sc.from_dict(header["scenario"])
-    core = AgentCore(sc, header["robot"], codec=codec, controller=controller, shape=tuple(header["shape"]))
-    if header.get("checkpoint") is not None:  # a restarted robot's recording: from its checkpoint on
-        core.restore(decode_checkpoint(header["checkpoint"], robot=core.robot, where=f"checkpoint in {path}"))
-    result = ReplayResult(robot=core.robot, core=core)
-    for rec in records:
-        frame, msgs = core.decode_inputs(rec["sensor"], rec["rx"])
-        out = core.step(frame, msgs)
-        result.ticks.append(out.tick)
-        result.outputs.append(out)
-        if out.sent.astype("<f8").tobytes() != rec["sent"]:
-            result.mismatches.append((out.tick, "setpoint"))
-        if out.target.astype("<f8").tobytes() != rec["target"]:
-            result.mismatches.append((out.tick, "target"))
-        if encode_share(out.share) != rec["share"]:
-            result.mismatches.append((out.tick, "share"))
-    return result
-
-
-def verify_recording(path: Path) -> ReplayResult:
-    """:func:`replay` that raises AssertionError on the first mismatch."""
-    result = replay(path)
-    if result.mismatches:
-        raise AssertionError(f"replay of {path} differs at {result.mismatches[:5]}")
-    return result
 
 
 # ----------------------------------------------------------------------------------------------

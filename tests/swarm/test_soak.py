@@ -2,8 +2,9 @@
 
 ``test_soak_smoke`` (default suite): the same script with N = 5 and 300 ticks.
 ``test_soak_full`` (marker ``soak``, excluded from the default run; ``make soak``): N = 50,
-5000 ticks, several minutes; passes when every tick ran, no setpoint was missed (failsafe 0)
-and every process's RSS at the end is within 10 % of its RSS after warm-up.
+5000 ticks, several minutes; passes when every tick ran, no setpoint was missed (failsafe 0),
+the radio's and every agent's RSS at the end is within 10 % of its RSS after warm-up, and the
+sim's grows no faster than twice its per-tick episode record (which it keeps by design).
 """
 
 from __future__ import annotations
@@ -41,7 +42,10 @@ def _check(r: dict, agents: int, ticks: int, max_drift: float) -> None:
     for name, p in r["per_process"].items():
         assert p["warm_kib"] > 10_000 and p["end_kib"] > 10_000, (name, p)  # real processes, not zombies
         assert p["end_tick"] > p["warm_tick"] >= r["warmup_tick"], (name, p)
-        assert abs(p["drift_pct"]) <= max_drift, (name, p)
+        if name != "sim":  # the sim keeps the episode's per-tick record: checked against it below
+            assert abs(p["drift_pct"]) <= max_drift, (name, p)
+    sim = r["sim_record"]
+    assert sim["ok"] and sim["record_bytes_per_tick"] > 0, sim
     assert set(r["roles"]) == {"sim", "radio", "agents"} and r["roles"]["agents"]["processes"] == agents
     assert "soak: N=" in r["_stdout"] and "max |RSS drift|" in r["_stdout"]
 

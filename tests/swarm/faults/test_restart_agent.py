@@ -115,7 +115,7 @@ def test_a_bad_checkpoint_is_refused_and_nothing_is_lost(explored, tmp_path, cas
         data = b"\x00" * 100
     elif case == "format":
         ck = decode_checkpoint(data)
-        import swarm.nodes.agent_node as an
+        import swarm.nodes.agent_checkpoint as an
 
         old, an.CHECKPOINT_FORMAT = an.CHECKPOINT_FORMAT, "swarm-agent-checkpoint/0"
         try:
