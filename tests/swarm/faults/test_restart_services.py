@@ -262,7 +262,6 @@ def test_sim_sigkill_and_resume(tmp_path, request, manual_runs):
     # at most a checkpoint period (+ the tick in flight); a kill right after a checkpoint can
     # leave a robot with nothing to rewind (seen under heavy load), so 0 is allowed
     assert all(0 <= rewound[r] <= 10 + 1 for r in range(3)), rewound
-    assert max(rewound.values()) <= 10 + 1 and sum(rewound.values()) >= 0
     assert rj["status"] == "ok" and rj["sim_restarts"] == 1 and len(rj["rewinds"]) == 1
     assert rj["rewinds"][0]["to_tick"] == resumed
     assert sj["failsafe"] == 0 and sum(rj["missing_shares_per_robot"]) == 0
