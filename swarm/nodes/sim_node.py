@@ -105,6 +105,7 @@ class SimWorld:
         pos = kinematics.spawn(self.n, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
                                forbidden=self.forbidden)
         self.state = kinematics.RobotState.at_rest(pos)
+        self.spawn_state = self.state
         h, w = self.grid.shape
         self.self_exp = np.zeros((self.n, h, bitmaps.words_per_row(w)), dtype=np.uint64)
         self.tick = 0
@@ -116,6 +117,10 @@ class SimWorld:
         self.frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
         self.rec["pos"].append(self.state.pos.copy())
         self.rec["vel"].append(self.state.vel.copy())
+        self.rec_from = 0
+        """Ticks ``< rec_from`` were journalled and dropped from memory (:meth:`forget_before`):
+        ``rec[name][j]`` is step ``rec_from + j`` (``pos``/``vel``: ``[0]`` is the state at
+        ``rec_from``), so a long run's memory stays flat."""
 
     def sense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sensor windows of every robot at the current tick; updates the self exploration
@@ -178,15 +183,30 @@ class SimWorld:
     def rows(self, start: int, stop: int) -> dict[str, Any]:
         """The per-tick record of steps ``start <= k < stop`` (a journal chunk; msgpack-able)."""
         out: dict[str, Any] = {"t0": int(start), "t1": int(stop)}
+        if start < self.rec_from:
+            raise ValueError(f"ticks before {self.rec_from} are no longer in memory (asked from {start})")
+        a, b = start - self.rec_from, stop - self.rec_from
         for name in _ROW_FIELDS:
-            out[name] = _pack_rows(self.rec[name][start:stop])
-        for name in ("pos", "vel"):  # rec[name][0] is the spawn: step k's result is row k + 1
-            out[name] = _pack_rows(self.rec[name][start + 1: stop + 1])
+            out[name] = _pack_rows(self.rec[name][a:b])
+        for name in ("pos", "vel"):  # rec[name][0] is the state at rec_from: step k's result is row k + 1
+            out[name] = _pack_rows(self.rec[name][a + 1: b + 1])
         keep = [i for i, t in enumerate(self.frames["tick"]) if start <= t < stop]
         out["frames"] = {"tick": [self.frames["tick"][i] for i in keep],
                          "union": _pack_rows([self.frames["union"][i] for i in keep]),
                          "pos": _pack_rows([self.frames["pos"][i] for i in keep])}
         return out
+
+    def forget_before(self, tick: int) -> None:
+        """Drop the per-tick record of steps ``< tick`` from memory (they are in the journal;
+        :meth:`arrays` takes them back from its chunks)."""
+        k = int(tick) - self.rec_from
+        if k <= 0:
+            return
+        for name in _ROW_FIELDS + ("pos", "vel"):
+            del self.rec[name][:k]
+        keep = [i for i, t in enumerate(self.frames["tick"]) if t >= tick]
+        self.frames = {name: [v[i] for i in keep] for name, v in self.frames.items()}
+        self.rec_from = int(tick)
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         """The state at the current tick (before it is sensed): what a checkpoint holds."""
@@ -202,7 +222,8 @@ class SimWorld:
         if self.self_exp.shape != (self.n, self.grid.shape[0], bitmaps.words_per_row(self.grid.shape[1])):
             raise CheckpointError(f"checkpoint maps have shape {self.self_exp.shape}, this world needs another")
         rec = {name: [] for name in self.rec}
-        rec["pos"], rec["vel"] = [self.rec["pos"][0]], [self.rec["vel"][0]]
+        spawn = self.spawn_state
+        rec["pos"], rec["vel"] = [spawn.pos.copy()], [spawn.vel.copy()]
         frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
         expect = 0
         for c in chunks:
@@ -216,7 +237,7 @@ class SimWorld:
             frames["pos"].extend(_unpack_rows(c["frames"]["pos"]))
         if expect != tick or len(rec["accel"]) != tick:
             raise CheckpointError(f"the journal holds ticks 0..{expect - 1}, the checkpoint is at tick {tick}")
-        self.rec, self.frames = rec, frames
+        self.rec, self.frames, self.rec_from = rec, frames, 0
         self.tick, self.coverage = int(tick), float(coverage)
         self._patches = None
 
@@ -228,8 +249,30 @@ class SimWorld:
             return "max_steps"
         return None
 
-    def arrays(self) -> dict[str, np.ndarray]:
+    def arrays(self, earlier: list[dict] = ()) -> dict[str, np.ndarray]:
+        """The whole episode's record as arrays; ``earlier``: the journal chunks of the ticks
+        before :attr:`rec_from` (consecutive from tick 0; needed once memory was spilled)."""
         n, r = self.n, self.rec
+        if self.rec_from:
+            got = sum(int(c["t1"]) - int(c["t0"]) for c in earlier if int(c["t1"]) <= self.rec_from)
+            if got != self.rec_from:
+                raise ValueError(f"arrays() needs the journal of ticks 0..{self.rec_from - 1}, got {got} ticks")
+            old = {name: [] for name in r}
+            frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
+            old["pos"], old["vel"] = [self.spawn_state.pos.copy()], [self.spawn_state.vel.copy()]
+            for c in earlier:
+                if int(c["t1"]) > self.rec_from:
+                    continue
+                for name in _ROW_FIELDS + ("pos", "vel"):
+                    old[name].extend(_unpack_rows(c[name]))
+                frames["tick"].extend(int(t) for t in c["frames"]["tick"])
+                frames["union"].extend(_unpack_rows(c["frames"]["union"]))
+                frames["pos"].extend(_unpack_rows(c["frames"]["pos"]))
+            # old pos/vel end with the state at rec_from, which is r[...][0]: drop the duplicate
+            r = {name: old[name] + (r[name][1:] if name in ("pos", "vel") else r[name]) for name in r}
+            self_frames = {name: frames[name] + self.frames[name] for name in frames}
+        else:
+            self_frames = self.frames
 
         def stack(name: str, shape: tuple, dtype) -> np.ndarray:
             return np.asarray(r[name], dtype=dtype) if r[name] else np.zeros((0,) + shape, dtype)
@@ -241,11 +284,11 @@ class SimWorld:
             "rejected": stack("rejected", (n,), bool), "coverage": np.asarray(r["coverage"], np.float64),
             "live": stack("live", (n,), bool), "failsafe": stack("failsafe", (n,), bool),
             "self_exp": self.self_exp, "grid": self.grid,
-            "frame_tick": np.asarray(self.frames["tick"], np.int64),
+            "frame_tick": np.asarray(self_frames["tick"], np.int64),
         }
-        if self.frames["tick"]:
-            out["frame_union"] = np.asarray(self.frames["union"])
-            out["frame_pos"] = np.asarray(self.frames["pos"])
+        if self_frames["tick"]:
+            out["frame_union"] = np.asarray(self_frames["union"])
+            out["frame_pos"] = np.asarray(self_frames["pos"])
         return out
 
 
@@ -294,6 +337,7 @@ class Checkpointer:
             fh.write(chunk)
         self.journal_bytes += len(chunk)
         self.written_to = w.tick
+        w.forget_before(w.tick)  # journalled: memory stays flat however long the run
         meta = {"v": 1, "t": "sim_checkpoint", "run_id": self.run_id, "fingerprint": self.fingerprint, "n": w.n,
                 "tick": w.tick, "coverage": w.coverage, "journal_bytes": self.journal_bytes, "counters": counters,
                 "wall": time.time()}
@@ -306,6 +350,11 @@ class Checkpointer:
         self.count += 1
         self.bytes = len(data) + len(chunk)
         self.ms.append(1000 * (time.perf_counter() - t0))
+
+    def chunks(self) -> list[dict]:
+        """The journal's chunks written by this run so far (for :meth:`SimWorld.arrays`)."""
+        raw = self.journal.read_bytes()[: self.journal_bytes]
+        return list(msgpack.Unpacker(io.BytesIO(raw), raw=False, max_buffer_size=max(len(raw), 1 << 20)))
 
     def summary(self) -> dict:
         ms = np.asarray(self.ms)
@@ -698,10 +747,10 @@ class _Sim:
         }
 
 
-def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=()) -> None:
+def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=(), earlier: list[dict] = ()) -> None:
     out = results_dir(run_dir)
     tmp = out / "sim.tmp.npz"
-    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), **world.arrays())
+    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), **world.arrays(earlier))
     tmp.replace(out / "sim.npz")
     write_json(out / "sim.json", summary)
 
@@ -753,6 +802,7 @@ async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_ever
         reason = await sim.run() if ok else (sim.stop_request or "startup_failed")
         log.info("stopping after %d ticks (%s), coverage %.1f%%", world.tick, reason, 100 * world.coverage)
         summary = sim.summary(reason)
-        write_results(opts.run_dir, world, summary, sim.tick_wall)
+        write_results(opts.run_dir, world, summary, sim.tick_wall,
+                      sim.ckpt.chunks() if sim.ckpt is not None and world.rec_from else ())
         await sim.shutdown(reason)
     return 0 if summary["status"] in ("ok", "terminated") or summary["status"].startswith("stopped") else 1

@@ -51,6 +51,7 @@ def test_checkpoint_round_trip(tmp_path):
     ckpt.start()
     _drive(a, accels, 20, ckpt)                       # checkpoints at ticks 10 and 20
     assert ckpt.count == 2
+    assert a.rec_from == 20 and len(a.rec["accel"]) == 0 and len(a.rec["pos"]) == 1  # journalled ticks left memory
     size = (tmp_path / "nodes" / CHECKPOINT_FILE).stat().st_size
     _drive(a, accels, 25)
     with open(tmp_path / "nodes" / JOURNAL_FILE, "ab") as fh:  # a chunk written by a sim killed before its checkpoint
@@ -61,7 +62,7 @@ def test_checkpoint_round_trip(tmp_path):
     meta = load_checkpoint(tmp_path, "run-a", b)
     assert meta["tick"] == b.tick == 20 and meta["counters"] == {"note": "unit", "tick_wall": [0.001] * 20}
     _drive(b, accels, 45)
-    want, got = a.arrays(), b.arrays()
+    want, got = a.arrays(ckpt.chunks()), b.arrays()  # a spilled its journalled ticks from memory
     assert sorted(want) == sorted(got)
     for name in want:
         assert np.array_equal(want[name], got[name]), name
