@@ -20,11 +20,11 @@ time between warm-up and the end), missed setpoints (the sim's failsafe count: m
 without faults), and per process the RSS at the first sample after warm-up (``--warmup``
 ticks, default 10 % of the run) against the last sample before the end, with the drift in %
 (flat: within ``--max-drift``, default 10 %), and the growth per tick of a linear fit in
-between.  The sim is the one process whose memory grows with the run by design: it keeps the
-episode's per-tick record (positions, velocities, accelerations, flags: ``nodes/sim.npz``, ~60 B
-per robot per tick); its growth is checked against twice that record's bytes per tick instead
-(both reported).  Exit code 0 when the run finished every tick, no failsafe happened, the radio
-and every agent stayed within the drift limit and the sim within its record; 1 otherwise.
+between.  Every process must stay flat, the sim included: it journals its per-tick record
+(positions, velocities, accelerations, flags) to ``nodes/sim.journal`` at every checkpoint and
+drops it from memory, rebuilding ``nodes/sim.npz`` from the journal at the end.  Exit code 0
+when the run finished every tick, no failsafe happened and every process stayed within the
+drift limit; 1 otherwise.
 
 Prints a line per sample and a short summary; writes everything to ``--json`` (default
 ``OUT/soak.json``).
@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import threading
 import time
@@ -188,18 +187,6 @@ def by_role(per: dict[str, dict]) -> dict[str, dict]:
     return roles
 
 
-def sim_record_bytes_per_tick(out: Path, steps: int) -> Optional[float]:
-    """Bytes per tick of the sim's episode record (the per-tick arrays it keeps in memory for
-    ``nodes/sim.npz``: positions, velocities, accelerations, flags, coverage), from the file."""
-    path = Path(out) / "nodes" / "sim.npz"
-    if steps <= 0 or not path.is_file():
-        return None
-    with np.load(path) as z:
-        total = sum(z[k].nbytes for k in z.files
-                    if k not in ("grid", "self_exp") and z[k].ndim >= 1 and z[k].shape[0] in (steps, steps + 1))
-    return total / steps
-
-
 def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warmup: Optional[int] = None,
              seed: int = 2, difficulty: float = 0.3, max_drift: float = 10.0, planner: str = "random",
              echo: bool = True) -> dict[str, Any]:
@@ -237,21 +224,9 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
     max_drift_seen = max((abs(r["drift_pct"]) for r in per.values()), default=float("nan"))
     flat = [r for name, r in per.items() if name != "sim"]
     max_drift_flat = max((abs(r["drift_pct"]) for r in flat), default=float("nan"))
-    # the sim keeps the episode's per-tick record (by design: sim.npz): its RSS may grow by that
-    # much; a leak is growth beyond twice the record's own bytes per tick
-    record = sim_record_bytes_per_tick(out, steps)
-    sim = per.get("sim")
-    sim_check = None
-    if sim is not None:
-        budget = None if record is None else 2.0 * record
-        sim_check = {"record_bytes_per_tick": None if record is None else round(record, 1),
-                     "growth_bytes_per_tick": sim["slope_bytes_per_tick"], "budget_bytes_per_tick": budget,
-                     "drift_pct": sim["drift_pct"],
-                     "ok": abs(sim["drift_pct"]) <= max_drift or (budget is not None
-                                                                 and sim["slope_bytes_per_tick"] <= budget)}
     failsafe = dist.get("failsafe")
     ok = (error is None and steps == ticks and failsafe == 0 and bool(per) and len(per) == agents + 2
-          and max_drift_flat <= max_drift and sim_check is not None and sim_check["ok"])
+          and max_drift_seen <= max_drift)
     report = {
         "ok": ok, "error": error or sampler.error, "agents": agents, "ticks": ticks, "steps": steps, "planner": planner,
         "preset": "small", "seed": seed, "difficulty": difficulty, "map": sc.map_path, "clock": "lockstep",
@@ -261,7 +236,7 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
         "failsafe_per_robot": dist.get("failsafe_per_robot"), "lost_robots": dist.get("lost_robots"),
         "coverage": metrics.get("coverage"), "max_drift_limit_pct": max_drift,
         "max_abs_drift_pct": None if not per else round(max_drift_seen, 2),
-        "max_abs_drift_pct_radio_agents": None if not flat else round(max_drift_flat, 2), "sim_record": sim_check,
+        "max_abs_drift_pct_radio_agents": None if not flat else round(max_drift_flat, 2),
         "roles": roles,
         "per_process": per, "samples": samples,
     }
@@ -277,13 +252,9 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         lines.append(f"  RSS {role:6s} ({x['processes']:2d}): after warm-up {x['warm_mib_mean']:.1f} MiB mean "
                      f"(max {x['warm_mib_max']:.1f}), end {x['end_mib_mean']:.1f} MiB mean (max {x['end_mib_max']:.1f}), "
                      f"drift mean {x['mean_drift_pct']:+.2f} %, max |drift| {x['max_abs_drift_pct']:.2f} %")
-    lines.append(f"  max |RSS drift|: radio + agents {r['max_abs_drift_pct_radio_agents']} % (limit "
-                 f"{r['max_drift_limit_pct']:g} %), all processes {r['max_abs_drift_pct']} %; warm-up tick "
+    lines.append(f"  max |RSS drift|: all processes {r['max_abs_drift_pct']} % (limit {r['max_drift_limit_pct']:g} %), "
+                 f"radio + agents {r['max_abs_drift_pct_radio_agents']} %; warm-up tick "
                  f"{r['warmup_tick']}, {len(r['samples'])} samples")
-    sim = r.get("sim_record")
-    if sim:
-        lines.append(f"  sim RSS growth {sim['growth_bytes_per_tick']:.0f} B/tick vs its episode record "
-                     f"{sim['record_bytes_per_tick']} B/tick (budget 2x): {'ok' if sim['ok'] else 'TOO MUCH'}")
     return lines
 
 

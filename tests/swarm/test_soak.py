@@ -42,10 +42,7 @@ def _check(r: dict, agents: int, ticks: int, max_drift: float) -> None:
     for name, p in r["per_process"].items():
         assert p["warm_kib"] > 10_000 and p["end_kib"] > 10_000, (name, p)  # real processes, not zombies
         assert p["end_tick"] > p["warm_tick"] >= r["warmup_tick"], (name, p)
-        if name != "sim":  # the sim keeps the episode's per-tick record: checked against it below
-            assert abs(p["drift_pct"]) <= max_drift, (name, p)
-    sim = r["sim_record"]
-    assert sim["ok"] and sim["record_bytes_per_tick"] > 0, sim
+        assert abs(p["drift_pct"]) <= max_drift, (name, p)  # the sim too: it journals its record
     assert set(r["roles"]) == {"sim", "radio", "agents"} and r["roles"]["agents"]["processes"] == agents
     assert "soak: N=" in r["_stdout"] and "max |RSS drift|" in r["_stdout"]
 
