@@ -24,7 +24,7 @@ from ..transport import (
 
 __all__ = [
     "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
-    "results_dir", "write_json", "read_json", "thread_cpu", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
+    "results_dir", "write_json", "read_json", "json_default", "thread_cpu", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
     "NodeSecurity", "security_from",
 ]
 
@@ -180,11 +180,12 @@ def write_json(path: Path, obj: Any) -> None:
     """Write atomically (a reader never sees half a file)."""
     path = Path(path)
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
     os.replace(tmp, path)
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps`` default for numpy scalars and arrays (anything else: its str)."""
     import numpy as np
 
     if isinstance(o, np.integer):

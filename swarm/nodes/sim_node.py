@@ -63,7 +63,7 @@ from ..wire import (
     Progress, RejectCounter, RunCommand, decode_control, decode_ready, encode_control, encode_progress,
     encode_sensor, encode_world,
 )
-from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+from .common import thread_cpu, STOP, NodeOptions, NodeShell, json_default, load_scenario, results_dir, write_json
 
 __all__ = ["SimWorld", "run_sim", "STALE_TICKS", "HEARTBEAT_EVERY", "CheckpointError", "Checkpointer",
            "load_checkpoint", "CHECKPOINT_FILE", "JOURNAL_FILE", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
@@ -342,7 +342,7 @@ class Checkpointer:
                 "tick": w.tick, "coverage": w.coverage, "journal_bytes": self.journal_bytes, "counters": counters,
                 "wall": time.time()}
         buf = io.BytesIO()
-        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_jsonable).encode(), np.uint8), **w.state_arrays())
+        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=json_default).encode(), np.uint8), **w.state_arrays())
         data = buf.getvalue()
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_bytes(data)
@@ -362,16 +362,6 @@ class Checkpointer:
                 "ms_max": float(ms.max()) if len(ms) else None, "last_bytes": self.bytes,
                 "checkpoint_file_bytes": self.path.stat().st_size if self.path.is_file() else None,
                 "journal_bytes": self.journal_bytes}
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def load_checkpoint(run_dir: Path, run_id: str, world: SimWorld) -> dict:

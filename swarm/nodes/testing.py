@@ -313,3 +313,25 @@ class ManualRun:
         left = self.group.running()
         self.group.stop(grace=2.0)
         return left
+
+
+def stop_run(out: Path, reason: str = "test over") -> None:
+    """End the run of ``out`` early as any outside client may: ``ctl/run`` stop with ``reason``
+    (through the endpoints in ``out/endpoints.json``)."""
+    import asyncio
+
+    from ..keys import Keys
+    from ..transport import Bridge, TransportSettings, open_session
+    from ..wire import RunCommand, encode_control
+
+    ep = json.loads((Path(out) / "endpoints.json").read_text())
+    keys = Keys(ep["run_id"])
+    with open_session(TransportSettings(connect=tuple(ep["connect"]))) as session:
+        async def send() -> None:
+            with Bridge(session) as bridge:
+                if not await bridge.wait_subscribers([keys.run], timeout=20):
+                    raise TimeoutError(f"nobody subscribes to {keys.run} (is the run of {out} up?)")
+                bridge.put(keys.run, encode_control(RunCommand(op="stop", reason=reason)))
+                await asyncio.sleep(0.3)
+
+        asyncio.run(send())

@@ -23,7 +23,7 @@ from swarm.keys import Keys  # noqa: E402
 from swarm.mavlink import MavlinkEncoder  # noqa: E402
 from swarm.nodes.testing import (  # noqa: E402
     BackgroundRun, compare_with_reference, embedded_reference, load_run, pids_alive, small_scenario, wait_for_file,
-    wait_for_progress,
+    stop_run, wait_for_progress,
 )
 from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint  # noqa: E402
 
@@ -96,22 +96,6 @@ def test_partition_keeps_maps_apart_and_noise_changes_nothing_lossless(tmp_path)
     assert compare_with_reference(ref, run) == []
 
 
-def _stop_run(out, reason="test over"):
-    """Anyone may end a run early: ctl/run stop with a reason."""
-    from swarm.wire import RunCommand, encode_control
-
-    ep = json.loads((out / "endpoints.json").read_text())
-    keys = Keys(ep["run_id"])
-    with open_session(TransportSettings(connect=tuple(ep["connect"]))) as session:
-        async def send():
-            with Bridge(session) as bridge:
-                assert await bridge.wait_subscribers([keys.run], timeout=20)
-                bridge.put(keys.run, encode_control(RunCommand(op="stop", reason=reason)))
-                await asyncio.sleep(0.3)
-
-        asyncio.run(send())
-
-
 def test_sigkill_of_one_agent_leaves_the_others_running(tmp_path):
     sc = small_scenario(n=3, steps=100000, planner="random")  # ends when the test says so
     out = tmp_path / "run"
@@ -125,7 +109,7 @@ def test_sigkill_of_one_agent_leaves_the_others_running(tmp_path):
         _faults("clear", "--link", "0:2", "--run-dir", str(out))
         tick = wait_for_progress(out, 0, timeout=10, alive=bg.thread.is_alive)
         wait_for_progress(out, tick + 30, timeout=60, alive=bg.thread.is_alive)
-        _stop_run(out)
+        stop_run(out)
         _, metrics, _, _ = bg.join(120)
     finally:
         if bg.thread.is_alive():

@@ -28,7 +28,7 @@ from swarm.nodes.agent_node import (
     CHECKPOINT_FORMAT, AgentCore, Checkpoint, CheckpointError, checkpoint_path, decode_checkpoint, read_checkpoint,
     restart_seed, resume_core, run_agent, verify_recording, write_checkpoint,
 )
-from swarm.nodes.testing import MAP_FIELDS, small_scenario
+from swarm.nodes.testing import MAP_FIELDS, small_scenario, stop_run
 
 pytestmark = [pytest.mark.faults, pytest.mark.distributed, pytest.mark.timeout(300)]
 
@@ -220,24 +220,6 @@ def test_restart_policy(tmp_path):
 # integration
 
 
-def _stop_run(out: Path, reason: str = "test over") -> None:
-    """Anyone may end a run early: ctl/run stop with a reason."""
-    from swarm.keys import Keys
-    from swarm.transport import Bridge, TransportSettings, open_session
-    from swarm.wire import RunCommand, encode_control
-
-    ep = json.loads((out / "endpoints.json").read_text())
-    keys = Keys(ep["run_id"])
-    with open_session(TransportSettings(connect=tuple(ep["connect"]))) as session:
-        async def send():
-            with Bridge(session) as bridge:
-                assert await bridge.wait_subscribers([keys.run], timeout=20)
-                bridge.put(keys.run, encode_control(RunCommand(op="stop", reason=reason)))
-                await asyncio.sleep(0.3)
-
-        asyncio.run(send())
-
-
 def _wait_log(path: Path, text: str, timeout: float, alive) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -294,7 +276,7 @@ def test_sigkill_agent_is_restarted_and_restores_its_maps(fault_run):
     _wait_log(log1, "rejoined at tick", 60, run.alive)
     tick = run.wait_tick(0)
     run.wait_tick(tick + 50)
-    _stop_run(run.out)
+    stop_run(run.out)
     rep = run.finish()  # every robot "stopped", every process exited 0, accuracy recorded
     after = run.processes()
     for name in ("sim", "radio", "agent-0", "agent-2"):  # the others stayed up all along
