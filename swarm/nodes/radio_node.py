@@ -36,34 +36,27 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from agents.team import run_seeds
 from agents.types import ShareMessage
-from sim.radio import Delivery, LinkFaults, LinkParams, RadioModel
 
-from ..scenario import Scenario
 from ..transport import AliveEvent, Received
 from ..wire import (
-    FaultCommand, RejectCounter, RunCommand, WireError, decode_control, decode_share, decode_world, encode_bundle,
-    encode_ready, encode_share,
+    FaultCommand, RejectCounter, RunCommand, WireError, decode_control, decode_share, decode_world, encode_ready,
 )
 from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+from .radio_core import (
+    FAULTS_FILE, PROGRESS_FILE, _PROGRESS, RadioCore, _command_dict, _command_from_dict, faults_after, faults_from_state, faults_state,
+    load_radio_state,
+)
 
 __all__ = ["RadioCore", "faults_after", "faults_state", "faults_from_state", "run_radio", "load_radio_state",
            "FAULTS_FILE", "PROGRESS_FILE", "DEFAULT_SIM_GRACE_S", "REJOIN_WAIT_S", "REJOIN_SHARE_WAIT_S"]
 
-FAULTS_FILE = "radio-faults.json"
-"""``RUN_DIR/nodes/`` file with the faults in force, the pending commands and the incarnation."""
-PROGRESS_FILE = "radio.progress"
-"""``RUN_DIR/nodes/`` file: int64 incarnation, last scheduled tick, deliveries queued (little endian)."""
-_PROGRESS = struct.Struct("<qqq")
 DEFAULT_SIM_GRACE_S = 10.0
 """How long (s) the radio waits for a vanished sim to come back before it stops (``sim_lost``)."""
 REJOIN_WAIT_S = 5.0
@@ -72,168 +65,6 @@ subscriber (their zenoh sessions dial it again, 0.1-1 s apart) before it schedul
 REJOIN_SHARE_WAIT_S = 1.0
 """A restarted radio waits at most this long (s) for the share messages of its first tick: a robot
 that acted before it saw the radio sent its message to nobody."""
-
-
-def faults_after(current: LinkFaults, cmd: FaultCommand, n: int) -> LinkFaults:
-    """The faults after applying ``cmd`` to ``current`` (a team of ``n`` robots).
-
-    ``set`` without a link changes the team-wide values (``down`` without a link: every link);
-    with ``link=(a, b)`` it changes the directed link a -> b only; ``partition`` replaces the
-    partition (``[]`` removes it).  ``clear`` without a link restores the configured radio;
-    with a link it drops that link's overrides and its ``down`` flag.
-    """
-    if cmd.op == "clear":
-        if cmd.link is None:
-            return LinkFaults()
-        per = dict(current.per_link)
-        per.pop(tuple(cmd.link), None)
-        return replace(current, per_link=per, down=current.down - {tuple(cmd.link)})
-    if cmd.op != "set":
-        raise ValueError(f"unknown faults op {cmd.op!r}")
-    f = current
-    if cmd.link is None:
-        f = replace(f, loss=f.loss if cmd.loss is None else cmd.loss,
-                    noise_sigma=f.noise_sigma if cmd.noise is None else cmd.noise,
-                    latency_ticks=f.latency_ticks if cmd.latency is None else cmd.latency)
-        if cmd.down is not None:
-            f = replace(f, down=frozenset((a, b) for a in range(n) for b in range(n) if a != b) if cmd.down else frozenset())
-    else:
-        link = (int(cmd.link[0]), int(cmd.link[1]))
-        old = f.per_link.get(link, LinkParams())
-        new = LinkParams(loss=old.loss if cmd.loss is None else cmd.loss,
-                         latency_ticks=old.latency_ticks if cmd.latency is None else cmd.latency,
-                         noise_sigma=old.noise_sigma if cmd.noise is None else cmd.noise)
-        per = dict(f.per_link)
-        per[link] = new
-        down = f.down
-        if cmd.down is not None:
-            down = (down | {link}) if cmd.down else (down - {link})
-        f = replace(f, per_link=per, down=frozenset(down))
-    if cmd.partition is not None:
-        f = replace(f, partition=tuple(frozenset(g) for g in cmd.partition))
-    return f
-
-
-def faults_state(f: LinkFaults) -> dict:
-    """JSON-able view of the active faults (what ``swarm faults show`` prints)."""
-    return {
-        "loss": f.loss, "noise": f.noise_sigma, "latency": f.latency_ticks,
-        "down": sorted([a, b] for a, b in f.down),
-        "partition": [sorted(g) for g in f.partition],
-        "per_link": {f"{a}:{b}": {"loss": p.loss, "noise": p.noise_sigma, "latency": p.latency_ticks}
-                     for (a, b), p in sorted(f.per_link.items())},
-    }
-
-
-def faults_from_state(d: dict) -> LinkFaults:
-    """Inverse of :func:`faults_state` (ValueError on a malformed one)."""
-    try:
-        per = {}
-        for key, p in dict(d.get("per_link", {})).items():
-            a, b = (int(v) for v in str(key).split(":"))
-            per[(a, b)] = LinkParams(loss=p.get("loss"), latency_ticks=p.get("latency"), noise_sigma=p.get("noise"))
-        return LinkFaults(loss=d.get("loss"), latency_ticks=d.get("latency"), noise_sigma=d.get("noise"),
-                          down=frozenset((int(a), int(b)) for a, b in d.get("down", [])),
-                          partition=tuple(frozenset(int(r) for r in g) for g in d.get("partition", [])),
-                          per_link=per)
-    except (TypeError, ValueError, AttributeError) as exc:
-        raise ValueError(f"bad faults state {d!r}: {exc}") from None
-
-
-def _command_from_dict(d: dict) -> FaultCommand:
-    d = dict(d)
-    if d.get("link") is not None:
-        d["link"] = tuple(int(v) for v in d["link"])
-    if d.get("partition") is not None:
-        d["partition"] = tuple(tuple(int(r) for r in g) for g in d["partition"])
-    return FaultCommand(**d)
-
-
-def load_radio_state(run_dir: Path, run_id: str) -> Optional[dict]:
-    """The persisted radio state of this run (``nodes/radio-faults.json``), or None when there is
-    none (a fresh run).  ValueError (one line) when it is unreadable or from another run."""
-    path = Path(run_dir) / "nodes" / FAULTS_FILE
-    if not path.is_file():
-        return None
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path} is not readable radio state: {exc}") from None
-    if not isinstance(state, dict) or state.get("v") != 1 or state.get("t") != "radio_state":
-        raise ValueError(f"{path} is not radio state (v 1)")
-    if state.get("run_id") != run_id:
-        raise ValueError(f"{path} is from run {state.get('run_id')!r}, not {run_id!r}")
-    faults_from_state(state.get("faults", {}))  # validates
-    state["progress"] = None
-    prog = Path(run_dir) / "nodes" / PROGRESS_FILE
-    try:
-        raw = prog.read_bytes()
-        if len(raw) == _PROGRESS.size:
-            inc, last, queued = _PROGRESS.unpack(raw)
-            state["progress"] = {"incarnation": inc, "last_tick": last, "queued": queued}
-    except OSError:
-        pass
-    return state
-
-
-class RadioCore:
-    """The medium of one run: pure (no I/O), deterministic given the order of calls."""
-
-    def __init__(self, sc: Scenario) -> None:
-        cfg = sc.preset
-        self.n = int(sc.n_agents)
-        self.model = RadioModel(self.n, cfg.radio, cfg.radio_range, run_seeds(sc.seed)["radio"])
-        self.faults = LinkFaults()
-        self._encoded: dict[int, bytes] = {}
-
-    def apply(self, cmd: FaultCommand) -> LinkFaults:
-        """Apply a fault command (ValueError when it names robots outside the team)."""
-        new = faults_after(self.faults, cmd, self.n)
-        self.model.set_faults(new)
-        self.faults = new
-        return new
-
-    def schedule(self, tick: int, positions: np.ndarray, shares: dict[int, tuple[bytes, ShareMessage]],
-                 receivers: Optional[np.ndarray] = None) -> int:
-        """Put the share messages of ``tick`` (sender -> (its bytes, decoded)) on the air with
-        the true ``positions`` (N, 2) of that tick; returns their radio bytes (payload_bytes)."""
-        senders = sorted(shares)
-        if not senders:
-            return 0
-        msgs = [shares[s][1] for s in senders]
-        out = self.model.schedule(tick, senders, positions, [[m.obstacles, m.explored, m] for m in msgs],
-                                  receivers=None if receivers is None else np.flatnonzero(receivers))
-        for d in out:
-            raw, msg = shares[d.sender]
-            self._encoded[id(d)] = raw if self._untouched(d, msg) else encode_share(
-                replace(msg, obstacles=d.payloads[0], explored=d.payloads[1]))
-        return int(sum(m.payload_bytes() for m in msgs))
-
-    @staticmethod
-    def _untouched(d: Delivery, msg: ShareMessage) -> bool:
-        for got, sent in zip(d.payloads[:2], (msg.obstacles, msg.explored)):
-            if got is sent:
-                continue
-            if isinstance(got, np.ndarray) and isinstance(sent, np.ndarray) and np.array_equal(got, sent):
-                continue
-            return False
-        return True
-
-    def deliveries(self, tick: int) -> dict[int, list[bytes]]:
-        """The encoded share messages due at ``tick`` per receiver (pop_due order)."""
-        due = self.model.pop_due(tick)
-        return {r: [self._encoded.pop(id(d)) for d in ds] for r, ds in due.items()}
-
-    def drop_queued(self) -> int:
-        """Forget every queued delivery (a rewind of the clock); returns how many there were."""
-        dropped = self.model.pop_due(2 ** 62)
-        self._encoded.clear()
-        return int(sum(len(v) for v in dropped.values()))
-
-    def bundles(self, tick: int, receivers: np.ndarray) -> dict[int, bytes]:
-        """One bundle per receiver in ``receivers`` (N,) bool, empty ones included."""
-        due = self.deliveries(tick)
-        return {int(r): encode_bundle(int(r), tick, due.get(int(r), [])) for r in np.flatnonzero(receivers)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -666,10 +497,6 @@ class _Radio:
             "previous_last_tick": self.previous_last_tick, "lost_in_flight": dict(self.lost_in_flight),
             "world_repeats": self.world_repeats, "sim_restarts": self.sim_restarts, "rewinds": self.rewinds,
         }
-
-
-def _command_dict(cmd: FaultCommand) -> dict:
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in cmd.__dict__.items() if v is not None}
 
 
 def write_results(run_dir: Path, radio: _Radio, summary: dict) -> None:
