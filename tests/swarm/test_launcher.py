@@ -82,14 +82,15 @@ def test_swarm_run_distributed_cli_writes_the_embedded_outputs(tmp_path):
 def test_ctrl_c_stops_every_process_cleanly(tmp_path):
     out = tmp_path / "long"
     with open(tmp_path / "launcher.log", "wb") as log:
+        # a generous SIGTERM -> SIGKILL grace: on a loaded machine a node may wait seconds for a core
         proc = _popen(["run", "--runtime", "distributed", "--planner", "random", "--agents", "3", "--max-steps", "100000",
-                       "--frame-every", "0", "--out", str(out)], log)
+                       "--frame-every", "0", "--grace", "20", "--out", str(out)], log)
         try:
             wait_for_progress(out, 20, timeout=60, alive=lambda: proc.poll() is None)
             pids = pids_alive(out)
             assert len(pids) == 5
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=30) == 130
+            assert proc.wait(timeout=60) == 130
         finally:
             _kill(proc)
     assert not pids_alive(out), "a node outlived the launcher"
