@@ -13,8 +13,6 @@ import argparse
 import time
 from collections import defaultdict
 
-import numpy as np
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -55,8 +55,8 @@ from agents import bitmaps
 from agents.codec import LosslessCodec
 from agents.planning.navigation import NavParams, PathNavigator
 from agents.team import EmbeddedTeam
-from agents.types import MapCodec, MindView, SensorPatches
-from sim import kinematics, mapgen, sensing
+from agents.types import MapCodec, MindView
+from sim import kinematics, mapgen
 from sim.config import Preset
 
 from . import rewards

@@ -362,7 +362,7 @@ class MavlinkParser:
         if iflags & ~_IFLAG_SIGNED:
             rej("bad_flags", f"incompat flags 0x{iflags:02x}")
             return None
-        seq, sysid, compid = frame[4], frame[5], frame[6]
+        sysid, compid = frame[5], frame[6]
         msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         cls = _MAV_MAP.get(msgid)
         if cls is None:
