@@ -108,9 +108,7 @@ def distributed_options(**kw) -> argparse.Namespace:
     """The options of :func:`add_distributed_args` with their defaults (for tests, benches)."""
     base = dict(clock="lockstep", deadline=None, hold=None, run_id=None, record=False, grace=5.0, run_timeout=None,
                 startup_timeout=120.0, zenoh_mode=None, connect=None, listen=None, zenoh_config=None, watch=0,
-                progress=False)
-    base["secure"] = False
-    base["restart_agents"] = 0
+                progress=False, secure=False, restart_agents=0)
     unknown = set(kw) - set(base)
     if unknown:
         raise TypeError(f"unknown options {sorted(unknown)}")
