@@ -218,7 +218,7 @@ def train(
     import torch
     import torch.nn.functional as F
 
-    from .autoencoder import MapAutoencoder, config_to_dict
+    from .autoencoder import MapAutoencoder, config_from_dict, config_to_dict
 
     torch.set_num_threads(max(1, int(args.threads)))
     cfg = _config(args)
@@ -243,7 +243,8 @@ def train(
         if not ckpt.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}")
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        if state["config"] != config_to_dict(cfg):
+        # normalised: checkpoints written before the width fields existed have Table 2's widths
+        if config_to_dict(config_from_dict(state["config"])) != config_to_dict(cfg):
             raise ValueError(f"checkpoint {ckpt} is for config {state['config']}, not {config_to_dict(cfg)}")
         if state["data_spec"] != dataclasses.asdict(spec):
             raise ValueError(f"checkpoint {ckpt} was trained on data {state['data_spec']}, not {dataclasses.asdict(spec)}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -190,6 +192,28 @@ def test_resume_refuses_missing_or_foreign_checkpoint(tmp_path):
     other = AutoencoderConfig(input_size=32, blocks=2, latent_dim=2048)
     with pytest.raises(ValueError, match="config"):
         train(_tiny_args(tmp_path, resume=True, config=other), log=lambda s: None)
+
+
+def test_resume_accepts_a_checkpoint_from_before_the_width_fields(tmp_path):
+    """Checkpoints written before ``base_channels``/``max_channels`` existed hold a config
+    without them: Table 2's widths, so they resume; other widths are refused."""
+    import dataclasses
+
+    import torch
+
+    from policies.train_autoencoder import default_checkpoint_dir
+
+    args = _tiny_args(tmp_path, epochs=1)
+    train(args, log=lambda s: None)
+    ckpt = (Path(args.checkpoint_dir) if args.checkpoint_dir else default_checkpoint_dir(Path(args.out))) / "last.pt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    state["config"] = {k: v for k, v in state["config"].items() if k not in ("base_channels", "max_channels")}
+    torch.save(state, ckpt)
+    meta = train(dataclasses.replace(args, epochs=2, resume=True), log=lambda s: None)
+    assert meta["epochs"] == 2
+    wide = dataclasses.replace(args.config, base_channels=8)
+    with pytest.raises(ValueError, match="config"):
+        train(dataclasses.replace(args, epochs=3, resume=True, config=wide), log=lambda s: None)
 
 
 def test_cli_bad_arguments_are_one_line_usage_errors(capsys):
