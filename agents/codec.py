@@ -99,33 +99,27 @@ class DecodeCache:
         """Whether the codec decodes to probabilities too (``decode_soft``)."""
         return callable(getattr(self.codec, "decode_soft", None))
 
+    def _cached(self, tag: bytes, payloads: Sequence[Payload], decode, empty: np.ndarray) -> np.ndarray:
+        """Each distinct payload through ``decode(payloads, shape)`` once per tick (``tag`` keeps
+        packed and soft results apart); ``empty`` when there are none."""
+        keys = [tag + self._key(p) for p in payloads]
+        todo: dict[bytes, Payload] = {}
+        for k, p in zip(keys, payloads):
+            if k not in self._cache and k not in todo:
+                todo[k] = p
+        if todo:
+            for k, m in zip(todo, decode(list(todo.values()), self.shape)):
+                self._cache[k] = m
+        if not keys:
+            return empty
+        return np.stack([self._cache[k] for k in keys])
+
     def decode_soft(self, payloads: Sequence[Payload]) -> np.ndarray:
         """(k,) payloads -> (k, H, W) float32 probabilities, each distinct payload decoded once
         per tick (kept apart from the packed results)."""
-        keys = [b"s" + self._key(p) for p in payloads]
-        todo: dict[bytes, Payload] = {}
-        for k, p in zip(keys, payloads):
-            if k not in self._cache and k not in todo:
-                todo[k] = p
-        if todo:
-            decoded = self.codec.decode_soft(list(todo.values()), self.shape)
-            for k, m in zip(todo, decoded):
-                self._cache[k] = m
-        if not keys:
-            return np.zeros((0, *self.shape), dtype=np.float32)
-        return np.stack([self._cache[k] for k in keys])
+        return self._cached(b"s", payloads, self.codec.decode_soft, np.zeros((0, *self.shape), dtype=np.float32))
 
     def decode(self, payloads: Sequence[Payload]) -> np.ndarray:
         """(k,) payloads -> (k, H, Wq) packed; raises ValueError like the codec does."""
-        keys = [self._key(p) for p in payloads]
-        todo: dict[bytes, Payload] = {}
-        for k, p in zip(keys, payloads):
-            if k not in self._cache and k not in todo:
-                todo[k] = p
-        if todo:
-            decoded = self.codec.decode(list(todo.values()), self.shape)
-            for k, m in zip(todo, decoded):
-                self._cache[k] = m
-        if not keys:
-            return np.zeros((0, self.shape[0], bitmaps.words_per_row(self.shape[1])), dtype=np.uint64)
-        return np.stack([self._cache[k] for k in keys])
+        empty = np.zeros((0, self.shape[0], bitmaps.words_per_row(self.shape[1])), dtype=np.uint64)
+        return self._cached(b"", payloads, self.codec.decode, empty)

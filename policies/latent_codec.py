@@ -247,30 +247,36 @@ class LatentCodec:
     def _key(p: np.ndarray) -> bytes:
         return p.dtype.str.encode() + b"|" + np.ascontiguousarray(p).tobytes()
 
+    @staticmethod
+    def _lookup(cache: "OrderedDict[bytes, np.ndarray]", keys: list[bytes], zs: list[np.ndarray], decode,
+                keep: int) -> list[np.ndarray]:
+        """The cached result of each key, ``decode(latents)`` -> one result per latent for the
+        keys not cached yet (each once, in one batch); keeps the ``keep`` most recent, at least
+        this call's."""
+        todo: dict[bytes, int] = {}
+        for k, key in enumerate(keys):
+            if key not in cache and key not in todo:
+                todo[key] = k
+        if todo:
+            for key, result in zip(todo, decode(np.stack([zs[k] for k in todo.values()]))):
+                cache[key] = result
+        out = [cache[key] for key in keys]
+        for key in keys:
+            cache.move_to_end(key)
+        while len(cache) > max(keep, len(set(keys))):
+            cache.popitem(last=False)
+        return out
+
     def decode(self, payloads: Sequence[Payload], shape: tuple[int, int]) -> np.ndarray:
         """n payloads -> ``(n, H, Wq)`` uint64 packed maps; every payload is validated first
         (ValueError), identical payloads are decoded once, in one batch."""
         h, w = (int(v) for v in shape)
         zs = [self.latent_of(p, i) for i, p in enumerate(payloads)]
-        out = np.empty((len(zs), h, bitmaps.words_per_row(w)), dtype=np.uint64)
         if not zs:
-            return out
+            return np.empty((0, h, bitmaps.words_per_row(w)), dtype=np.uint64)
         keys = [self._key(p) + f"|{h}x{w}".encode() for p in payloads]  # type: ignore[arg-type]
-        todo: dict[bytes, int] = {}
-        for k, key in enumerate(keys):
-            if key not in self._cache and key not in todo:
-                todo[key] = k
-        if todo:
-            maps = self.decode_latents(np.stack([zs[k] for k in todo.values()]), (h, w))
-            packed = bitmaps.pack(maps)
-            for j, key in enumerate(todo):
-                self._cache[key] = packed[j]
-        for k, key in enumerate(keys):
-            out[k] = self._cache[key]
-            self._cache.move_to_end(key)
-        while len(self._cache) > max(self.cache_size, len(set(keys))):
-            self._cache.popitem(last=False)
-        return out
+        got = self._lookup(self._cache, keys, zs, lambda z: bitmaps.pack(self.decode_latents(z, (h, w))), self.cache_size)
+        return np.stack(got)
 
     def decode_soft(self, payloads: Sequence[Payload], shape: tuple[int, int]) -> np.ndarray:
         """n payloads -> float32 ``(n, H, W)`` obstacle/exploration *probabilities* (the
@@ -283,23 +289,14 @@ class LatentCodec:
         if not zs:
             return np.empty((0, h, w), dtype=np.float32)
         keys = [self._key(p) + f"|soft|{h}x{w}".encode() for p in payloads]  # type: ignore[arg-type]
-        todo: dict[bytes, int] = {}
-        for k, key in enumerate(keys):
-            if key not in self._soft_cache and key not in todo:
-                todo[key] = k
-        if todo:
-            self.decoded_count += len(todo)
-            probs = self.model.decode(np.stack([zs[k] for k in todo.values()]), self.batch_size)
-            for key, p in zip(todo, self.probabilities_at(probs, (h, w))):
-                self._soft_cache[key] = p
-        out = np.stack([self._soft_cache[key] for key in keys])
-        for key in keys:
-            self._soft_cache.move_to_end(key)
-        # bounded in bytes (float maps are 32x a packed one): at least this call's maps
-        keep = max(len(set(keys)), min(self.cache_size, (128 << 20) // max(1, 4 * h * w)))
-        while len(self._soft_cache) > keep:
-            self._soft_cache.popitem(last=False)
-        return out
+
+        def soft(z: np.ndarray) -> np.ndarray:
+            self.decoded_count += len(z)
+            return self.probabilities_at(self.model.decode(z, self.batch_size), (h, w))
+
+        # bounded in bytes too (float maps are 32x a packed one)
+        keep = min(self.cache_size, (128 << 20) // max(1, 4 * h * w))
+        return np.stack(self._lookup(self._soft_cache, keys, zs, soft, keep))
 
     def clear_cache(self) -> None:
         self._cache.clear()
