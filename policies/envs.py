@@ -49,10 +49,11 @@ from typing import Any, Callable, Sequence
 import gymnasium as gym
 import numpy as np
 from scipy import ndimage
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvWrapper
 
 from agents import bitmaps
 from agents.codec import LosslessCodec
+from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
 from agents.planning.navigation import NavParams, PathNavigator
 from agents.team import EmbeddedTeam
 from agents.types import MapCodec, MindView
@@ -63,7 +64,7 @@ from . import rewards
 from .observations import ObservationBuilder, expl_bounds, nav_bounds
 
 __all__ = ["TeamTicker", "NavEnvConfig", "ExplEnvConfig", "NavigationVecEnv", "ExplorationVecEnv",
-           "SingleRobotEnv", "scale_action", "world_streams"]
+           "SingleRobotEnv", "ScaledReward", "scale_action", "world_streams"]
 
 
 def scale_action(action: np.ndarray, amax: float) -> np.ndarray:
@@ -130,6 +131,9 @@ class ExplEnvConfig:
     difficulty: tuple[float, float] = (0.1, 0.4)
     max_ticks: int | None = None
     """Tick limit of a world episode (default: the preset's 9000)."""
+    teacher: bool = False
+    """Also compute the classical NearestFrontierPlanner's waypoint each macro step, as an
+    action in [-1, 1]^2 (``teacher_action``)."""
 
 
 def _new_grid(preset: Preset, rng: np.random.Generator, difficulty: tuple[float, float]) -> np.ndarray:
@@ -324,6 +328,16 @@ class ExplorationVecEnv(_TeamVecEnv):
         self.navigator_name = "classical PathNavigator" if navigator is None else type(navigator).__name__
         self.navigator = navigator if navigator is not None else PathNavigator(NavParams.from_world(preset.world))
         self.max_ticks = int(cfg.max_ticks or preset.episode.max_steps)
+        self.teacher = NearestFrontierPlanner(FrontierParams.from_world(preset.world)) if cfg.teacher else None
+        self.teacher_action: np.ndarray | None = None
+
+    def _teach(self) -> None:
+        """The teacher's waypoint for the current view, as the action that picks it."""
+        if self.teacher is not None:
+            h, w = self.team.grid.shape
+            wp = self.teacher.choose(self.view, np.ones(self.num_envs, dtype=bool))
+            a = 2.0 * np.asarray(wp, dtype=np.float64) / np.array([w - 1.0, h - 1.0]) - 1.0
+            self.teacher_action = np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def _self_fraction(self) -> np.ndarray:
         return bitmaps.popcount(self.team.minds.self_exp, axis=(1, 2)) / float(self.team.grid.size)
@@ -331,8 +345,11 @@ class ExplorationVecEnv(_TeamVecEnv):
     def _start_world(self) -> np.ndarray:
         self._new_world()
         self.navigator.reset(self.team.ids, int(self.team.seed))
+        if self.teacher is not None:
+            self.teacher.reset(self.team.ids, int(self.team.seed))
         self.waypoints = self.team.state.pos.copy()
         self.view = self.ticker.begin()
+        self._teach()
         return self.builder.exploration(self.view)
 
     def reset(self) -> np.ndarray:
@@ -369,7 +386,25 @@ class ExplorationVecEnv(_TeamVecEnv):
                 infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": not terminated},
                                 is_success=bool(terminated), ticks=int(self.team.tick))
             obs = self._start_world()
+        else:
+            self._teach()
         return obs, rew.astype(np.float32), dones, infos
+
+
+class ScaledReward(VecEnvWrapper):
+    """Rewards times ``scale`` (what the learner's replay buffer sees); observations, dones,
+    infos and attributes such as ``teacher_action`` pass through unchanged."""
+
+    def __init__(self, venv: VecEnv, scale: float) -> None:
+        super().__init__(venv)
+        self.scale = float(scale)
+
+    def reset(self) -> np.ndarray:
+        return self.venv.reset()
+
+    def step_wait(self):
+        obs, rew, dones, infos = self.venv.step_wait()
+        return obs, (np.asarray(rew) * self.scale).astype(np.float32), dones, infos
 
 
 class SingleRobotEnv(gym.Env):

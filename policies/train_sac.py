@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import time
 from dataclasses import dataclass, fields
@@ -76,6 +77,12 @@ class SacArgs:
     learning_starts: int = 2000
     """Transitions before the first update (ignored when demonstrations fill the buffer)."""
     ent_coef: str = "auto_0.1"
+    reward_scale: float = 1.0
+    """Factor on the rewards the learner sees (replay buffer); evaluations report the paper's
+    unscaled returns.  The +1500 arrival term puts Q-values in the thousands otherwise."""
+    features: str | None = None
+    """Network input layer: "relative" (:class:`policies.features.RelativeFeatures`) or "flat"
+    (the paper's plain MLP on the observation); None: flat for paper, relative for small."""
     bc_steps: int = 0
     """Teacher VecEnv steps for the warm start (0: from scratch, the paper's path)."""
     bc_epochs: int = 8
@@ -85,6 +92,10 @@ class SacArgs:
     """Rounds of demonstrations (``bc_steps`` VecEnv steps each): round 1 executes the teacher,
     later rounds execute the cloned actor and label its states with the teacher (DAgger),
     retraining on everything collected so far."""
+    bc_beta: float = 0.5
+    bc_std: float = 0.2
+    """Std (before the tanh) the cloned Gaussian policy is pulled toward (see behaviour_clone)."""
+    """DAgger: round r executes the teacher in a share ``bc_beta ** (r - 1)`` of robot-steps."""
     difficulty: tuple[float, float] = (0.1, 0.4)
     """Map difficulty range of the training / evaluation worlds (paper Table 1)."""
     critic_warmup: int = 0
@@ -117,6 +128,14 @@ class SacArgs:
 # ------------------------------------------------------------------------------ helpers
 def net_arch_for(task: str, preset_name: str) -> list[int]:
     return list((PAPER_NETS if preset_name == "paper" else SMALL_NETS)[task])
+
+
+def features_for(args: "SacArgs", preset) -> str:
+    """The network input layer of a run: ``args.features`` or the preset's default."""
+    f = args.features or ("flat" if preset.name == "paper" else "relative")
+    if f not in ("flat", "relative"):
+        raise ValueError(f"features must be 'flat' or 'relative', got {f!r}")
+    return f
 
 
 def buffer_size_for(obs_dim: int, gib: float = 24.0) -> int:
@@ -161,7 +180,8 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
             from .controllers import LearnedNavigator
 
             nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder)
-        return ExplorationVecEnv(preset, encoder, ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty)), seed=seed, navigator=nav)
+        cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty), teacher=teacher)
+        return ExplorationVecEnv(preset, encoder, cfg, seed=seed, navigator=nav)
     raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
 
 
@@ -171,6 +191,14 @@ def make_model(args: SacArgs, env, preset):
 
     arch = list(args.net_arch or net_arch_for(args.task, preset.name))
     obs_dim = int(env.observation_space.shape[0])
+    policy_kwargs: dict[str, Any] = dict(net_arch=dict(pi=arch, qf=arch), activation_fn=torch.nn.LeakyReLU)
+    if features_for(args, preset) == "relative":
+        from .features import RelativeFeatures
+
+        policy_kwargs.update(features_extractor_class=RelativeFeatures, features_extractor_kwargs=dict(
+            task=args.task, latent_dim=obs_dim - (6 if args.task == "navigation" else 4) - 4 * preset.mind.max_neighbours,
+            max_neighbours=preset.mind.max_neighbours, map_side=float(preset.world.size),
+            neighbour_scale=float(preset.world.sensing_radius)))
     demos = args.bc_steps * env.num_envs
     buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
     model = SAC(
@@ -178,7 +206,7 @@ def make_model(args: SacArgs, env, preset):
         gamma=args.gamma, tau=args.tau, train_freq=1, gradient_steps=args.gradient_steps,
         learning_starts=0 if demos else args.learning_starts, ent_coef=args.ent_coef, seed=args.seed,
         device="cpu", verbose=0,
-        policy_kwargs=dict(net_arch=dict(pi=arch, qf=arch), activation_fn=torch.nn.LeakyReLU),
+        policy_kwargs=policy_kwargs,
     )
     return model, arch, buf
 
@@ -191,15 +219,22 @@ def _next_obs(next_obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.
 
 
 def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.Generator, log: Callable[[str], None],
-                           actor: Callable[[np.ndarray], np.ndarray] | None = None):
-    """Run ``steps`` VecEnv steps executing the teacher (or ``actor``, DAgger) plus noise; fill
-    the replay buffer; return (obs, teacher labels, outcome counts)."""
+                           actor: Callable[[np.ndarray], np.ndarray] | None = None, beta: float = 1.0):
+    """Run ``steps`` VecEnv steps and label every visited state with the teacher's action.
+
+    Round 1 (``actor`` None) executes the teacher; a DAgger round executes, per robot and
+    step, the teacher with probability ``beta`` and ``actor`` otherwise; Gaussian ``noise``
+    is added to what is executed.  Every transition also goes into the replay buffer.
+    Returns (obs, teacher labels, outcome counts)."""
     obs = env.reset()
     xs, ys = [], []
     arrived = collided = 0
     for _ in range(int(steps)):
         label = env.teacher_action.copy()
-        base = label if actor is None else actor(obs)
+        base = label
+        if actor is not None:
+            student = actor(obs)
+            base = np.where((rng.random(len(label)) < beta)[:, None], label, student)
         act = np.clip(base + rng.normal(0.0, noise, label.shape), -1.0, 1.0).astype(np.float32)
         nxt, rew, dones, infos = env.step(act)
         model.replay_buffer.add(obs, _next_obs(nxt, dones, infos), act, rew, dones, infos)
@@ -208,9 +243,9 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
         arrived += sum(bool(infos[i].get("arrived")) for i in np.flatnonzero(dones))
         collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
         obs = nxt
-    who = "teacher" if actor is None else "cloned actor (DAgger)"
+    who = "teacher" if actor is None else f"cloned actor (DAgger, teacher share {beta:.2f})"
     log(f"demonstrations: {steps * env.num_envs} transitions, {who} arrived {arrived}, collided {collided}")
-    return np.concatenate(xs), np.concatenate(ys), {"arrived": arrived, "collided": collided}
+    return np.concatenate(xs), np.concatenate(ys), {"arrived": arrived, "collided": collided, "beta": beta}
 
 
 class _FrozenOptimizer:
@@ -247,8 +282,16 @@ def warm_up_critic(model, updates: int, batch: int) -> None:
     assert all(bool((before[k] == after[k]).all()) for k in before), "actor changed during critic warm-up"
 
 
-def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None]) -> list[float]:
-    """MSE of the actor's deterministic (tanh-squashed) action against the teacher's labels."""
+def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None],
+                    std: float = 0.2) -> list[float]:
+    """MSE of the actor's deterministic (tanh-squashed) action against the teacher's labels.
+
+    The Gaussian's log std (which MSE never sees) is pulled toward ``log(std)`` at the same
+    time, so the SAC rollouts that follow start from a policy that acts like the clone plus
+    modest noise rather than from a near-uniform one (SB3 initialises log std at 0, i.e. std 1
+    before the tanh)."""
+    import math
+
     import torch
 
     actor = model.actor
@@ -262,10 +305,12 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
         total = 0.0
         for k in range(0, len(xt), batch):
             idx = perm[k: k + batch]
-            pred = actor(xt[idx], deterministic=True)
-            loss = torch.nn.functional.mse_loss(pred, yt[idx])
+            mean, log_std, _ = actor.get_action_dist_params(xt[idx])
+            loss = torch.nn.functional.mse_loss(torch.tanh(mean), yt[idx])
+            reg = ((log_std - math.log(std)) ** 2).mean()
+            loss_all = loss + 0.1 * reg
             opt.zero_grad()
-            loss.backward()
+            loss_all.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
         losses.append(total / len(xt))
@@ -274,23 +319,94 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     return losses
 
 
+def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None]) -> dict[str, Any]:
+    """Behaviour cloning + DAgger warm start of the actor from the env's classical teacher.
+
+    Round 1 executes the teacher; round r > 1 executes the cloned actor, with the teacher's
+    action in a share ``bc_beta ** (r - 1)`` of robot-steps; each round's states are labelled
+    by the teacher, added to the aggregate and the actor is refit on all of it.  After every
+    round the actor is scored on the first held-out seed (short run) and the best round's
+    actor is kept.  Returns the record stored in the metadata."""
+    import copy
+
+    rng = np.random.default_rng(args.seed)
+    rounds = max(1, int(args.bc_rounds))
+    xs, ys, stats, losses, scores = [], [], [], [], []
+    best: tuple[float, int, Any] | None = None
+    bar = _bar(rounds, "DAgger rounds", args.progress)
+    for r in range(rounds):
+        actor = None if r == 0 else (lambda o: model.predict(o, deterministic=True)[0])
+        beta = 1.0 if r == 0 else float(args.bc_beta) ** r
+        noise = args.bc_noise if r == 0 else args.bc_noise / 4.0
+        x, y, st = collect_demonstrations(model, env, args.bc_steps, noise, rng, log, actor=actor, beta=beta)
+        xs.append(x)
+        ys.append(y)
+        losses += behaviour_clone(model, np.concatenate(xs), np.concatenate(ys), args.bc_epochs, args.batch_size,
+                                  args.seed + r, log, std=args.bc_std)
+        ev = _quick_eval(model, args, preset, encoder)
+        st["eval"] = ev
+        stats.append(st)
+        sc = _score(args.task, ev)
+        scores.append(sc)
+        if best is None or sc > best[0]:
+            best = (sc, r, copy.deepcopy(model.actor.state_dict()))
+        log(f"DAgger round {r + 1}/{rounds}: score {sc:.3f} (best round {best[1] + 1})")
+        bar.update(1)
+        bar.set_postfix_str(f"score {sc:.3f}, best {best[0]:.3f}")
+    bar.close()
+    model.actor.load_state_dict(best[2])
+    if args.critic_warmup > 0:
+        warm_up_critic(model, args.critic_warmup, args.batch_size)
+        log(f"critic warm-up: {args.critic_warmup} updates with the actor frozen")
+    teacher = ("agents.planning.navigation.PathNavigator" if args.task == "navigation"
+               else "agents.planning.frontier.NearestFrontierPlanner")
+    return {"teacher": teacher, "env_steps_per_round": args.bc_steps, "rounds": rounds, "dagger": rounds > 1,
+            "beta": args.bc_beta, "transitions": int(sum(len(x) for x in xs)), "noise": args.bc_noise,
+            "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats, "round_scores": scores,
+            "kept_round": best[1] + 1, "critic_warmup_updates": int(args.critic_warmup)}
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, mininterval=2.0)
+
+
+def _score(task: str, ev: dict) -> float:
+    """One number per evaluation, higher is better (navigation: arrivals minus twice collisions)."""
+    if task == "navigation":
+        return ev["success_rate"] - 2.0 * ev["collision_rate"]
+    return float(np.mean(ev["coverage"])) - 0.001 * float(np.mean([t or 0.0 for t in ev["t80_s"]]))
+
+
+def _quick_eval(model, args: SacArgs, preset, encoder) -> dict[str, Any]:
+    """The short held-out check of a DAgger round: the first evaluation seed only."""
+    def predict(o):
+        return model.predict(o, deterministic=True)[0]
+    seed = (args.eval_seeds or (NAV_EVAL_SEEDS if args.task == "navigation" else EXPL_EVAL_SEEDS))[0]
+    if args.task == "navigation":
+        return evaluate_navigation(predict, args, preset, encoder, seeds=(seed,), ticks=min(400, args.eval_ticks))
+    return evaluate_exploration(predict, args, preset, encoder, seeds=(seed,))
+
+
 # ------------------------------------------------------------------------------ evaluation
-def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray], args: SacArgs, preset, encoder,
+def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args: SacArgs, preset, encoder,
                         seeds=None, ticks: int | None = None) -> dict[str, Any]:
     """Held-out worlds: deterministic actions; counts finished target episodes by outcome.
 
-    ``predict(obs (n, D)) -> actions (n, 2)``.  Target episodes cut by the end of the world
-    are left out (``unfinished``).  ``success_rate`` = arrived / finished.
+    ``predict(obs (n, D)) -> actions (n, 2)``; None evaluates the classical teacher
+    (PathNavigator) on the same worlds and targets.  Target episodes cut by the end of the
+    world are left out (``unfinished``).  ``success_rate`` = arrived / finished.
     """
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
     ticks = int(ticks or args.eval_ticks)
     out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
     for s in seeds:
-        env = make_env(args, preset, encoder, seed=s, world_ticks=ticks)
+        env = make_env(args, preset, encoder, seed=s, world_ticks=ticks, teacher=predict is None)
         obs = env.reset()
         ret = np.zeros(env.num_envs)
         for _ in range(ticks):
-            obs, rew, dones, infos = env.step(predict(obs))
+            obs, rew, dones, infos = env.step(env.teacher_action.copy() if predict is None else predict(obs))
             ret += rew
             for i in np.flatnonzero(dones):
                 info = infos[i]
@@ -396,8 +512,12 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
     encoder, ae_source = _encoder(args, preset)
     p = paths_for(args.out)
     p["ckpt"].mkdir(parents=True, exist_ok=True)
-    use_teacher = args.task == "navigation" and args.bc_steps > 0
+    use_teacher = args.bc_steps > 0
     env = make_env(args, preset, encoder, seed=args.seed, teacher=use_teacher)
+    if args.reward_scale != 1.0:
+        from .envs import ScaledReward
+
+        env = ScaledReward(env, float(args.reward_scale))
     state: dict[str, Any] = {"timesteps": 0, "history": [], "train_log": [], "bc": None, "best": None, "wall_s": 0.0}
     if args.resume:
         if not p["last"].exists() or not p["state"].exists():
@@ -416,26 +536,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         model, arch, buf = make_model(args, env, preset)
         state.update(task=args.task, preset=preset.name, net_arch=arch, buffer_size=buf)
         if use_teacher:
-
-            rng = np.random.default_rng(args.seed)
-            x, y, first = collect_demonstrations(model, env, args.bc_steps, args.bc_noise, rng, log)
-            stats = [first]
-            losses = behaviour_clone(model, x, y, args.bc_epochs, args.batch_size, args.seed, log)
-            for r in range(1, max(1, int(args.bc_rounds))):
-                actor = lambda o: model.predict(o, deterministic=True)[0]  # noqa: E731
-                x2, y2, st = collect_demonstrations(model, env, args.bc_steps, args.bc_noise, rng, log, actor=actor)
-                x, y = np.concatenate([x, x2]), np.concatenate([y, y2])
-                stats.append(st)
-                losses += behaviour_clone(model, x, y, args.bc_epochs, args.batch_size, args.seed + r, log)
-            del x, y
-            if args.critic_warmup > 0:
-                warm_up_critic(model, args.critic_warmup, args.batch_size)
-                log(f"critic warm-up: {args.critic_warmup} updates with the actor frozen")
-            state["bc"] = {"teacher": "agents.planning.navigation.PathNavigator", "env_steps": args.bc_steps,
-                           "rounds": int(max(1, args.bc_rounds)), "dagger": args.bc_rounds > 1,
-                           "transitions": args.bc_steps * env.num_envs * max(1, args.bc_rounds), "noise": args.bc_noise,
-                           "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats,
-                           "critic_warmup_updates": int(args.critic_warmup)}
+            state["bc"] = dagger(model, env, args, preset, encoder, log)
             env.reset()  # the learner starts on fresh worlds after the demonstrations
     model.set_random_seed(args.seed)
 
@@ -448,9 +549,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         return evaluate_exploration(predict, args, preset, encoder)
 
     def score(ev: dict) -> float:
-        if args.task == "navigation":
-            return ev["success_rate"] - 2.0 * ev["collision_rate"]
-        return float(np.mean(ev["coverage"]))
+        return _score(args.task, ev)
 
     def write_outputs(final: bool = False) -> dict[str, Any]:
         state["wall_s"] = state.get("wall_s_before", 0.0) + time.time() - t_start
@@ -567,12 +666,20 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     p.add_argument("--save-buffer", action="store_true", help="checkpoint the replay buffer too (large)")
     p.add_argument("--autoencoder", default="preset", help="preset | random | PATH.pt")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
+    p.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    p.add_argument("--ent-coef", default=d.ent_coef, help="SAC entropy coefficient: a number, auto or auto_<initial>")
+    p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
+    p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
+    p.add_argument("--features", choices=("flat", "relative"), default=None,
+                   help="network input layer (default: flat = the paper's MLP for paper, relative for small)")
+    p.add_argument("--bc-steps", type=int, default=0, help="teacher VecEnv steps per round of the behaviour-cloning warm start")
+    p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
+    p.add_argument("--bc-noise", type=float, default=d.bc_noise if task == "navigation" else 0.1)
+    p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
+    p.add_argument("--bc-beta", type=float, default=d.bc_beta, help="DAgger: teacher share bc_beta**(round-1)")
+    p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only SAC updates after cloning")
     if task == "navigation":
-        p.add_argument("--bc-steps", type=int, default=0, help="teacher VecEnv steps for a behaviour-cloning warm start")
-        p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
-        p.add_argument("--bc-noise", type=float, default=d.bc_noise)
-        p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
-        p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only SAC updates after cloning")
         p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
     else:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
@@ -588,9 +695,16 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         a.eval_seeds = ns.eval_seeds
     elif task == "exploration":
         a.eval_seeds = EXPL_EVAL_SEEDS
+    a.bc_steps, a.bc_epochs, a.bc_noise, a.bc_rounds = ns.bc_steps, ns.bc_epochs, ns.bc_noise, ns.bc_rounds
+    a.bc_beta, a.critic_warmup, a.features, a.threads = ns.bc_beta, ns.critic_warmup, ns.features, max(1, ns.threads)
+    a.learning_rate, a.ent_coef, a.reward_scale, a.bc_std = ns.learning_rate, ns.ent_coef, ns.reward_scale, ns.bc_std
+    if not (a.reward_scale > 0 and math.isfinite(a.reward_scale)):
+        raise ValueError(f"--reward-scale must be a finite number > 0, got {a.reward_scale}")
+    if not a.bc_std > 0:
+        raise ValueError(f"--bc-std must be > 0, got {a.bc_std}")
+    if not 0.0 <= a.bc_beta <= 1.0:
+        raise ValueError(f"--bc-beta must be in [0, 1], got {a.bc_beta}")
     if task == "navigation":
-        a.bc_steps, a.bc_epochs, a.bc_noise, a.bc_rounds = ns.bc_steps, ns.bc_epochs, ns.bc_noise, ns.bc_rounds
-        a.critic_warmup = ns.critic_warmup
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
     else:
         a.nav_policy, a.expl_max_ticks = ns.nav_policy, ns.max_ticks
@@ -605,7 +719,8 @@ def _run(task: str) -> Callable[[argparse.Namespace], int]:
 
         try:
             get_preset(ns.preset)  # ValueError naming the presets
-            meta = train(args_from_namespace(ns, task), log=lambda s: print(s, flush=True))
+            args = args_from_namespace(ns, task)
+            meta = train(args, log=lambda s: print(s, flush=True))
         except (FileNotFoundError, ValueError) as exc:  # missing AE weights, bad checkpoint, bad preset
             print(f"swarm train {task}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
             return 2

@@ -4,6 +4,8 @@
   seeded episodes) for N x d, per planner, with Fig. 10-12 style plots.
 - ``swarm eval noise``: Fig. 16 (final map accuracy over trust beta x noise sigma).
 - ``swarm eval unfamiliar``: Sec. 7.2 (handcrafted maps), per planner.
+- ``swarm eval results``: the learned policy's page (``docs/results.md``), see
+  :mod:`swarm.cmd_results`.
 
 Episode e of a cell uses run seed ``--seed + e``: the map, the spawns and the radio draws
 depend only on it, so every planner meets the same worlds.  Episodes run in parallel worker
@@ -77,6 +79,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--agents", type=int_list, default=[10])
     common(u)
     u.set_defaults(func=main_unfamiliar)
+
+    from .cmd_results import register_results
+
+    register_results(esub, common)
 
 
 def run_episode(sc_dict: dict) -> dict:

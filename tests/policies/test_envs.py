@@ -103,3 +103,39 @@ def test_exploration_macro_step_uses_classical_navigator_by_default(ae):
     assert infos[0]["navigator"] == "classical PathNavigator"
     assert env.team.tick in (50, 150) or done.all()
     assert np.isfinite(rew).all()
+
+
+def test_exploration_teacher_action_is_the_frontier_planners_waypoint(ae):
+    """``teacher=True``: each macro step's ``teacher_action`` is the action that picks the
+    NearestFrontierPlanner's waypoint for the current view (a fresh planner agrees)."""
+    from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
+
+    env = ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, max_ticks=400, teacher=True), seed=5)
+    env.reset()
+    for _ in range(2):
+        a = env.teacher_action.copy()
+        assert a.shape == (2, 2) and a.dtype == np.float32 and (np.abs(a) <= 1).all()
+        ref = NearestFrontierPlanner(FrontierParams.from_world(PRESET.world))
+        ref.reset(env.team.ids, int(env.team.seed))
+        wp = ref.choose(env.view, np.ones(2, dtype=bool))
+        np.testing.assert_allclose((a.astype(np.float64) + 1) / 2 * (PRESET.world.size - 1), wp, atol=1e-3)
+        env.step(a)
+    plain = ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, max_ticks=400), seed=5)
+    plain.reset()
+    assert plain.teacher_action is None
+
+
+def test_scaled_reward_scales_only_the_reward(ae):
+    from policies.envs import ScaledReward
+
+    cfg = NavEnvConfig(n_agents=2, world_ticks=50, target_max_px=30, teacher=True)
+    raw, scaled = NavigationVecEnv(PRESET, ae, cfg, seed=3), ScaledReward(NavigationVecEnv(PRESET, ae, cfg, seed=3), 0.01)
+    o1, o2 = raw.reset(), scaled.reset()
+    np.testing.assert_array_equal(o1, o2)
+    for _ in range(5):
+        act = scaled.teacher_action.copy()  # attributes pass through the wrapper
+        o1, r1, d1, _ = raw.step(act)
+        o2, r2, d2, _ = scaled.step(act)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(d1, d2)
+        np.testing.assert_allclose(r2, r1 * 0.01, rtol=1e-5)

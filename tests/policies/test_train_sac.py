@@ -126,3 +126,34 @@ def test_critic_warmup_leaves_the_actor_alone(tmp_path):
     T.warm_up_critic(model, 5, 16)
     assert all(torch.equal(actor0[k], v) for k, v in model.actor.state_dict().items())
     assert any(not torch.equal(critic0[k], v) for k, v in model.critic.state_dict().items())
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0])
+def test_dagger_round_executes_teacher_share_beta(tmp_path, beta):
+    """A DAgger round labels every state with the teacher and executes the teacher on a share
+    beta of robot-steps (noise 0 here): beta 0 -> the actor's actions, beta 1 -> the labels."""
+    from policies import train_sac as T
+
+    args = _args(tmp_path / "nav.zip", bc_steps=12)
+    enc, _ = T._encoder(args, PRESET)
+    env = T.make_env(args, PRESET, enc, seed=0, teacher=True)
+    model, _, _ = T.make_model(args, env, PRESET)
+    fixed = np.array([0.25, -0.5], np.float32)
+    x, y, st = T.collect_demonstrations(model, env, 12, 0.0, np.random.default_rng(0), lambda s: None,
+                                        actor=lambda o: np.tile(fixed, (len(o), 1)), beta=beta)
+    executed = model.replay_buffer.actions[:12].reshape(-1, 2)
+    assert x.shape == (24, 2066) and y.shape == (24, 2) and st["beta"] == beta
+    if beta == 0.0:
+        np.testing.assert_allclose(executed, np.tile(fixed, (24, 1)))
+    else:
+        np.testing.assert_allclose(executed, y, atol=1e-6)
+    assert not np.allclose(y, fixed)  # the labels are the teacher's, not what was executed
+
+
+def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
+    args = _args(tmp_path / "expl.zip", task="exploration", steps=2, learning_starts=1, batch_size=2, bc_steps=3,
+                 bc_rounds=2, bc_epochs=1, expl_max_ticks=100, eval_seeds=(5,))
+    meta = train(args, log=lambda s: None)
+    bc = meta["tricks"]["behaviour_cloning"]
+    assert bc["teacher"].endswith("NearestFrontierPlanner") and bc["rounds"] == 2 and bc["transitions"] == 2 * 3 * 2
+    assert len(bc["round_scores"]) == 2 and 1 <= bc["kept_round"] <= 2

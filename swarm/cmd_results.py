@@ -1,0 +1,178 @@
+"""``swarm eval results``: the learned policy's results page (``docs/results.md``).
+
+One command measures and writes everything the page shows, on the same seeds for every
+planner (episode e of a cell uses run seed ``--seed + e``):
+
+1. the navigation policy on held-out worlds beside its classical teacher (arrival and
+   collision rates, both collision rules);
+2. the paper's Tables 3 and 4 (time and summed distance to 80 %) for the learned hierarchical
+   policy beside nearest-frontier and cost-utility, with coverage-vs-time curves per N;
+3. the unfamiliar-map test (Sec. 7.2) for the three planners.
+
+The figures and per-episode logs go to ``<out without .md>/`` next to the page.  Times are
+simulated seconds; an episode that never reaches 80 % counts as the tick limit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .args import difficulty_list, int_list, positive_int
+
+
+__all__ = ["register_results", "main_results"]
+
+PLANNERS = ("learned", "frontier", "utility")
+
+
+def register_results(esub: argparse._SubParsersAction, common) -> None:
+    r = esub.add_parser("results", help="the learned policy's results page beside both classical planners")
+    r.add_argument("--agents", type=int_list, default=[5, 10])
+    r.add_argument("--difficulty", type=difficulty_list, default=[0.1, 0.2, 0.3, 0.4])
+    r.add_argument("--unfamiliar-agents", type=int_list, default=[10])
+    r.add_argument("--unfamiliar-episodes", type=positive_int, default=1)
+    r.add_argument("--nav-seeds", type=int_list, default=[90001, 90002, 90003], help="held-out navigation worlds")
+    r.add_argument("--nav-ticks", type=positive_int, default=800, help="ticks per navigation world")
+    common(r)
+    r.set_defaults(func=main_results)
+
+
+def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[str], dict]:
+    """Held-out navigation check of the shipped policy and of its teacher."""
+    from policies.controllers import load_policy, policy_paths
+    from policies.latent_codec import load_autoencoder
+    from policies.train_sac import SacArgs, evaluate_navigation
+    from sim.config import get_preset
+
+    preset = get_preset(preset_name)
+    path, _ = policy_paths(preset_name, "navigation")
+    model, meta = load_policy(path, "navigation", preset)
+    enc = load_autoencoder(preset_name)
+    tr = meta.get("args", {})
+    args = SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
+                   target_max_px=tr.get("target_max_px", 100.0), target_timeout=int(tr.get("target_timeout", 600)),
+                   difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), progress=False)
+    rows = {"learned": evaluate_navigation(lambda o: model.predict(o, deterministic=True)[0], args, preset, enc, seeds, ticks),
+            "teacher (PathNavigator)": evaluate_navigation(None, args, preset, enc, seeds, ticks)}
+    md = [f"## Navigation policy on held-out worlds\n",
+          f"`{path.name}`: {meta.get('timesteps')} SAC transitions after the warm start "
+          f"({_warm_start(meta)}); {args.n_agents} robots per world, targets "
+          f"{args.target_max_px and f'20-{args.target_max_px:.0f}' or 'anywhere'} px away, {args.target_timeout} ticks per target; "
+          f"worlds {', '.join(map(str, seeds))}, {ticks} ticks each.  A target episode ends on arrival (within 15 px), "
+          "on a collision or at the time limit; the paper's rule counts a collision when the current velocity leads "
+          "into an obstacle's collision radius (or within 2 radii of a robot) next step, the world's rule when the "
+          "world actually stopped the robot.\n",
+          "| controller | finished target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive |",
+          "|---|---|---|---|---|---|---|"]
+    for name, ev in rows.items():
+        fin = max(ev["finished"], 1)
+        mt = ev["mean_ticks_to_arrive"]
+        md.append(f"| {name} | {ev['finished']} | {ev['arrived']} ({100 * ev['arrived'] / fin:.1f} %) | "
+                  f"{ev['collided']} ({100 * ev['collided'] / fin:.1f} %) | {ev['world_collided']} "
+                  f"({100 * ev['world_collided'] / fin:.1f} %) | {ev['timeout']} | {mt:.0f} |" if mt is not None else
+                  f"| {name} | {ev['finished']} | {ev['arrived']} | {ev['collided']} | {ev['world_collided']} | {ev['timeout']} | - |")
+    md.append("")
+    return md, rows
+
+
+def _warm_start(meta: dict) -> str:
+    bc = (meta.get("tricks") or {}).get("behaviour_cloning")
+    if not bc:
+        return "none"
+    return (f"behaviour cloning of {bc['teacher'].rsplit('.', 1)[-1]}, {bc['rounds']} DAgger rounds, "
+            f"{bc['transitions']} labelled transitions, kept round {bc.get('kept_round', bc['rounds'])}")
+
+
+def _cell(table: dict, key: tuple, field: str, fmt: str) -> str:
+    v = table.get(key)
+    if v is None:
+        return "-"
+    return f"{v[field + '_mean']:{fmt}} ± {v[field + '_std']:{fmt}} ({v['reached']}/{v['episodes']})"
+
+
+def main_results(args: argparse.Namespace) -> int:
+    from sim.unfamiliar import UNFAMILIAR_KINDS
+
+    from .cli import UsageError
+    from .cmd_eval import _mean_curve, _run_all, _scenarios, aggregate
+    from .plots import plot_curves
+
+    try:
+        from policies.controllers import load_learned_controller
+
+        load_learned_controller(args.preset)  # the learned files exist and fit, before any episode runs
+    except (FileNotFoundError, ValueError, ImportError) as exc:
+        raise UsageError(f"the learned planner cannot be loaded: {str(exc).splitlines()[0]}") from None
+    page = Path(args.out)
+    art = page.with_suffix("")
+    art.mkdir(parents=True, exist_ok=True)
+    md = [f"# Results: learned hierarchical policy vs. classical planners (preset `{args.preset}`)", "",
+          f"Written by `swarm eval results --preset {args.preset} --agents {','.join(map(str, args.agents))} "
+          f"--difficulty {','.join(map(str, args.difficulty))} --episodes {args.episodes} --seed {args.seed}"
+          + (f" --max-steps {args.max_steps}" if args.max_steps else "") + f" --out {args.out}`.  "
+          "Simulated times; the same seeds (maps, spawns, radio draws) for every planner; lossless codec "
+          f"unless `--codec` says otherwise (here: {args.codec}).", ""]
+    nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks))
+    md += nav_md
+    cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
+    tables, curves = {}, {}
+    for planner in PLANNERS:
+        res = _run_all(_scenarios(args, planner, cells), args.workers, art / "grid" / planner, f"grid {planner}")
+        tables[planner] = aggregate(res, ("n_agents", "difficulty"))
+        for r in res:
+            curves.setdefault(r["scenario"]["n_agents"], {}).setdefault(planner, []).append(r["curve"])
+    dt = 0.1
+    md.append("## Table 3: average time (s) to 80 % exploration (episodes reaching 80 % in brackets)\n")
+    md.append("| N | d | " + " | ".join(PLANNERS) + " |")
+    md.append("|---|---|" + "---|" * len(PLANNERS))
+    for n in args.agents:
+        for d in args.difficulty:
+            md.append(f"| {n} | {d:.2f} | " + " | ".join(_cell(tables[p], (n, d), "time", ".1f") for p in PLANNERS) + " |")
+    md.append("\n## Table 4: average summed distance (px) to 80 %\n")
+    md.append("| N | d | " + " | ".join(PLANNERS) + " |")
+    md.append("|---|---|" + "---|" * len(PLANNERS))
+    for n in args.agents:
+        for d in args.difficulty:
+            md.append(f"| {n} | {d:.2f} | " + " | ".join(_cell(tables[p], (n, d), "distance", ".0f") for p in PLANNERS) + " |")
+    md.append("\n## T80 by N (mean over difficulties)\n")
+    md.append("| N | " + " | ".join(PLANNERS) + " | collisions per episode (learned / frontier / utility) |")
+    md.append("|---|" + "---|" * (len(PLANNERS) + 1))
+    summary = {}
+    for n in args.agents:
+        t = {p: float(np.mean([v["time_mean"] for (nn, _), v in tables[p].items() if nn == n])) for p in PLANNERS}
+        c = {p: float(np.mean([v["collisions_mean"] for (nn, _), v in tables[p].items() if nn == n])) for p in PLANNERS}
+        summary[n] = {"t80": t, "collisions": c}
+        md.append(f"| {n} | " + " | ".join(f"{t[p]:.1f}" for p in PLANNERS) + " | "
+                  + " / ".join(f"{c[p]:.1f}" for p in PLANNERS) + " |")
+        plot_curves({p: _mean_curve(curves[n][p]) for p in PLANNERS}, dt, art / f"coverage_N{n}.png",
+                    f"mean coverage, N={n} ({args.episodes} episodes x {len(args.difficulty)} difficulties)")
+        md.append("")
+    md += [f"![coverage N={n}]({art.name}/coverage_N{n}.png)" for n in args.agents]
+    md.append("")
+    ucells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS]
+    uargs = argparse.Namespace(**{**vars(args), "episodes": args.unfamiliar_episodes})
+    utables = {}
+    for planner in PLANNERS:
+        res = _run_all(_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")
+        utables[planner] = aggregate(res, ("n_agents", "unfamiliar"))
+    md.append(f"## Unfamiliar maps (Sec. 7.2): time (s) to 80 %, {args.unfamiliar_episodes} episode(s) per kind\n")
+    md.append("| N | map kind | " + " | ".join(PLANNERS) + " |")
+    md.append("|---|---|" + "---|" * len(PLANNERS))
+    for n in args.unfamiliar_agents:
+        for k in UNFAMILIAR_KINDS:
+            md.append(f"| {n} | {k} | " + " | ".join(_cell(utables[p], (n, k), "time", ".1f") for p in PLANNERS) + " |")
+    md.append("")
+    page.write_text("\n".join(md) + "\n")
+    (art / "summary.json").write_text(json.dumps({
+        "navigation": nav_rows, "t80_by_n": {str(k): v for k, v in summary.items()},
+        "grid": {p: {f"{n},{d}": v for (n, d), v in t.items()} for p, t in tables.items()},
+        "unfamiliar": {p: {f"{n},{k}": v for (n, k), v in t.items()} for p, t in utables.items()},
+    }, indent=1, default=float) + "\n")
+    print("\n".join(md))
+    print(f"-> {page} (figures and logs in {art}/)")
+    return 0
