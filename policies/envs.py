@@ -134,6 +134,10 @@ class ExplEnvConfig:
     teacher: bool = False
     """Also compute the classical NearestFrontierPlanner's waypoint each macro step, as an
     action in [-1, 1]^2 (``teacher_action``)."""
+    label_every: int = 0
+    """With ``teacher``: also label every ``label_every``-th tick inside a macro step (the
+    observation then and the teacher's action for it), collected in ``extra_labels``; 0: off.
+    A macro step costs 50 ticks, so this gives behaviour cloning several labels per step."""
 
 
 def _new_grid(preset: Preset, rng: np.random.Generator, difficulty: tuple[float, float]) -> np.ndarray:
@@ -330,6 +334,8 @@ class ExplorationVecEnv(_TeamVecEnv):
         self.max_ticks = int(cfg.max_ticks or preset.episode.max_steps)
         self.teacher = NearestFrontierPlanner(FrontierParams.from_world(preset.world)) if cfg.teacher else None
         self.teacher_action: np.ndarray | None = None
+        self.extra_labels: list[tuple[np.ndarray, np.ndarray]] = []
+        """(obs (n, D), teacher action (n, 2)) pairs from inside macro steps (``label_every``)."""
 
     def _teach(self) -> None:
         """The teacher's waypoint for the current view, as the action that picks it."""
@@ -366,13 +372,17 @@ class ExplorationVecEnv(_TeamVecEnv):
         self_prev = self._self_fraction()
         new = np.ones(n, dtype=bool)
         ep = self.preset.episode
-        for _ in range(ep.macro_step):
+        every = int(self.cfg.label_every) if self.teacher is not None else 0
+        for k in range(ep.macro_step):
             accel, _stuck = self.navigator.accelerate(self.view, self.waypoints, new)
             new[:] = False
             self.ticker.end(accel, self.waypoints)
             self.view = self.ticker.begin()
             if self.team.coverage >= ep.stop_coverage or self.team.tick >= self.max_ticks:
                 break
+            if every and (k + 1) % every == 0 and k + 1 < ep.macro_step:
+                self._teach()
+                self.extra_labels.append((self.builder.exploration(self.view), self.teacher_action.copy()))
         f_exp = self.team.coverage
         terminated = f_exp >= ep.stop_coverage
         done = terminated or self.team.tick >= self.max_ticks

@@ -77,6 +77,9 @@ class SacArgs:
     learning_starts: int = 2000
     """Transitions before the first update (ignored when demonstrations fill the buffer)."""
     ent_coef: str = "auto_0.1"
+    probe_side: int = 0
+    """Navigation with relative features: side (cells, odd) of the crop probe fitted on round 1
+    of the warm start (see :mod:`policies.features`); 0: no probe."""
     reward_scale: float = 1.0
     """Factor on the rewards the learner sees (replay buffer); evaluations report the paper's
     unscaled returns.  The +1500 arrival term puts Q-values in the thousands otherwise."""
@@ -112,6 +115,8 @@ class SacArgs:
     eval_seeds: tuple[int, ...] = NAV_EVAL_SEEDS
     expl_max_ticks: int | None = None
     """Tick limit of an exploration episode (None: the preset's 9000)."""
+    label_every: int = 0
+    """Exploration DAgger: extra teacher labels every this many ticks inside a macro step (0: off)."""
     nav_policy: str | None = None
     """Exploration only: frozen navigation weights (.zip); None -> classical PathNavigator."""
     autoencoder: str = "preset"
@@ -180,7 +185,8 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
             from .controllers import LearnedNavigator
 
             nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder)
-        cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty), teacher=teacher)
+        cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty), teacher=teacher,
+                            label_every=args.label_every if teacher else 0)
         return ExplorationVecEnv(preset, encoder, cfg, seed=seed, navigator=nav)
     raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
 
@@ -198,7 +204,8 @@ def make_model(args: SacArgs, env, preset):
         policy_kwargs.update(features_extractor_class=RelativeFeatures, features_extractor_kwargs=dict(
             task=args.task, latent_dim=obs_dim - (6 if args.task == "navigation" else 4) - 4 * preset.mind.max_neighbours,
             max_neighbours=preset.mind.max_neighbours, map_side=float(preset.world.size),
-            neighbour_scale=float(preset.world.sensing_radius)))
+            neighbour_scale=float(preset.world.sensing_radius),
+            probe_side=int(args.probe_side) if args.task == "navigation" else 0))
     demos = args.bc_steps * env.num_envs
     buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
     model = SAC(
@@ -219,7 +226,8 @@ def _next_obs(next_obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.
 
 
 def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.Generator, log: Callable[[str], None],
-                           actor: Callable[[np.ndarray], np.ndarray] | None = None, beta: float = 1.0):
+                           actor: Callable[[np.ndarray], np.ndarray] | None = None, beta: float = 1.0,
+                           crops: list | None = None):
     """Run ``steps`` VecEnv steps and label every visited state with the teacher's action.
 
     Round 1 (``actor`` None) executes the teacher; a DAgger round executes, per robot and
@@ -236,10 +244,17 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
             student = actor(obs)
             base = np.where((rng.random(len(label)) < beta)[:, None], label, student)
         act = np.clip(base + rng.normal(0.0, noise, label.shape), -1.0, 1.0).astype(np.float32)
+        if crops is not None:
+            crops.append(env.builder.crops(env.view))
         nxt, rew, dones, infos = env.step(act)
         model.replay_buffer.add(obs, _next_obs(nxt, dones, infos), act, rew, dones, infos)
         xs.append(obs.astype(np.float32))
         ys.append(label)
+        for xo, yl in getattr(env, "extra_labels", None) or ():
+            xs.append(xo.astype(np.float32))
+            ys.append(yl)
+        if getattr(env, "extra_labels", None):
+            env.extra_labels.clear()
         arrived += sum(bool(infos[i].get("arrived")) for i in np.flatnonzero(dones))
         collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
         obs = nxt
@@ -338,7 +353,11 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
         actor = None if r == 0 else (lambda o: model.predict(o, deterministic=True)[0])
         beta = 1.0 if r == 0 else float(args.bc_beta) ** r
         noise = args.bc_noise if r == 0 else args.bc_noise / 4.0
-        x, y, st = collect_demonstrations(model, env, args.bc_steps, noise, rng, log, actor=actor, beta=beta)
+        want_crops = r == 0 and args.task == "navigation" and int(args.probe_side) > 0
+        crops: list | None = [] if want_crops else None
+        x, y, st = collect_demonstrations(model, env, args.bc_steps, noise, rng, log, actor=actor, beta=beta, crops=crops)
+        if want_crops:
+            _install_probe(model, x, np.concatenate(crops), int(args.probe_side), log)
         xs.append(x)
         ys.append(y)
         losses += behaviour_clone(model, np.concatenate(xs), np.concatenate(ys), args.bc_epochs, args.batch_size,
@@ -361,9 +380,25 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
     teacher = ("agents.planning.navigation.PathNavigator" if args.task == "navigation"
                else "agents.planning.frontier.NearestFrontierPlanner")
     return {"teacher": teacher, "env_steps_per_round": args.bc_steps, "rounds": rounds, "dagger": rounds > 1,
-            "beta": args.bc_beta, "transitions": int(sum(len(x) for x in xs)), "noise": args.bc_noise,
+            "beta": args.bc_beta, "labelled_states": int(sum(len(x) for x in xs)), "noise": args.bc_noise,
             "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats, "round_scores": scores,
             "kept_round": best[1] + 1, "critic_warmup_updates": int(args.critic_warmup)}
+
+
+def _install_probe(model, obs: np.ndarray, crops: np.ndarray, side: int, log: Callable[[str], None]) -> None:
+    """Fit the crop probe on (latent, crop) pairs and put it into every features extractor."""
+    from .features import fit_crop_probe, pool_crops
+
+    fe = model.actor.features_extractor
+    d = fe.d
+    cut = int(0.9 * len(obs))
+    w = fit_crop_probe(obs[:cut, :d], crops[:cut], side)
+    pred = np.clip(np.c_[obs[cut:, :d], np.ones(len(obs) - cut)] @ w, 0, 1) > 0.5
+    true = pool_crops(crops[cut:], side).reshape(len(pred), -1) > 0.5
+    iou = float((pred & true).sum() / max(1, (pred | true).sum()))
+    for ext in (model.actor.features_extractor, model.critic.features_extractor, model.critic_target.features_extractor):
+        ext.set_probe(w)
+    log(f"crop probe {side}x{side} fitted on {cut} crops: held-out accuracy {float((pred == true).mean()):.3f}, IoU {iou:.3f}")
 
 
 def _bar(total: int, desc: str, enabled: bool):
@@ -669,6 +704,7 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
     p.add_argument("--learning-rate", type=float, default=d.learning_rate)
     p.add_argument("--ent-coef", default=d.ent_coef, help="SAC entropy coefficient: a number, auto or auto_<initial>")
+    p.add_argument("--probe-side", type=int, default=d.probe_side, help="navigation: crop probe side in cells (odd; 0 = off)")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
     p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
     p.add_argument("--features", choices=("flat", "relative"), default=None,
@@ -684,6 +720,7 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     else:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
         p.add_argument("--max-ticks", type=int, default=None, help="tick limit per exploration episode")
+        p.add_argument("--label-every", type=int, default=0, help="DAgger: extra teacher labels every K ticks of a macro step")
 
 
 def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
@@ -698,6 +735,9 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     a.bc_steps, a.bc_epochs, a.bc_noise, a.bc_rounds = ns.bc_steps, ns.bc_epochs, ns.bc_noise, ns.bc_rounds
     a.bc_beta, a.critic_warmup, a.features, a.threads = ns.bc_beta, ns.critic_warmup, ns.features, max(1, ns.threads)
     a.learning_rate, a.ent_coef, a.reward_scale, a.bc_std = ns.learning_rate, ns.ent_coef, ns.reward_scale, ns.bc_std
+    a.probe_side = ns.probe_side
+    if a.probe_side and (a.probe_side < 3 or a.probe_side % 2 == 0):
+        raise ValueError(f"--probe-side must be 0 or an odd number >= 3, got {a.probe_side}")
     if not (a.reward_scale > 0 and math.isfinite(a.reward_scale)):
         raise ValueError(f"--reward-scale must be a finite number > 0, got {a.reward_scale}")
     if not a.bc_std > 0:
@@ -707,7 +747,7 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     if task == "navigation":
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
     else:
-        a.nav_policy, a.expl_max_ticks = ns.nav_policy, ns.max_ticks
+        a.nav_policy, a.expl_max_ticks, a.label_every = ns.nav_policy, ns.max_ticks, max(0, ns.label_every)
     return a
 
 

@@ -38,6 +38,7 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
     r.add_argument("--unfamiliar-episodes", type=positive_int, default=1)
     r.add_argument("--nav-seeds", type=int_list, default=[90001, 90002, 90003], help="held-out navigation worlds")
     r.add_argument("--nav-ticks", type=positive_int, default=800, help="ticks per navigation world")
+    r.add_argument("--notes", default=None, help="a markdown file appended to the page (the reading of the numbers)")
     common(r)
     r.set_defaults(func=main_results)
 
@@ -80,12 +81,30 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[s
     return md, rows
 
 
+def _training_section(preset_name: str) -> list[str]:
+    """How each shipped policy was trained, from the metadata beside its weights."""
+    from policies.controllers import policy_paths
+
+    md = ["## How the shipped policies were trained\n", "| policy | transitions (SAC) | warm start | reward scale | lr | network | wall time | kept evaluation |",
+          "|---|---|---|---|---|---|---|---|"]
+    for task in ("navigation", "exploration"):
+        _, meta_path = policy_paths(preset_name, task)
+        meta = json.loads(meta_path.read_text())
+        a = meta.get("args", {})
+        best = (meta.get("best") or {})
+        md.append(f"| {task} | {meta.get('timesteps')} | {_warm_start(meta)} | {a.get('reward_scale', 1.0)} | "
+                  f"{a.get('learning_rate')} | {a.get('features') or 'default'} features, {meta.get('net_arch')} LeakyReLU | "
+                  f"{meta.get('wall_s', 0) / 60:.0f} min | at {best.get('timesteps', '-')} transitions |")
+    md.append("")
+    return md
+
+
 def _warm_start(meta: dict) -> str:
     bc = (meta.get("tricks") or {}).get("behaviour_cloning")
     if not bc:
         return "none"
     return (f"behaviour cloning of {bc['teacher'].rsplit('.', 1)[-1]}, {bc['rounds']} DAgger rounds, "
-            f"{bc['transitions']} labelled transitions, kept round {bc.get('kept_round', bc['rounds'])}")
+            f"{bc.get('labelled_states', bc.get('transitions'))} labelled states, kept round {bc.get('kept_round', bc['rounds'])}")
 
 
 def _cell(table: dict, key: tuple, field: str, fmt: str) -> str:
@@ -117,6 +136,9 @@ def main_results(args: argparse.Namespace) -> int:
           + (f" --max-steps {args.max_steps}" if args.max_steps else "") + f" --out {args.out}`.  "
           "Simulated times; the same seeds (maps, spawns, radio draws) for every planner; lossless codec "
           f"unless `--codec` says otherwise (here: {args.codec}).", ""]
+    if args.notes and not Path(args.notes).is_file():
+        raise UsageError(f"--notes {args.notes}: no such file")
+    md += _training_section(args.preset)
     nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks))
     md += nav_md
     cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
@@ -167,6 +189,8 @@ def main_results(args: argparse.Namespace) -> int:
         for k in UNFAMILIAR_KINDS:
             md.append(f"| {n} | {k} | " + " | ".join(_cell(utables[p], (n, k), "time", ".1f") for p in PLANNERS) + " |")
     md.append("")
+    if args.notes:
+        md += [Path(args.notes).read_text().rstrip(), ""]
     page.write_text("\n".join(md) + "\n")
     (art / "summary.json").write_text(json.dumps({
         "navigation": nav_rows, "t80_by_n": {str(k): v for k, v in summary.items()},

@@ -139,3 +139,17 @@ def test_scaled_reward_scales_only_the_reward(ae):
         np.testing.assert_array_equal(o1, o2)
         np.testing.assert_array_equal(d1, d2)
         np.testing.assert_allclose(r2, r1 * 0.01, rtol=1e-5)
+
+
+def test_exploration_dense_labels_inside_a_macro_step(ae):
+    """``label_every=10``: a 50-tick macro step also yields the observations and teacher labels
+    of ticks 10, 20, 30, 40 (the step's own observation is labelled by ``teacher_action``)."""
+    short_sight = PRESET.with_overrides(world={"sensing_radius": 4.0})  # 80 % of 64 x 64 takes longer than a macro step
+    env = ExplorationVecEnv(short_sight, ae, ExplEnvConfig(n_agents=2, max_ticks=400, teacher=True, label_every=10), seed=5)
+    env.reset()
+    env.step(env.teacher_action.copy())
+    assert env.team.tick == 50
+    assert len(env.extra_labels) == 4
+    for obs, lab in env.extra_labels:
+        assert obs.shape == (2, 2064) and lab.shape == (2, 2) and (np.abs(lab) <= 1).all()
+    assert not np.array_equal(env.extra_labels[0][0], env.extra_labels[-1][0])  # the robots moved between labels

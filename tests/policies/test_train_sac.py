@@ -155,5 +155,5 @@ def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
                  bc_rounds=2, bc_epochs=1, expl_max_ticks=100, eval_seeds=(5,))
     meta = train(args, log=lambda s: None)
     bc = meta["tricks"]["behaviour_cloning"]
-    assert bc["teacher"].endswith("NearestFrontierPlanner") and bc["rounds"] == 2 and bc["transitions"] == 2 * 3 * 2
+    assert bc["teacher"].endswith("NearestFrontierPlanner") and bc["rounds"] == 2 and bc["labelled_states"] == 2 * 3 * 2
     assert len(bc["round_scores"]) == 2 and 1 <= bc["kept_round"] <= 2
