@@ -27,7 +27,7 @@ from sim.config import Preset, get_preset
 from .envs import scale_action
 from .observations import ObservationBuilder
 
-__all__ = ["LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy", "WEIGHTS_DIR"]
+__all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy", "WEIGHTS_DIR"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 _TASK_FILE = {"navigation": "nav", "exploration": "expl"}
@@ -77,6 +77,33 @@ def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2
     return model, meta
 
 
+def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
+    """Deterministic actions (n, 2) of an SB3 SAC ``model``, one robot (row) at a time.
+
+    A matrix product of n rows does not round like n products of one row (the BLAS kernels
+    differ with the batch size, in the last bit), so a robot's action would depend on how
+    many robots share its process.  Row by row it does not, which keeps the embedded runtime
+    (all robots in one batch) bit-for-bit equal to the distributed one (one robot per
+    process).  The same holds for torch's thread count (the embedded process uses the cores,
+    a robot process one thread), so the rows run on one thread.  The encoder before it is
+    batch- and thread-invariant as it is (tested)."""
+    import torch
+
+    obs = np.asarray(obs, dtype=np.float32)
+    out = np.empty((len(obs), 2), dtype=np.float32)
+    threads = torch.get_num_threads()
+    try:
+        if threads != 1:
+            torch.set_num_threads(1)
+        with torch.no_grad():
+            for i in range(len(obs)):
+                out[i] = model.actor(torch.as_tensor(obs[i:i + 1]), deterministic=True)[0].numpy()
+    finally:
+        if threads != 1:
+            torch.set_num_threads(threads)
+    return np.clip(out, -1.0, 1.0)
+
+
 class LearnedNavigator:
     """The navigation SAC actor as a :class:`agents.types.Navigator`.
 
@@ -101,7 +128,7 @@ class LearnedNavigator:
 
     def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = self.builder.navigation(view, targets)
-        action = self.model.predict(obs, deterministic=True)[0]
+        action = rowwise_actions(self.model, obs)
         stuck = np.zeros(view.n, dtype=bool)
         for i, rid in enumerate(view.ids.tolist()):
             if new_target[i] or rid not in self._since:
@@ -128,7 +155,7 @@ class LearnedPlanner:
     def choose(self, view: MindView, which: np.ndarray) -> np.ndarray:
         h, w = view.shape
         obs = self.builder.exploration(view)
-        a = np.clip(self.model.predict(obs, deterministic=True)[0], -1.0, 1.0)
+        a = rowwise_actions(self.model, obs)
         return (a + 1.0) / 2.0 * np.array([w - 1.0, h - 1.0])
 
 

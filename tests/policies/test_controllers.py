@@ -1,0 +1,72 @@
+"""Learned controllers: batch-invariant actions, the shipped small-preset files load and fit."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from policies.controllers import WEIGHTS_DIR, load_learned_controller, load_policy, policy_paths, rowwise_actions
+from sim.config import get_preset
+
+torch.set_num_threads(1)
+SMALL = get_preset("small")
+
+
+@pytest.fixture(scope="module")
+def nav_model():
+    model, meta = load_policy(policy_paths("small", "navigation")[0], "navigation", SMALL)
+    return model, meta
+
+
+def test_actions_do_not_depend_on_the_batch(nav_model):
+    """A robot's action is the same alone (distributed: one robot per process) or in a batch
+    (embedded: all robots at once); SB3's batched predict is not (last-bit BLAS differences)."""
+    model, _ = nav_model
+    obs = np.random.default_rng(0).uniform(-1, 1, (7, 2066)).astype(np.float32)
+    batch = rowwise_actions(model, obs)
+    alone = np.concatenate([rowwise_actions(model, obs[i:i + 1]) for i in range(7)])
+    np.testing.assert_array_equal(batch, alone)
+    np.testing.assert_allclose(batch, model.predict(obs, deterministic=True)[0], atol=1e-5)
+    assert batch.dtype == np.float32 and (np.abs(batch) <= 1).all()
+
+
+def test_encoder_is_batch_invariant():
+    from policies.latent_codec import load_autoencoder
+
+    enc = load_autoencoder("small")
+    maps = (np.random.default_rng(1).random((4, 256, 256)) > 0.8).astype(np.float32)
+    np.testing.assert_array_equal(enc.encode(maps), np.concatenate([enc.encode(maps[i:i + 1]) for i in range(4)]))
+
+
+def test_shipped_small_policies_fit_the_preset(nav_model):
+    _, meta = nav_model
+    assert meta["obs_dim"] == 2066 and meta["preset"] == "small" and meta["latent_dim"] == 2048
+    expl = json.loads(policy_paths("small", "exploration")[1].read_text())
+    assert expl["obs_dim"] == 2064 and expl["task"] == "exploration"
+    for m in (meta, expl):  # trained on the shipped encoder, not a random one
+        assert m["autoencoder"] == "policies/weights/ae_small.pt"
+    ctrl = load_learned_controller("small")
+    assert ctrl.macro_step == SMALL.episode.macro_step
+    assert policy_paths("small", "navigation")[0].parent == WEIGHTS_DIR
+
+
+def test_actions_and_latents_do_not_depend_on_torch_threads(nav_model):
+    """The embedded runtime runs torch on the cores, a robot process on one thread."""
+    from policies.latent_codec import load_autoencoder
+
+    model, _ = nav_model
+    enc = load_autoencoder("small")
+    obs = np.random.default_rng(2).uniform(-1, 1, (5, 2066)).astype(np.float32)
+    maps = (np.random.default_rng(3).random((5, 256, 256)) > 0.8).astype(np.float32)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        a1, z1 = rowwise_actions(model, obs), enc.encode(maps)
+        torch.set_num_threads(2)
+        a2, z2 = rowwise_actions(model, obs), enc.encode(maps)
+        assert torch.get_num_threads() == 2  # restored after the one-thread rows
+    finally:
+        torch.set_num_threads(before)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(z1, z2)
