@@ -60,7 +60,7 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[s
                    difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), progress=False)
     rows = {"learned": evaluate_navigation(lambda o: model.predict(o, deterministic=True)[0], args, preset, enc, seeds, ticks),
             "teacher (PathNavigator)": evaluate_navigation(None, args, preset, enc, seeds, ticks)}
-    md = [f"## Navigation policy on held-out worlds\n",
+    md = ["## Navigation policy on held-out worlds\n",
           f"`{path.name}`: {meta.get('timesteps')} SAC transitions after the warm start "
           f"({_warm_start(meta)}); {args.n_agents} robots per world, targets "
           f"{args.target_max_px and f'20-{args.target_max_px:.0f}' or 'anywhere'} px away, {args.target_timeout} ticks per target; "
@@ -114,6 +114,17 @@ def _cell(table: dict, key: tuple, field: str, fmt: str) -> str:
     return f"{v[field + '_mean']:{fmt}} ± {v[field + '_std']:{fmt}} ({v['reached']}/{v['episodes']})"
 
 
+def _side_by_side(title: str, key_names: tuple[str, str], keys: list[tuple], tables: dict, field: str, fmt: str) -> list[str]:
+    """A markdown table: one row per cell key, one column per planner."""
+    md = [f"## {title}\n", f"| {key_names[0]} | {key_names[1]} | " + " | ".join(PLANNERS) + " |",
+          "|---|---|" + "---|" * len(PLANNERS)]
+    for a, b in keys:
+        label = f"{b:.2f}" if isinstance(b, float) else str(b)
+        md.append(f"| {a} | {label} | " + " | ".join(_cell(tables[p], (a, b), field, fmt) for p in PLANNERS) + " |")
+    md.append("")
+    return md
+
+
 def main_results(args: argparse.Namespace) -> int:
     from sim.unfamiliar import UNFAMILIAR_KINDS
 
@@ -149,18 +160,10 @@ def main_results(args: argparse.Namespace) -> int:
         for r in res:
             curves.setdefault(r["scenario"]["n_agents"], {}).setdefault(planner, []).append(r["curve"])
     dt = 0.1
-    md.append("## Table 3: average time (s) to 80 % exploration (episodes reaching 80 % in brackets)\n")
-    md.append("| N | d | " + " | ".join(PLANNERS) + " |")
-    md.append("|---|---|" + "---|" * len(PLANNERS))
-    for n in args.agents:
-        for d in args.difficulty:
-            md.append(f"| {n} | {d:.2f} | " + " | ".join(_cell(tables[p], (n, d), "time", ".1f") for p in PLANNERS) + " |")
-    md.append("\n## Table 4: average summed distance (px) to 80 %\n")
-    md.append("| N | d | " + " | ".join(PLANNERS) + " |")
-    md.append("|---|---|" + "---|" * len(PLANNERS))
-    for n in args.agents:
-        for d in args.difficulty:
-            md.append(f"| {n} | {d:.2f} | " + " | ".join(_cell(tables[p], (n, d), "distance", ".0f") for p in PLANNERS) + " |")
+    cells_nd = [(n, d) for n in args.agents for d in args.difficulty]
+    md += _side_by_side("Table 3: average time (s) to 80 % exploration (episodes reaching 80 % in brackets)",
+                        ("N", "d"), cells_nd, tables, "time", ".1f")
+    md += _side_by_side("Table 4: average summed distance (px) to 80 %", ("N", "d"), cells_nd, tables, "distance", ".0f")
     md.append("\n## T80 by N (mean over difficulties)\n")
     md.append("| N | " + " | ".join(PLANNERS) + " | collisions per episode (learned / frontier / utility) |")
     md.append("|---|" + "---|" * (len(PLANNERS) + 1))
@@ -182,12 +185,9 @@ def main_results(args: argparse.Namespace) -> int:
     for planner in PLANNERS:
         res = _run_all(_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")
         utables[planner] = aggregate(res, ("n_agents", "unfamiliar"))
-    md.append(f"## Unfamiliar maps (Sec. 7.2): time (s) to 80 %, {args.unfamiliar_episodes} episode(s) per kind\n")
-    md.append("| N | map kind | " + " | ".join(PLANNERS) + " |")
-    md.append("|---|---|" + "---|" * len(PLANNERS))
-    for n in args.unfamiliar_agents:
-        for k in UNFAMILIAR_KINDS:
-            md.append(f"| {n} | {k} | " + " | ".join(_cell(utables[p], (n, k), "time", ".1f") for p in PLANNERS) + " |")
+    md += _side_by_side(f"Unfamiliar maps (Sec. 7.2): time (s) to 80 %, {args.unfamiliar_episodes} episode(s) per kind",
+                        ("N", "map kind"), [(n, k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS],
+                        utables, "time", ".1f")
     md.append("")
     if args.notes:
         md += [Path(args.notes).read_text().rstrip(), ""]
