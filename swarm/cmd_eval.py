@@ -18,6 +18,7 @@ import argparse
 import csv
 import functools
 import json
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -107,7 +108,8 @@ def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str, epis
             it = map(episode, (s.to_dict() for s in scenarios))
             pool = None
         else:
-            pool = ProcessPoolExecutor(max_workers=workers)
+            # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
             it = pool.map(episode, [s.to_dict() for s in scenarios])
         try:
             for r in it:
