@@ -20,6 +20,7 @@ import functools
 import json
 import multiprocessing
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -97,6 +98,26 @@ def run_episode(sc_dict: dict) -> dict:
     return metrics
 
 
+def _one_thread() -> None:
+    """Worker initializer: one torch thread per worker, so ``workers`` processes share the
+    cores instead of oversubscribing them (the learned planner runs torch every tick); and on
+    Linux the worker is killed when the parent dies (a SIGTERM to ``swarm eval`` would leave
+    spawned workers running otherwise)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+    try:
+        import torch
+    except ImportError:  # the classical planners do not need it
+        return
+    torch.set_num_threads(1)
+
+
 def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str, episode=None) -> list[dict]:
     """Run every scenario with ``episode`` (default :func:`run_episode`; a picklable function of
     the scenario dict), in ``workers`` processes; logs each result to ``out/episodes.jsonl``."""
@@ -109,7 +130,8 @@ def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str, epis
             pool = None
         else:
             # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_one_thread)
             it = pool.map(episode, [s.to_dict() for s in scenarios])
         try:
             for r in it:

@@ -29,3 +29,55 @@ def test_workers_do_not_hang_after_torch_ran_in_the_parent(tmp_path):
     results = _run_all(scs, 2, tmp_path, "check", episode=torch_episode)
     assert [r["seed"] for r in results] == [0, 1, 2]
     assert (tmp_path / "episodes.jsonl").read_text().count("\n") == 3
+
+
+def slow_episode(sc: dict) -> dict:
+    """Writes the worker's pid, then takes far longer than the test waits."""
+    import os
+    import time
+    from pathlib import Path
+
+    (Path(sc["tag"]) / f"{os.getpid()}.pid").write_text("")
+    time.sleep(300)
+    return dict(sc)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux")
+def test_workers_die_with_a_killed_parent(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = "\n".join([
+        "import sys",
+        "from pathlib import Path",
+        "from swarm.cmd_eval import _run_all",
+        "from tests.swarm.test_cmd_eval import slow_episode",
+        "class S:",
+        "    def __init__(self, i): self.i = i",
+        "    def to_dict(self): return {'tag': sys.argv[1], 'seed': self.i}",
+        "_run_all([S(0), S(1)], 2, Path(sys.argv[1]), 'x', episode=slow_episode)",
+    ])
+    parent = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], cwd=os.getcwd())
+    deadline = time.time() + 60
+    while len(list(tmp_path.glob("*.pid"))) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    pids = [int(p.stem) for p in tmp_path.glob("*.pid")]
+    assert len(pids) == 2, "workers did not start"
+    parent.send_signal(signal.SIGTERM)
+    parent.wait(timeout=30)
+    deadline = time.time() + 20
+    while any(_alive(p) for p in pids) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(p) for p in pids), "workers outlived their parent"
