@@ -93,7 +93,9 @@ def _training_section(preset_name: str) -> list[str]:
         a = meta.get("args", {})
         best = (meta.get("best") or {})
         md.append(f"| {task} | {meta.get('timesteps')} | {_warm_start(meta)} | {a.get('reward_scale', 1.0)} | "
-                  f"{a.get('learning_rate')} | {a.get('features') or 'default'} features, {meta.get('net_arch')} LeakyReLU | "
+                  f"{a.get('learning_rate')} | {a.get('features') or 'default'} features"
+                  + (f" + {a['probe_side']}x{a['probe_side']} crop probe" if a.get("probe_side") else "")
+                  + f", {meta.get('net_arch')} LeakyReLU | "
                   f"{meta.get('wall_s', 0) / 60:.0f} min | at {best.get('timesteps', '-')} transitions |")
     md.append("")
     return md
@@ -176,7 +178,7 @@ def main_results(args: argparse.Namespace) -> int:
                   + " / ".join(f"{c[p]:.1f}" for p in PLANNERS) + " |")
         plot_curves({p: _mean_curve(curves[n][p]) for p in PLANNERS}, dt, art / f"coverage_N{n}.png",
                     f"mean coverage, N={n} ({args.episodes} episodes x {len(args.difficulty)} difficulties)")
-        md.append("")
+    md.append("")
     md += [f"![coverage N={n}]({art.name}/coverage_N{n}.png)" for n in args.agents]
     md.append("")
     ucells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS]
