@@ -96,9 +96,9 @@ class SacArgs:
     later rounds execute the cloned actor and label its states with the teacher (DAgger),
     retraining on everything collected so far."""
     bc_beta: float = 0.5
+    """DAgger: round r executes the teacher in a share ``bc_beta ** (r - 1)`` of robot-steps."""
     bc_std: float = 0.2
     """Std (before the tanh) the cloned Gaussian policy is pulled toward (see behaviour_clone)."""
-    """DAgger: round r executes the teacher in a share ``bc_beta ** (r - 1)`` of robot-steps."""
     difficulty: tuple[float, float] = (0.1, 0.4)
     """Map difficulty range of the training / evaluation worlds (paper Table 1)."""
     critic_warmup: int = 0
@@ -250,11 +250,11 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
         model.replay_buffer.add(obs, _next_obs(nxt, dones, infos), act, rew, dones, infos)
         xs.append(obs.astype(np.float32))
         ys.append(label)
-        for xo, yl in getattr(env, "extra_labels", None) or ():
-            xs.append(xo.astype(np.float32))
-            ys.append(yl)
-        if getattr(env, "extra_labels", None):
-            env.extra_labels.clear()
+        extra = getattr(env, "extra_labels", None)  # exploration: labels from inside the macro step
+        if extra:
+            xs += [xo.astype(np.float32) for xo, _ in extra]
+            ys += [yl for _, yl in extra]
+            extra.clear()
         arrived += sum(bool(infos[i].get("arrived")) for i in np.flatnonzero(dones))
         collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
         obs = nxt
@@ -305,8 +305,6 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     time, so the SAC rollouts that follow start from a policy that acts like the clone plus
     modest noise rather than from a near-uniform one (SB3 initialises log std at 0, i.e. std 1
     before the tanh)."""
-    import math
-
     import torch
 
     actor = model.actor

@@ -157,3 +157,16 @@ def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
     bc = meta["tricks"]["behaviour_cloning"]
     assert bc["teacher"].endswith("NearestFrontierPlanner") and bc["rounds"] == 2 and bc["labelled_states"] == 2 * 3 * 2
     assert len(bc["round_scores"]) == 2 and 1 <= bc["kept_round"] <= 2
+
+
+@pytest.mark.parametrize("flag,value,words", [("--probe-side", "4", "--probe-side must be 0 or an odd number"),
+                                              ("--bc-beta", "1.5", "--bc-beta must be in [0, 1]"),
+                                              ("--reward-scale", "0", "--reward-scale must be a finite number > 0")])
+def test_bad_training_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
+    from swarm.cli import main
+
+    out = tmp_path / "nav.zip"
+    rc = main(["train", "navigation", "--preset", "small", flag, value, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and words in err and len(err.splitlines()) == 1
+    assert not out.exists() and not (tmp_path / "nav.ckpt").exists()
