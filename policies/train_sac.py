@@ -707,7 +707,10 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
     p.add_argument("--features", choices=("flat", "relative"), default=None,
                    help="network input layer (default: flat = the paper's MLP for paper, relative for small)")
-    p.add_argument("--bc-steps", type=int, default=0, help="teacher VecEnv steps per round of the behaviour-cloning warm start")
+    p.add_argument("--bc-steps", type=int, default=0,
+                   help="teacher VecEnv steps per round of the behaviour-cloning warm start (0: SAC from scratch; "
+                        "the shipped small weights used 1000 x 5 rounds for navigation, 80 x 10 for exploration, "
+                        "see policies/weights/*.json)")
     p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
     p.add_argument("--bc-noise", type=float, default=d.bc_noise if task == "navigation" else 0.1)
     p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
