@@ -388,3 +388,20 @@ def connector_config(settings, keys_dir: PathLike, role: str, robot: Optional[in
     cfg = build_config(settings)
     cfg.insert_json5("scouting/gossip/enabled", "false")
     return apply_connector(cfg, keys_dir, role, robot)
+
+
+def outside_connector(settings, keys_dir: Optional[PathLike], role: str, missing_keys: str):
+    """:func:`connector_config` for a CLI tool joining a ``--secure`` run as ``role``, with the
+    user's mistakes as one-line :class:`swarm.cli.UsageError`\ s: no key directory
+    (``missing_keys`` says how to give one), client mode, or no readable credential."""
+    from .cli import UsageError
+    from .keystore import KeyStoreError
+
+    if keys_dir is None:
+        raise UsageError(missing_keys)
+    if settings.mode == "client":
+        raise UsageError("--secure works in peer mode only")
+    try:
+        return connector_config(settings, keys_dir, role)
+    except (KeyStoreError, OSError, ValueError) as exc:
+        raise UsageError(f"--secure: no {role} credential: {exc}") from None

@@ -168,9 +168,6 @@ async def send_fault(session, keys, cmd, timeout: float = 10.0) -> Optional[dict
 
 def _secured(args: argparse.Namespace, settings):
     """``settings``, or for a secure run a zenoh config with the ``launcher`` credential."""
-    from .cli import UsageError
-    from .keystore import KeyStoreError
-
     ep = {}
     if args.run_dir:
         try:
@@ -180,16 +177,10 @@ def _secured(args: argparse.Namespace, settings):
     if not (args.secure or ep.get("secure")):
         return settings
     keys_dir = args.keys or (Path(args.run_dir) / "keys" if args.run_dir else None)
-    if keys_dir is None:
-        raise UsageError("--secure with --run-id needs --keys DIR (the run's key directory)")
-    if settings.mode == "client":
-        raise UsageError("--secure works in peer mode only")
-    from .acl import connector_config
+    from .acl import outside_connector
 
-    try:
-        return connector_config(settings, keys_dir, "launcher")
-    except (KeyStoreError, OSError, ValueError) as exc:
-        raise UsageError(f"--secure: no launcher credential: {exc}") from None
+    return outside_connector(settings, keys_dir, "launcher",
+                             "--secure with --run-id needs --keys DIR (the run's key directory)")
 
 
 def main(args: argparse.Namespace) -> int:

@@ -135,18 +135,10 @@ def config_from_args(args: argparse.Namespace):
 
 def _secured(transport, keys_dir):
     """A zenoh config with the ``telemetry`` credential (read-only in the run's ACL)."""
-    from .acl import connector_config
-    from .cli import UsageError
-    from .keystore import KeyStoreError
+    from .acl import outside_connector
 
-    if keys_dir is None:
-        raise UsageError("--secure needs --keys DIR (the run's key directory) or --endpoints")
-    if transport.mode == "client":
-        raise UsageError("--secure works in peer mode only")
-    try:
-        return connector_config(transport, keys_dir, "telemetry")
-    except (KeyStoreError, OSError) as exc:
-        raise UsageError(f"--secure: no telemetry credential: {exc}") from None
+    return outside_connector(transport, keys_dir, "telemetry",
+                             "--secure needs --keys DIR (the run's key directory) or --endpoints")
 
 
 def main(args: argparse.Namespace) -> int:
