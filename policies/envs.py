@@ -222,7 +222,7 @@ class NavigationVecEnv(_TeamVecEnv):
         self.difficulty = cfg.difficulty
         super().__init__(preset, encoder, cfg.n_agents, seed, codec,
                          nav_bounds(int(encoder.latent_dim), preset.mind.max_neighbours))
-        self.teacher = PathNavigator(NavParams.from_world(preset.world)) if cfg.teacher else None
+        self.teacher = PathNavigator(NavParams.from_world(preset.world, paper_rule=True)) if cfg.teacher else None
         self.teacher_action: np.ndarray | None = None
 
     # --- targets

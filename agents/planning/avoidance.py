@@ -5,7 +5,8 @@ if needed alternatives around it, against:
 
 - **obstacles (hard)**: the world forbids cells within the collision radius of an obstacle
   cell; a command is admissible only if one tick of it followed by a full brake
-  (:func:`agents.planning.local.braking_positions`) stays out of such cells.  The robot
+  (:func:`agents.planning.local.braking_positions`) stays out of such cells (with
+  ``paper_rule``, so do those positions extrapolated one more tick at their velocity).  The robot
   senses 30 px around it and brakes within 10 px, so once a command was admissible one
   stays admissible (braking);
 - **robots (soft + hard)**: a command that, held for ``horizon`` ticks against the others
@@ -55,6 +56,10 @@ class AvoidParams:
     near_robots: float = 30.0
     max_others: int = 6
     """Only the nearest this many robots within ``near_robots`` are considered."""
+    paper_rule: bool = False
+    """Also keep the paper's predicted-collision test (Sec. 6.2: position + velocity * dt
+    within the collision radius) false at every tick of the tick + brake trajectory, not
+    only the world's (position within it).  One tick of travel stricter near walls."""
 
 
 @dataclass
@@ -133,6 +138,10 @@ def _evaluate(
     brake_h = int(math.ceil(p.max_velocity / (p.max_acceleration * p.dt))) + 2
     traj = braking_positions(pos, vel, cands, p.max_velocity, p.max_acceleration, p.dt, brake_h)
     ok_obst = np.all(clear.at(traj) > p.collision_radius, axis=2)
+    if p.paper_rule:
+        # Each tick's position plus that tick's velocity * dt; a robot at rest predicts nothing.
+        prev = np.concatenate([np.broadcast_to(pos[:, None, None, :], traj[:, :, :1].shape), traj[:, :, :-1]], axis=2)
+        ok_obst &= np.all(clear.at(2.0 * traj - prev) > p.collision_radius, axis=2)
     dv = cands - v_des[:, None, :]
     cost = (dv[..., 0] * dv[..., 0] + dv[..., 1] * dv[..., 1]) / p.max_velocity**2
     # Same-side preference: positive cross product = turned one way in every frame.

@@ -75,6 +75,8 @@ class NavParams:
     """Obstacle clearance is looked up up to this far (cells) from the robot."""
     window_reuse: int = 10
     """A clearance window is reused until the robot moves this far (cells) from its centre."""
+    paper_rule: bool = False
+    """Keep clear of the paper's predicted collisions too (:class:`AvoidParams.paper_rule`)."""
 
     @classmethod
     def from_world(cls, world: WorldConfig, **overrides: Any) -> "NavParams":
@@ -109,7 +111,7 @@ class PathNavigator:
         self._avoid = AvoidParams(
             max_velocity=p.max_velocity, max_acceleration=p.max_acceleration, dt=p.dt,
             collision_radius=p.grid.collision_radius, horizon=p.avoid_horizon, comfort=p.comfort,
-            robot_margin=p.robot_margin,
+            robot_margin=p.robot_margin, paper_rule=p.paper_rule,
         )
         self._tracks: dict[int, _Track] = {}
         self._windows = ClearanceCache(p.window_half + int(math.ceil(p.grid.inflation)) + 1, p.window_reuse)

@@ -153,3 +153,19 @@ def test_exploration_dense_labels_inside_a_macro_step(ae):
     for obs, lab in env.extra_labels:
         assert obs.shape == (2, 2064) and lab.shape == (2, 2) and (np.abs(lab) <= 1).all()
     assert not np.array_equal(env.extra_labels[0][0], env.extra_labels[-1][0])  # the robots moved between labels
+
+
+def test_navigation_teacher_keeps_the_papers_collision_rule(ae):
+    """The teacher the policy is cloned from never ends a target episode in a collision, the
+    paper's predicted rule included (it plans with ``paper_rule``), and it arrives."""
+    env = NavigationVecEnv(get_preset("small"), ae, NavEnvConfig(n_agents=4, world_ticks=400, target_max_px=60,
+                                                                 teacher=True), seed=3)
+    env.reset()
+    arrived = collided = 0
+    for _ in range(400):
+        _, _, dones, infos = env.step(env.teacher_action.copy())
+        arrived += sum(bool(infos[i].get("arrived")) for i in np.flatnonzero(dones))
+        collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
+    assert collided == 0
+    assert arrived >= 8
+    assert env.teacher.params.paper_rule

@@ -7,7 +7,9 @@ import numpy as np
 from agents.planning.avoidance import held_positions
 from agents.planning.local import braking_positions
 from agents.planning.navigation import NavParams, PathNavigator
-from sim import kinematics
+from scipy import ndimage
+
+from sim import kinematics, mapgen
 from sim.config import WorldConfig
 
 from .sim_loop import drive, make_view, row_view
@@ -156,3 +158,31 @@ def test_deterministic() -> None:
     g = l_corridor()
     runs = [drive(g, np.array([[15.5, 20.5]]), np.array([[70.5, 80.5]]), PathNavigator(), 100, CFG) for _ in range(2)]
     assert np.array_equal(runs[0].positions, runs[1].positions)
+
+
+def _paper_rule_hits(res, grid: np.ndarray, cfg: WorldConfig) -> int:
+    """Ticks at which a moving robot's position + velocity * dt lies in a forbidden cell
+    (the paper's collision test, Sec. 6.2); velocity = the tick's displacement / dt."""
+    forbidden = kinematics.forbidden_grid(grid, cfg.collision_radius)
+    p = res.positions
+    ahead = 2.0 * p[1:] - p[:-1]                        # (T, n, 2)
+    moving = np.any(p[1:] != p[:-1], axis=2)
+    hit = kinematics.in_forbidden(forbidden, ahead.reshape(-1, 2)).reshape(moving.shape)
+    return int((hit & moving).sum())
+
+
+def test_paper_rule_keeps_the_predicted_position_clear_too() -> None:
+    # A seeded generated map (d = 0.4) where the world's rule alone lets robots skim walls.
+    rng = np.random.default_rng(1)
+    g = mapgen.generate_map(128, 0.4, rng, clearing_radius=16)
+    cfg = WorldConfig(size=128)
+    lab, _ = ndimage.label(~kinematics.forbidden_grid(g, cfg.collision_radius))
+    cells = np.argwhere(lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1)[:, ::-1] + 0.5
+    pick = cells[rng.choice(len(cells), 8, replace=False)]
+    starts, goals = pick[:4], pick[4:]
+    plain = drive(g, starts, goals, PathNavigator(NavParams.from_world(cfg)), 400, cfg)
+    strict = drive(g, starts, goals, PathNavigator(NavParams.from_world(cfg, paper_rule=True)), 400, cfg)
+    assert plain.obstacle_collisions == strict.obstacle_collisions == 0
+    assert _paper_rule_hits(plain, g, cfg) > 0
+    assert _paper_rule_hits(strict, g, cfg) == 0
+    assert np.all(np.hypot(*(strict.positions[-1] - goals).T) <= 2.0)
