@@ -24,7 +24,10 @@ valid target (a non-forbidden cell of the free component it stands in, optionall
 ``target_min_px`` and ``target_max_px`` away); a robot's sub-episode ends on arrival
 (terminated), on collision (terminated, when ``end_on_collision``), after
 ``target_timeout`` ticks (truncated) or when the world episode ends after ``world_ticks``
-(truncated, new map).  After a robot's sub-episode it gets a new target where it stands.
+(truncated, new map).  After a robot's sub-episode it gets a new target where it stands;
+after a collision it first restarts at rest at a random free spot (``respawn``), so every
+target episode starts from a state the robot can leave.  (Its ``terminal_observation`` is
+then taken at the new spot; SAC does not bootstrap from terminated transitions.)
 Collision for reward and termination = the world stopped the robot this tick, or the paper's
 prediction (next-step position within the collision radius of an obstacle / within twice the
 radius of another robot), see :mod:`policies.rewards`; rewards use the ground truth, the
@@ -79,6 +82,18 @@ def world_streams(seed: int, episode: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(episode),)))
 
 
+def _collision_kind(res: kinematics.StepResult, pred_obstacle: np.ndarray, predicted: np.ndarray, i: int) -> str:
+    """What ended robot ``i``'s sub-episode: the world stopping it at an obstacle / robot, the
+    paper's prediction near an obstacle / robot, or ``""`` (no collision)."""
+    if res.obstacle_hit[i]:
+        return "world_obstacle"
+    if res.robot_hit[i]:
+        return "world_robot"
+    if pred_obstacle[i]:
+        return "predicted_obstacle"
+    return "predicted_robot" if predicted[i] else ""
+
+
 class _NoController:
     """The team's controller slot: the environment acts between the halves of a tick."""
 
@@ -121,6 +136,13 @@ class NavEnvConfig:
     target_max_px: float | None = None
     """Optional distance band of random targets from the robot (None: anywhere reachable)."""
     end_on_collision: bool = True
+    respawn: bool = True
+    """After a sub-episode that ended in a collision, restart that robot at rest at a random
+    free spot (``respawn_clearance`` px from obstacles, apart from the other robots) of its
+    free component, as a Gymnasium reset would.  Without it the robot stays where it
+    collided, often pinned against the wall, and its next target episodes end in the same
+    collision within a tick or two: a chain of failures that says nothing new."""
+    respawn_clearance: float = 6.0
     teacher: bool = False
     """Also compute the classical PathNavigator's action each tick (``teacher_action``)."""
 
@@ -174,6 +196,7 @@ class _TeamVecEnv(VecEnv):
         self.ticker = TeamTicker(self.team)
         labels, _ = ndimage.label(~self.team.forbidden)
         self.labels = labels
+        self.clearance = ndimage.distance_transform_edt(~self.team.grid)
 
     # --- VecEnv boilerplate
     def seed(self, seed: int | None = None) -> list[int | None]:
@@ -245,6 +268,27 @@ class NavigationVecEnv(_TeamVecEnv):
         self.target_ticks[which] = 0
         self.new_target[which] = True
 
+    def _respawn(self, which: np.ndarray) -> None:
+        """Robots ``which`` (n,) bool restart at rest at random free spots of their component."""
+        st = self.team.state
+        h, w = self.team.grid.shape
+        apart = 2.0 * self.preset.world.collision_radius + 2.0
+        for i in np.flatnonzero(which):
+            row, col = int(np.floor(st.pos[i, 1])), int(np.floor(st.pos[i, 0]))
+            lab = self.labels[min(max(row, 0), h - 1), min(max(col, 0), w - 1)]
+            ok = (self.labels == lab) if lab > 0 else (self.labels > 0)
+            cells = np.argwhere(ok & (self.clearance >= self.cfg.respawn_clearance))
+            if len(cells) == 0:
+                cells = np.argwhere(ok)
+            xy = cells[:, ::-1] + 0.5
+            others = np.delete(st.pos, i, axis=0)
+            if len(others):
+                gap = np.hypot(xy[:, None, 0] - others[None, :, 0], xy[:, None, 1] - others[None, :, 1]).min(axis=1)
+                if (gap >= apart).any():
+                    xy = xy[gap >= apart]
+            st.pos[i] = xy[int(self.rng.integers(0, len(xy)))]
+            st.vel[i] = 0.0
+
     def _observe(self) -> tuple[np.ndarray, np.ndarray]:
         """Begin the next tick; returns (latents, obs) for the current targets."""
         self.view = self.ticker.begin()
@@ -286,6 +330,8 @@ class NavigationVecEnv(_TeamVecEnv):
         self.target_ticks += 1
         predicted = rewards.collision_now(pos, vel, self.team.forbidden, w.dt, w.collision_radius)
         collided = res.obstacle_hit | res.robot_hit | predicted
+        moving = np.hypot(vel[:, 0], vel[:, 1]) > 0.0
+        pred_obstacle = predicted & moving & kinematics.in_forbidden(self.team.forbidden, pos + vel * w.dt)
         t_coll = rewards.time_to_collision(pos, vel, self.team.forbidden, w.dt, w.collision_radius)
         rew, terms = rewards.navigation_reward(prev, pos, vel, self.targets, collided, t_coll)
         arrived = terms["arrived"]
@@ -298,13 +344,17 @@ class NavigationVecEnv(_TeamVecEnv):
             {"terms": {k: float(v[i]) for k, v in terms.items()}, "world_hit": bool(res.obstacle_hit[i] | res.robot_hit[i])}
             for i in range(n)
         ]
+        respawn = terminated & ~arrived if self.cfg.respawn and not world_over else np.zeros(n, dtype=bool)
+        if respawn.any():
+            self._respawn(respawn)
         latents, obs = self._observe()
         if dones.any():
             for i in np.flatnonzero(dones):
                 infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": bool(truncated[i])},
                                 arrived=bool(arrived[i]), collided=bool(collided[i]), is_success=bool(arrived[i]),
                                 world_collision=bool(res.obstacle_hit[i] | res.robot_hit[i]),
-                                ticks=int(self.target_ticks[i]))
+                                ticks=int(self.target_ticks[i]), respawned=bool(respawn[i]),
+                                collision_kind=_collision_kind(res, pred_obstacle, predicted, i))
             if world_over:
                 obs = self._start_world()
             else:

@@ -425,7 +425,9 @@ def _quick_eval(model, args: SacArgs, preset, encoder) -> dict[str, Any]:
 # ------------------------------------------------------------------------------ evaluation
 def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args: SacArgs, preset, encoder,
                         seeds=None, ticks: int | None = None) -> dict[str, Any]:
-    """Held-out worlds: deterministic actions; counts finished target episodes by outcome.
+    """Held-out worlds: deterministic actions; counts finished target episodes by outcome
+    (a collision also by kind, ``collision_kinds``; the robot then restarts at a free spot,
+    :class:`policies.envs.NavEnvConfig` ``respawn``).
 
     ``predict(obs (n, D)) -> actions (n, 2)``; None evaluates the classical teacher
     (PathNavigator) on the same worlds and targets.  Target episodes cut by the end of the
@@ -434,6 +436,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
     ticks = int(ticks or args.eval_ticks)
     out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
+    kinds: dict[str, int] = {}
     for s in seeds:
         env = make_env(args, preset, encoder, seed=s, world_ticks=ticks, teacher=predict is None)
         obs = env.reset()
@@ -449,6 +452,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
                 elif info.get("collided"):
                     out["collided"] += 1
                     out["world_collided"] += int(bool(info.get("world_collision")))
+                    kinds[info.get("collision_kind", "")] = kinds.get(info.get("collision_kind", ""), 0) + 1
                 elif info.get("ticks", 0) >= args.target_timeout:
                     out["timeout"] += 1
                 else:
@@ -458,7 +462,8 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
     fin = out["arrived"] + out["collided"] + out["timeout"]
     return {
         "seeds": list(seeds), "ticks": ticks, "finished": fin, "arrived": out["arrived"], "collided": out["collided"],
-        "world_collided": out["world_collided"], "timeout": out["timeout"], "unfinished": out["unfinished"],
+        "world_collided": out["world_collided"], "collision_kinds": dict(sorted(kinds.items())),
+        "timeout": out["timeout"], "unfinished": out["unfinished"],
         "success_rate": out["arrived"] / fin if fin else 0.0, "collision_rate": out["collided"] / fin if fin else 0.0,
         "world_collision_rate": out["world_collided"] / fin if fin else 0.0,
         "mean_ticks_to_arrive": float(np.mean(out["ticks_to_arrive"])) if out["ticks_to_arrive"] else None,

@@ -169,3 +169,33 @@ def test_navigation_teacher_keeps_the_papers_collision_rule(ae):
     assert collided == 0
     assert arrived >= 8
     assert env.teacher.params.paper_rule
+
+
+@pytest.mark.parametrize("respawn", [True, False])
+def test_navigation_collision_respawns_the_robot_at_rest_in_free_space(ae, respawn):
+    """A robot driven into the wall ends its target episode in a collision (with its kind); with
+    ``respawn`` it restarts at rest at a free spot, so the next episode does not start pinned."""
+    cfg = NavEnvConfig(n_agents=2, world_ticks=400, target_min_px=5, respawn=respawn)
+    env = NavigationVecEnv(PRESET, ae, cfg, seed=2)
+    env.reset()
+    push = np.array([[1.0, 0.0], [0.0, 0.0]], dtype=np.float32)  # robot 0 full ahead, robot 1 still
+    for _ in range(300):
+        before = env.team.state.pos.copy()
+        _, _, dones, infos = env.step(push)
+        if dones[0] and infos[0]["collided"] and not infos[0]["arrived"]:
+            break
+    else:
+        pytest.fail("robot 0 never collided")
+    info = infos[0]
+    assert info["collision_kind"] in ("world_obstacle", "predicted_obstacle")
+    assert info["respawned"] is respawn
+    pos, vel = env.team.state.pos[0], env.team.state.vel[0]
+    if respawn:
+        assert np.all(vel == 0.0)
+        assert env.clearance[int(pos[1]), int(pos[0])] >= cfg.respawn_clearance
+        assert np.hypot(*(pos - env.team.state.pos[1])) >= 2 * PRESET.world.collision_radius + 2
+        assert np.hypot(*(pos - before[0])) > 1.0          # it was moved away from the wall
+    else:
+        assert np.hypot(*(pos - before[0])) <= PRESET.world.max_velocity * PRESET.world.dt + 1e-9
+    # robot 1 stood still throughout and is untouched
+    assert not dones[1] or not infos[1].get("collided")
