@@ -144,7 +144,10 @@ class NavEnvConfig:
     collision within a tick or two: a chain of failures that says nothing new."""
     respawn_clearance: float = 6.0
     teacher: bool = False
-    """Also compute the classical PathNavigator's action each tick (``teacher_action``)."""
+    """Also compute the classical PathNavigator's action each tick (``teacher_action``); it
+    keeps the paper's collision rule (``NavParams.paper_rule``)."""
+    teacher_margin: float = 0.0
+    """The teacher's extra obstacle clearance, px (``NavParams.obstacle_margin``)."""
 
 
 @dataclass(frozen=True)
@@ -245,7 +248,8 @@ class NavigationVecEnv(_TeamVecEnv):
         self.difficulty = cfg.difficulty
         super().__init__(preset, encoder, cfg.n_agents, seed, codec,
                          nav_bounds(int(encoder.latent_dim), preset.mind.max_neighbours))
-        self.teacher = PathNavigator(NavParams.from_world(preset.world, paper_rule=True)) if cfg.teacher else None
+        self.teacher = (PathNavigator(NavParams.from_world(preset.world, paper_rule=True, obstacle_margin=cfg.teacher_margin))
+                        if cfg.teacher else None)
         self.teacher_action: np.ndarray | None = None
 
     # --- targets

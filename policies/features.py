@@ -20,6 +20,11 @@ and only the network differs:
   robot's cell along 8 directions (cells, differentiable: the sum of the running product of
   ``1 - occupancy``).
 
+- navigation, ``decoder_config`` given (``--crop-decoder``): instead of the ridge probe, the
+  map autoencoder's own decoder, frozen (:class:`CropDecoder`), turns the latent back into the
+  full-resolution crop (37 x 37 occupancy in [0, 1]), read by a small CNN, plus the same 8
+  free-run rays at full resolution.
+
 ``W`` is the map side in px, so ``* W`` undoes the observation's normalisation.
 
 Why the probe: on held-out states a ridge fit of the latent predicts the 37 x 37 crop's centre
@@ -27,6 +32,12 @@ with IoU 0.93, so the latent carries where the walls are, yet a policy cloned fr
 of thousands of teacher labels did not learn to brake for them from the 2048 raw values.  The
 probe is part of the network (it reads only the latent); it gives the first layer the
 obstacle geometry the braking decision needs.
+
+Why the decoder: the ridge probe is least accurate right around the robot (held-out IoU 0.89
+on the crop's centre 11 x 11 cells, 0.94 on the whole crop), where a skim of one pixel is a
+collision under the paper's rule; the decoder the latent was trained with gives 0.996 and
+0.994 on the same states (``test_shipped_decoder_recovers_the_robots_crop``).  It costs one
+decoder pass per robot and tick (about 7 ms on one core at 256 x 256).
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from torch import nn
 
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-__all__ = ["RelativeFeatures", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
+__all__ = ["RelativeFeatures", "CropDecoder", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
 
 RAY_DIRECTIONS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
 """(drow, dcol) of the 8 free-run rays (east first, clockwise in image coordinates)."""
@@ -68,6 +79,47 @@ def fit_crop_probe(latents, crops, side: int, ridge: float = 10.0):
     return np.linalg.solve(a, x.T @ y).astype(np.float32)
 
 
+class CropDecoder(nn.Module):
+    """The map autoencoder's decoder, frozen, then block averages back to the crop grid.
+
+    ``ae_config``: :func:`policies.autoencoder.config_to_dict` of the autoencoder whose
+    latents the observations hold; ``crop_side``: cells of the crop (2h + 1).  The decoder's
+    weights start random: :meth:`load_from` copies them from that autoencoder (they are then
+    saved with the policy).  Its batch norms stay in eval mode whatever ``train()`` is told,
+    and no gradient flows through it.  ``forward``: latents (B, D) -> occupancy (B, c, c).
+    """
+
+    def __init__(self, ae_config: dict, crop_side: int) -> None:
+        super().__init__()
+        from .autoencoder import MapAutoencoder, config_from_dict
+
+        ae = MapAutoencoder(config_from_dict(ae_config))
+        self.decoder = ae.decoder
+        self.bottleneck = (int(ae.channels[-1]), int(ae.bottleneck_side))
+        size, c = int(ae.input_size), int(crop_side)
+        # The observation builder upsamples crop cell floor(u * c / S) to image pixel u.
+        owner = (torch.arange(size) * c) // size
+        pool = torch.zeros(c, size)
+        pool[owner, torch.arange(size)] = 1.0
+        self.register_buffer("pool", pool / pool.sum(dim=1, keepdim=True))
+        self.requires_grad_(False)
+        self.train(False)
+
+    def train(self, mode: bool = True) -> "CropDecoder":
+        return super().train(False)
+
+    def load_from(self, autoencoder) -> None:
+        """Copy the decoder of ``autoencoder`` (a :class:`policies.autoencoder.MapAutoencoder`)."""
+        self.decoder.load_state_dict(autoencoder.decoder.state_dict())
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        ch, side = self.bottleneck
+        with torch.no_grad():
+            h = latent.reshape(latent.shape[0], ch, side, side).contiguous(memory_format=torch.channels_last)
+            img = torch.sigmoid(self.decoder(h))[:, 0]
+            return self.pool @ img @ self.pool.T
+
+
 class RelativeFeatures(BaseFeaturesExtractor):
     """Observation (B, D + 4 [+ 2] + 4M) -> features (B, latent_features + extra).
 
@@ -77,7 +129,8 @@ class RelativeFeatures(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: gym.spaces.Box, *, task: str, latent_dim: int, max_neighbours: int,
                  map_side: float, target_scale: float = 50.0, neighbour_scale: float = 30.0,
-                 clip: float = 3.0, latent_features: int = 128, probe_side: int = 0) -> None:
+                 clip: float = 3.0, latent_features: int = 128, probe_side: int = 0,
+                 decoder_config: dict | None = None, crop_side: int = 37) -> None:
         if task not in ("navigation", "exploration"):
             raise ValueError(f"task must be 'navigation' or 'exploration', got {task!r}")
         d, m = int(latent_dim), int(max_neighbours)
@@ -90,9 +143,29 @@ class RelativeFeatures(BaseFeaturesExtractor):
         side = int(probe_side) if has_target else 0
         if side < 0 or (side and side % 2 == 0):
             raise ValueError(f"probe_side must be 0 (off) or odd, got {probe_side}")
+        use_decoder = has_target and decoder_config is not None
+        if use_decoder and side:
+            raise ValueError("use either the crop probe (probe_side) or the crop decoder, not both")
         extra += (64 + len(RAY_DIRECTIONS)) if side else 0
+        extra += (128 + len(RAY_DIRECTIONS)) if use_decoder else 0
         super().__init__(observation_space, features_dim=int(latent_features) + extra)
         self.side_cells = side
+        self.crop: CropDecoder | None = None
+        self.occupancy_override: torch.Tensor | None = None
+        """Decoded crops (B, c, c) of the next forward's batch, set by behaviour cloning so that
+        each labelled state is decoded once rather than once per epoch."""
+        if use_decoder:
+            c = int(crop_side)
+            self.crop = CropDecoder(decoder_config, c)
+            q = -(-c // 4)
+            self.cnn = nn.Sequential(
+                nn.Conv2d(1, 16, 3, padding=1), nn.LeakyReLU(),
+                nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.LeakyReLU(),
+                nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.LeakyReLU(),
+                nn.Flatten(), nn.Linear(32 * q * q, 128), nn.LeakyReLU())
+            h = c // 2
+            rays = [[(h + k * dr) * c + (h + k * dc) for k in range(1, h + 1)] for dr, dc in RAY_DIRECTIONS]
+            self.register_buffer("crop_rays", torch.tensor(rays, dtype=torch.long))
         if side:
             self.register_buffer("probe_w", torch.zeros(d + 1, side * side))
             self.register_buffer("probe_fitted", torch.zeros((), dtype=torch.bool))
@@ -126,6 +199,11 @@ class RelativeFeatures(BaseFeaturesExtractor):
         pos, vel = obs[:, d:d + 2], obs[:, d + 2:d + 4]
         k = d + 4
         parts = [self.latent(latent), pos, vel]
+        if self.crop is not None:
+            occ = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
+            flat = occ.reshape(occ.shape[0], -1)
+            free = torch.cumprod(1.0 - flat[:, self.crop_rays], dim=2).sum(dim=2)
+            parts += [self.cnn(occ[:, None]), free / float(self.crop_rays.shape[1])]
         if self.side_cells:
             occ = self.occupancy(latent)
             free = torch.cumprod(1.0 - occ[:, self.ray_index], dim=2).sum(dim=2)  # (B, 8) cells

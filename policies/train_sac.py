@@ -80,6 +80,12 @@ class SacArgs:
     probe_side: int = 0
     """Navigation with relative features: side (cells, odd) of the crop probe fitted on round 1
     of the warm start (see :mod:`policies.features`); 0: no probe."""
+    crop_decoder: bool = False
+    """Navigation with relative features: read the latent through the autoencoder's frozen
+    decoder into the full-resolution crop and a small CNN (:class:`policies.features.CropDecoder`)
+    instead of the ridge probe."""
+    teacher_margin: float = 0.0
+    """Navigation teacher: extra obstacle clearance, px (:class:`policies.envs.NavEnvConfig`)."""
     reward_scale: float = 1.0
     """Factor on the rewards the learner sees (replay buffer); evaluations report the paper's
     unscaled returns.  The +1500 arrival term puts Q-values in the thousands otherwise."""
@@ -176,7 +182,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
     n = int(n_agents or args.n_agents)
     if args.task == "navigation":
         cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
-                           target_max_px=args.target_max_px, teacher=teacher,
+                           target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
                            difficulty=tuple(args.difficulty))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
@@ -191,7 +197,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
     raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
 
 
-def make_model(args: SacArgs, env, preset):
+def make_model(args: SacArgs, env, preset, encoder=None):
     import torch
     from stable_baselines3 import SAC
 
@@ -206,6 +212,13 @@ def make_model(args: SacArgs, env, preset):
             max_neighbours=preset.mind.max_neighbours, map_side=float(preset.world.size),
             neighbour_scale=float(preset.world.sensing_radius),
             probe_side=int(args.probe_side) if args.task == "navigation" else 0))
+        if args.crop_decoder and args.task == "navigation":
+            from .autoencoder import config_to_dict
+
+            if encoder is None:
+                raise ValueError("the crop decoder needs the autoencoder the observations are encoded with")
+            policy_kwargs["features_extractor_kwargs"].update(
+                decoder_config=config_to_dict(encoder.cfg), crop_side=2 * round(0.6 * preset.world.sensing_radius) + 1)
     demos = args.bc_steps * env.num_envs
     buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
     model = SAC(
@@ -215,6 +228,9 @@ def make_model(args: SacArgs, env, preset):
         device="cpu", verbose=0,
         policy_kwargs=policy_kwargs,
     )
+    if args.crop_decoder and args.task == "navigation":
+        for net in (model.actor, model.critic, model.critic_target):
+            net.features_extractor.crop.load_from(encoder)
     return model, arch, buf
 
 
@@ -297,17 +313,32 @@ def warm_up_critic(model, updates: int, batch: int) -> None:
     assert all(bool((before[k] == after[k]).all()) for k in before), "actor changed during critic warm-up"
 
 
+def decode_crops(model, x: np.ndarray, batch: int = 256) -> np.ndarray | None:
+    """The actor's decoded crops (n, c, c) float32 of observations ``x`` (None without a
+    crop decoder): what its features extractor would compute, once per state."""
+    import torch
+
+    crop = getattr(model.actor.features_extractor, "crop", None)
+    if crop is None:
+        return None
+    d = model.actor.features_extractor.d
+    with torch.no_grad():
+        return np.concatenate([crop(torch.as_tensor(x[k:k + batch, :d])).numpy() for k in range(0, len(x), batch)])
+
+
 def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None],
-                    std: float = 0.2) -> list[float]:
+                    std: float = 0.2, occupancy: np.ndarray | None = None) -> list[float]:
     """MSE of the actor's deterministic (tanh-squashed) action against the teacher's labels.
 
     The Gaussian's log std (which MSE never sees) is pulled toward ``log(std)`` at the same
     time, so the SAC rollouts that follow start from a policy that acts like the clone plus
     modest noise rather than from a near-uniform one (SB3 initialises log std at 0, i.e. std 1
-    before the tanh)."""
+    before the tanh).  ``occupancy``: :func:`decode_crops` of ``x``, for a crop-decoder actor."""
     import torch
 
     actor = model.actor
+    fe = actor.features_extractor
+    occ = torch.as_tensor(occupancy) if occupancy is not None else None
     opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(int(seed))
     xt, yt = torch.as_tensor(x), torch.as_tensor(np.clip(y, -0.995, 0.995))
@@ -318,7 +349,12 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
         total = 0.0
         for k in range(0, len(xt), batch):
             idx = perm[k: k + batch]
-            mean, log_std, _ = actor.get_action_dist_params(xt[idx])
+            if occ is not None:
+                fe.occupancy_override = occ[idx]
+            try:
+                mean, log_std, _ = actor.get_action_dist_params(xt[idx])
+            finally:
+                fe.occupancy_override = None
             loss = torch.nn.functional.mse_loss(torch.tanh(mean), yt[idx])
             reg = ((log_std - math.log(std)) ** 2).mean()
             loss_all = loss + 0.1 * reg
@@ -344,7 +380,7 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
 
     rng = np.random.default_rng(args.seed)
     rounds = max(1, int(args.bc_rounds))
-    xs, ys, stats, losses, scores = [], [], [], [], []
+    xs, ys, occs, stats, losses, scores = [], [], [], [], [], []
     best: tuple[float, int, Any] | None = None
     bar = _bar(rounds, "DAgger rounds", args.progress)
     for r in range(rounds):
@@ -358,8 +394,11 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
             _install_probe(model, x, np.concatenate(crops), int(args.probe_side), log)
         xs.append(x)
         ys.append(y)
+        occ = decode_crops(model, x)
+        if occ is not None:
+            occs.append(occ)
         losses += behaviour_clone(model, np.concatenate(xs), np.concatenate(ys), args.bc_epochs, args.batch_size,
-                                  args.seed + r, log, std=args.bc_std)
+                                  args.seed + r, log, std=args.bc_std, occupancy=np.concatenate(occs) if occs else None)
         ev = _quick_eval(model, args, preset, encoder)
         st["eval"] = ev
         stats.append(st)
@@ -571,7 +610,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         model.learning_starts = min(model.learning_starts, model.num_timesteps + args.batch_size)
         log(f"resumed at {model.num_timesteps} transitions from {p['last']}")
     else:
-        model, arch, buf = make_model(args, env, preset)
+        model, arch, buf = make_model(args, env, preset, encoder)
         state.update(task=args.task, preset=preset.name, net_arch=arch, buffer_size=buf)
         if use_teacher:
             state["bc"] = dagger(model, env, args, preset, encoder, log)
@@ -708,6 +747,11 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     p.add_argument("--learning-rate", type=float, default=d.learning_rate)
     p.add_argument("--ent-coef", default=d.ent_coef, help="SAC entropy coefficient: a number, auto or auto_<initial>")
     p.add_argument("--probe-side", type=int, default=d.probe_side, help="navigation: crop probe side in cells (odd; 0 = off)")
+    if task == "navigation":
+        p.add_argument("--crop-decoder", action="store_true",
+                       help="read the latent through the autoencoder's frozen decoder + a CNN (instead of --probe-side)")
+        p.add_argument("--teacher-margin", type=float, default=d.teacher_margin,
+                       help="extra obstacle clearance (px) of the classical teacher")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
     p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
     p.add_argument("--features", choices=("flat", "relative"), default=None,
@@ -752,6 +796,11 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         raise ValueError(f"--bc-beta must be in [0, 1], got {a.bc_beta}")
     if task == "navigation":
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
+        a.crop_decoder, a.teacher_margin = bool(ns.crop_decoder), float(ns.teacher_margin)
+        if a.crop_decoder and a.probe_side:
+            raise ValueError("--crop-decoder and --probe-side are two ways to read the crop: give one")
+        if not (0.0 <= a.teacher_margin <= 5.0):
+            raise ValueError(f"--teacher-margin must be in [0, 5] px, got {a.teacher_margin}")
     else:
         a.nav_policy, a.expl_max_ticks, a.label_every = ns.nav_policy, ns.max_ticks, max(0, ns.label_every)
     return a

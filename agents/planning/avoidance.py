@@ -56,6 +56,9 @@ class AvoidParams:
     near_robots: float = 30.0
     max_others: int = 6
     """Only the nearest this many robots within ``near_robots`` are considered."""
+    obstacle_margin: float = 0.0
+    """Extra clearance (px) the tick + brake trajectory keeps beyond the collision radius:
+    slack for a controller that only approximates this one (a policy cloned from it)."""
     paper_rule: bool = False
     """Also keep the paper's predicted-collision test (Sec. 6.2: position + velocity * dt
     within the collision radius) false at every tick of the tick + brake trajectory, not
@@ -137,7 +140,7 @@ def _evaluate(
     the closest approach (px) of the brake trajectories to any other robot."""
     brake_h = int(math.ceil(p.max_velocity / (p.max_acceleration * p.dt))) + 2
     traj = braking_positions(pos, vel, cands, p.max_velocity, p.max_acceleration, p.dt, brake_h)
-    ok_obst = np.all(clear.at(traj) > p.collision_radius, axis=2)
+    ok_obst = np.all(clear.at(traj) > p.collision_radius + p.obstacle_margin, axis=2)
     if p.paper_rule:
         # Each tick's position plus that tick's velocity * dt; a robot at rest predicts nothing.
         prev = np.concatenate([np.broadcast_to(pos[:, None, None, :], traj[:, :, :1].shape), traj[:, :, :-1]], axis=2)

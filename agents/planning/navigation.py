@@ -75,6 +75,8 @@ class NavParams:
     """Obstacle clearance is looked up up to this far (cells) from the robot."""
     window_reuse: int = 10
     """A clearance window is reused until the robot moves this far (cells) from its centre."""
+    obstacle_margin: float = 0.0
+    """Extra obstacle clearance of the safety check (:class:`AvoidParams.obstacle_margin`)."""
     paper_rule: bool = False
     """Keep clear of the paper's predicted collisions too (:class:`AvoidParams.paper_rule`)."""
 
@@ -112,6 +114,7 @@ class PathNavigator:
             max_velocity=p.max_velocity, max_acceleration=p.max_acceleration, dt=p.dt,
             collision_radius=p.grid.collision_radius, horizon=p.avoid_horizon, comfort=p.comfort,
             robot_margin=p.robot_margin, paper_rule=p.paper_rule,
+            obstacle_margin=p.obstacle_margin,
         )
         self._tracks: dict[int, _Track] = {}
         self._windows = ClearanceCache(p.window_half + int(math.ceil(p.grid.inflation)) + 1, p.window_reuse)

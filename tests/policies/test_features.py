@@ -60,3 +60,88 @@ def test_exploration_layout_and_bad_shape():
                          map_side=W)
     with pytest.raises(ValueError, match="task must be"):
         RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="fly", latent_dim=D, max_neighbours=M, map_side=W)
+
+
+# ------------------------------------------------------------------ crop decoder
+def _tiny_ae():
+    from policies.autoencoder import MapAutoencoder
+    from sim.config import AutoencoderConfig
+
+    torch.manual_seed(0)
+    ae = MapAutoencoder(AutoencoderConfig(input_size=32, blocks=3, latent_dim=256))
+    for m in ae.modules():  # non-trivial batch-norm statistics, so eval vs train mode would differ
+        if isinstance(m, torch.nn.BatchNorm2d) and m.running_mean is not None:
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    return ae.eval()
+
+
+def test_crop_decoder_is_the_autoencoders_decoder_pooled_to_the_crop_grid():
+    from policies.autoencoder import config_to_dict
+    from policies.features import CropDecoder
+
+    ae = _tiny_ae()
+    c = 7
+    crop = CropDecoder(config_to_dict(ae.cfg), c)
+    z = torch.rand(5, ae.latent_dim) * 2 - 1
+    assert not torch.allclose(crop(z), CropDecoder(config_to_dict(ae.cfg), c)(z))  # random until loaded
+    crop.load_from(ae)
+    img = ae.decode(z.numpy())                          # (5, 32, 32) probabilities
+    owner = (np.arange(32) * c) // 32                  # the observation builder's upsampling
+    want = np.zeros((5, c, c))
+    for r in range(c):
+        for q in range(c):
+            want[:, r, q] = img[:, owner == r][:, :, owner == q].mean(axis=(1, 2))
+    np.testing.assert_allclose(crop(z).numpy(), want, atol=1e-5)
+    crop.train(True)                                    # batch norms stay frozen, nothing learns
+    np.testing.assert_allclose(crop(z).numpy(), want, atol=1e-5)
+    assert not any(p.requires_grad for p in crop.parameters())
+
+
+def test_decoder_features_read_the_decoded_crop_and_accept_precomputed_crops():
+    from policies.autoencoder import config_to_dict
+
+    ae = _tiny_ae()
+    lo, hi = nav_bounds(ae.latent_dim, M)
+    f = RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="navigation", latent_dim=ae.latent_dim,
+                         max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), crop_side=9)
+    f.crop.load_from(ae)
+    obs = torch.as_tensor(np.random.default_rng(0).uniform(lo, hi, (4, lo.size)).astype(np.float32))
+    out = f(obs)
+    f.occupancy_override = f.crop(obs[:, :ae.latent_dim])
+    np.testing.assert_array_equal(f(obs).detach().numpy(), out.detach().numpy())
+    f.occupancy_override = torch.zeros(4, 9, 9)         # an empty crop: every ray runs its full length
+    free = f(obs)[:, f.latent[0].out_features + 4 + 128: f.latent[0].out_features + 4 + 136]
+    np.testing.assert_allclose(free.detach().numpy(), 1.0)
+    with pytest.raises(ValueError, match="probe .* or the crop decoder"):
+        RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="navigation", latent_dim=ae.latent_dim,
+                         max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), probe_side=9)
+
+
+def test_shipped_decoder_recovers_the_robots_crop():
+    """Why the decoder: on real states of the small preset it gives the dilated crop back far
+    better than a linear probe could (held-out ridge: IoU 0.94 whole crop, 0.89 centre)."""
+    from policies.autoencoder import config_to_dict
+    from policies.envs import NavEnvConfig, NavigationVecEnv
+    from policies.features import CropDecoder
+    from policies.latent_codec import load_autoencoder
+    from sim.config import get_preset
+
+    preset = get_preset("small")
+    ae = load_autoencoder("small")
+    env = NavigationVecEnv(preset, ae, NavEnvConfig(n_agents=4, world_ticks=200, teacher=True), seed=90001)
+    obs = env.reset()
+    crop = CropDecoder(config_to_dict(ae.cfg), 37)
+    crop.load_from(ae)
+    got, want = [], []
+    for t in range(120):
+        if t % 10 == 0:
+            got.append(crop(torch.as_tensor(obs[:, :ae.latent_dim])).numpy() > 0.5)
+            want.append(env.builder.crops(env.view))
+        obs, *_ = env.step(env.teacher_action.copy())
+    got, want = np.concatenate(got), np.concatenate(want)
+    assert want.any()
+    iou = (got & want).sum() / (got | want).sum()
+    centre = slice(13, 24)
+    iou_c = (got[:, centre, centre] & want[:, centre, centre]).sum() / max(1, (got[:, centre, centre] | want[:, centre, centre]).sum())
+    assert iou >= 0.98 and iou_c >= 0.98, (iou, iou_c)
