@@ -107,16 +107,22 @@ def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
 class LearnedNavigator:
     """The navigation SAC actor as a :class:`agents.types.Navigator`.
 
-    ``stuck`` is raised after ``max_ticks_per_target`` ticks on one target (the policy has no
-    notion of an unreachable target), so the planner picks another.
+    ``stuck`` is raised after ``max_ticks_per_target`` ticks on one target, or when the
+    distance to the target has not shrunk by ``progress_eps`` px for ``stuck_ticks`` ticks
+    (the classical navigator's rule: a robot pinned against a wall, or circling), so the
+    planner picks another waypoint; the policy has no notion of an unreachable target.
     """
 
-    def __init__(self, model, builder: ObservationBuilder, amax: float, max_ticks_per_target: int = 600) -> None:
+    def __init__(self, model, builder: ObservationBuilder, amax: float, max_ticks_per_target: int = 600,
+                 stuck_ticks: int = 100, progress_eps: float = 2.0) -> None:
         self.model = model
         self.builder = builder
         self.amax = float(amax)
         self.max_ticks = int(max_ticks_per_target)
+        self.stuck_ticks = int(stuck_ticks)
+        self.progress_eps = float(progress_eps)
         self._since: dict[int, int] = {}
+        self._best: dict[int, tuple[float, int]] = {}
 
     @classmethod
     def from_file(cls, path: str | Path, preset: Preset, encoder) -> "LearnedNavigator":
@@ -125,15 +131,22 @@ class LearnedNavigator:
 
     def reset(self, ids: np.ndarray, rng=None) -> None:
         self._since = {}
+        self._best = {}
 
     def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = self.builder.navigation(view, targets)
         action = rowwise_actions(self.model, obs)
         stuck = np.zeros(view.n, dtype=bool)
+        dist = np.hypot(*(np.asarray(targets, dtype=np.float64).reshape(-1, 2) - view.pos).T)
+        tick = int(view.tick)
         for i, rid in enumerate(view.ids.tolist()):
             if new_target[i] or rid not in self._since:
-                self._since[rid] = int(view.tick)
-            stuck[i] = view.tick - self._since[rid] >= self.max_ticks
+                self._since[rid] = tick
+                self._best[rid] = (float(dist[i]), tick)
+            best, at = self._best[rid]
+            if dist[i] < best - self.progress_eps:
+                self._best[rid] = best, at = float(dist[i]), tick
+            stuck[i] = tick - self._since[rid] >= self.max_ticks or tick - at >= self.stuck_ticks
         return scale_action(action, self.amax), stuck
 
 

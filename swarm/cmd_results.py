@@ -67,16 +67,18 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[s
           f"worlds {', '.join(map(str, seeds))}, {ticks} ticks each.  A target episode ends on arrival (within 15 px), "
           "on a collision or at the time limit; the paper's rule counts a collision when the current velocity leads "
           "into an obstacle's collision radius (or within 2 radii of a robot) next step, the world's rule when the "
-          "world actually stopped the robot.\n",
-          "| controller | finished target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive |",
-          "|---|---|---|---|---|---|---|"]
+          "world actually stopped the robot.  After a collision the robot restarts at rest at a random free spot "
+          "(as a Gymnasium reset would), so each target episode is a fresh trial; the teacher keeps the paper's "
+          "rule too (`NavParams.paper_rule`).\n",
+          "| controller | finished target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind |",
+          "|---|---|---|---|---|---|---|---|"]
     for name, ev in rows.items():
         fin = max(ev["finished"], 1)
         mt = ev["mean_ticks_to_arrive"]
+        kinds = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in ev.get("collision_kinds", {}).items()) or "-"
         md.append(f"| {name} | {ev['finished']} | {ev['arrived']} ({100 * ev['arrived'] / fin:.1f} %) | "
                   f"{ev['collided']} ({100 * ev['collided'] / fin:.1f} %) | {ev['world_collided']} "
-                  f"({100 * ev['world_collided'] / fin:.1f} %) | {ev['timeout']} | {mt:.0f} |" if mt is not None else
-                  f"| {name} | {ev['finished']} | {ev['arrived']} | {ev['collided']} | {ev['world_collided']} | {ev['timeout']} | - |")
+                  f"({100 * ev['world_collided'] / fin:.1f} %) | {ev['timeout']} | {'-' if mt is None else f'{mt:.0f}'} | {kinds} |")
     md.append("")
     return md, rows
 
@@ -95,6 +97,7 @@ def _training_section(preset_name: str) -> list[str]:
         md.append(f"| {task} | {meta.get('timesteps')} | {_warm_start(meta)} | {a.get('reward_scale', 1.0)} | "
                   f"{a.get('learning_rate')} | {a.get('features') or 'default'} features"
                   + (f" + {a['probe_side']}x{a['probe_side']} crop probe" if a.get("probe_side") else "")
+                  + (" + frozen autoencoder decoder to the 37x37 crop + CNN" if a.get("crop_decoder") else "")
                   + f", {meta.get('net_arch')} LeakyReLU | "
                   f"{meta.get('wall_s', 0) / 60:.0f} min | at {best.get('timesteps', '-')} transitions |")
     md.append("")

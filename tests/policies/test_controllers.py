@@ -70,3 +70,29 @@ def test_actions_and_latents_do_not_depend_on_torch_threads(nav_model):
         torch.set_num_threads(before)
     np.testing.assert_array_equal(a1, a2)
     np.testing.assert_array_equal(z1, z2)
+
+
+def test_learned_navigator_gives_up_on_a_target_it_makes_no_progress_to():
+    """A robot pinned against a wall (no progress for ``stuck_ticks``) reports ``stuck``, so
+    the planner picks another waypoint; a robot closing in never does."""
+    from types import SimpleNamespace
+
+    from policies.controllers import LearnedNavigator
+
+    class Actor:
+        def __call__(self, obs, deterministic=True):
+            return torch.zeros(len(obs), 2)
+
+    builder = SimpleNamespace(navigation=lambda view, targets: np.zeros((view.n, 4), np.float32))
+    nav = LearnedNavigator(SimpleNamespace(actor=Actor()), builder, amax=5.0, stuck_ticks=100, progress_eps=2.0)
+    nav.reset(np.arange(2))
+    targets = np.array([[200.0, 100.0], [200.0, 100.0]])
+    flags = []
+    for t in range(160):
+        pos = np.array([[50.0, 100.0], [50.0 + 0.5 * t, 100.0]])  # robot 0 pinned, robot 1 at 5 px/s
+        view = SimpleNamespace(n=2, ids=np.arange(2), tick=t, pos=pos)
+        _, stuck = nav.accelerate(view, targets, np.array([t == 0, t == 0]))
+        flags.append(stuck.copy())
+    flags = np.array(flags)
+    assert not flags[:100, 0].any() and flags[100:, 0].all()
+    assert not flags[:, 1].any()
