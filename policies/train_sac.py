@@ -103,6 +103,9 @@ class SacArgs:
     retraining on everything collected so far."""
     bc_beta: float = 0.5
     """DAgger: round r executes the teacher in a share ``bc_beta ** (r - 1)`` of robot-steps."""
+    bc_final_epochs: int = 0
+    """After the DAgger rounds, fit the last round's actor on the whole aggregate for this many
+    more epochs at a lower learning rate (kept only if its held-out score is the best)."""
     bc_std: float = 0.2
     """Std (before the tanh) the cloned Gaussian policy is pulled toward (see behaviour_clone)."""
     difficulty: tuple[float, float] = (0.1, 0.4)
@@ -327,7 +330,7 @@ def decode_crops(model, x: np.ndarray, batch: int = 256) -> np.ndarray | None:
 
 
 def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None],
-                    std: float = 0.2, occupancy: np.ndarray | None = None) -> list[float]:
+                    std: float = 0.2, occupancy: np.ndarray | None = None, lr: float = 1e-3) -> list[float]:
     """MSE of the actor's deterministic (tanh-squashed) action against the teacher's labels.
 
     The Gaussian's log std (which MSE never sees) is pulled toward ``log(std)`` at the same
@@ -339,7 +342,7 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     actor = model.actor
     fe = actor.features_extractor
     occ = torch.as_tensor(occupancy) if occupancy is not None else None
-    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    opt = torch.optim.Adam([q for q in actor.parameters() if q.requires_grad], lr=float(lr))
     g = torch.Generator().manual_seed(int(seed))
     xt, yt = torch.as_tensor(x), torch.as_tensor(np.clip(y, -0.995, 0.995))
     losses = []
@@ -410,6 +413,16 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
         bar.update(1)
         bar.set_postfix_str(f"score {sc:.3f}, best {best[0]:.3f}")
     bar.close()
+    polished = None
+    if int(args.bc_final_epochs) > 0:
+        losses += behaviour_clone(model, np.concatenate(xs), np.concatenate(ys), args.bc_final_epochs, args.batch_size,
+                                  args.seed + rounds, log, std=args.bc_std,
+                                  occupancy=np.concatenate(occs) if occs else None, lr=3e-4)
+        polished = _quick_eval(model, args, preset, encoder)
+        sc = _score(args.task, polished)
+        log(f"final fit on all {sum(len(x) for x in xs)} states, {args.bc_final_epochs} epochs: score {sc:.3f}")
+        if sc > best[0]:
+            best = (sc, rounds, copy.deepcopy(model.actor.state_dict()))
     model.actor.load_state_dict(best[2])
     if args.critic_warmup > 0:
         warm_up_critic(model, args.critic_warmup, args.batch_size)
@@ -419,7 +432,9 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
     return {"teacher": teacher, "env_steps_per_round": args.bc_steps, "rounds": rounds, "dagger": rounds > 1,
             "beta": args.bc_beta, "labelled_states": int(sum(len(x) for x in xs)), "noise": args.bc_noise,
             "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats, "round_scores": scores,
-            "kept_round": best[1] + 1, "critic_warmup_updates": int(args.critic_warmup)}
+            "kept_round": best[1] + 1, "critic_warmup_updates": int(args.critic_warmup),
+            "final_epochs": int(args.bc_final_epochs), "final_eval": polished,
+            "kept": "final fit" if best[1] == rounds else f"round {best[1] + 1}"}
 
 
 def _install_probe(model, obs: np.ndarray, crops: np.ndarray, side: int, log: Callable[[str], None]) -> None:
@@ -762,6 +777,8 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                         "see policies/weights/*.json)")
     p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
     p.add_argument("--bc-noise", type=float, default=d.bc_noise if task == "navigation" else 0.1)
+    p.add_argument("--bc-final-epochs", type=int, default=d.bc_final_epochs,
+                   help="after the rounds, more epochs on the whole aggregate (kept if it scores best)")
     p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
     p.add_argument("--bc-beta", type=float, default=d.bc_beta, help="DAgger: teacher share bc_beta**(round-1)")
     p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only SAC updates after cloning")
@@ -785,7 +802,7 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     a.bc_steps, a.bc_epochs, a.bc_noise, a.bc_rounds = ns.bc_steps, ns.bc_epochs, ns.bc_noise, ns.bc_rounds
     a.bc_beta, a.critic_warmup, a.features, a.threads = ns.bc_beta, ns.critic_warmup, ns.features, max(1, ns.threads)
     a.learning_rate, a.ent_coef, a.reward_scale, a.bc_std = ns.learning_rate, ns.ent_coef, ns.reward_scale, ns.bc_std
-    a.probe_side = ns.probe_side
+    a.probe_side, a.bc_final_epochs = ns.probe_side, max(0, ns.bc_final_epochs)
     if a.probe_side and (a.probe_side < 3 or a.probe_side % 2 == 0):
         raise ValueError(f"--probe-side must be 0 or an odd number >= 3, got {a.probe_side}")
     if not (a.reward_scale > 0 and math.isfinite(a.reward_scale)):

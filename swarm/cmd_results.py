@@ -109,7 +109,9 @@ def _warm_start(meta: dict) -> str:
     if not bc:
         return "none"
     return (f"behaviour cloning of {bc['teacher'].rsplit('.', 1)[-1]}, {bc['rounds']} DAgger rounds, "
-            f"{bc.get('labelled_states', bc.get('transitions'))} labelled states, kept round {bc.get('kept_round', bc['rounds'])}")
+            f"{bc.get('labelled_states', bc.get('transitions'))} labelled states"
+            + (f", then {bc['final_epochs']} epochs on all of them" if bc.get("final_epochs") else "")
+            + f", kept {bc.get('kept') or 'round %s' % bc.get('kept_round', bc['rounds'])}")
 
 
 def _cell(table: dict, key: tuple, field: str, fmt: str) -> str:

@@ -170,3 +170,39 @@ def test_bad_training_flags_are_one_line_errors(tmp_path, capsys, flag, value, w
     err = capsys.readouterr().err.strip()
     assert rc == 2 and words in err and len(err.splitlines()) == 1
     assert not out.exists() and not (tmp_path / "nav.ckpt").exists()
+
+
+def test_final_fit_on_the_aggregate_is_scored_and_kept_only_if_best(tmp_path):
+    lines = []
+    args = _args(tmp_path / "nav.zip", steps=0, bc_steps=10, bc_rounds=2, bc_epochs=1, bc_final_epochs=2)
+    meta = train(args, log=lines.append)
+    bc = meta["tricks"]["behaviour_cloning"]
+    assert bc["final_epochs"] == 2 and bc["final_eval"]["seeds"] == [11]
+    assert len(bc["mse"]) == 2 * 1 + 2  # one epoch per round, then the two final epochs
+    from policies.train_sac import _score
+
+    final = _score("navigation", bc["final_eval"])
+    assert (bc["kept"] == "final fit") == (final > max(bc["round_scores"]))
+    assert any(line.startswith("final fit on all 40 states, 2 epochs") for line in lines)
+
+
+def test_crop_decoder_policy_saves_its_decoder_and_loads_back(tmp_path):
+    """--crop-decoder: the autoencoder's decoder goes into the policy file with the weights, so
+    the loaded policy acts exactly as the trained one did."""
+    from stable_baselines3 import SAC
+
+    from policies import train_sac as T
+
+    args = _args(tmp_path / "nav.zip", steps=0, bc_steps=6, bc_rounds=1, bc_epochs=1, crop_decoder=True)
+    train(args, log=lambda s: None)
+    enc, _ = T._encoder(args, PRESET)
+    loaded = SAC.load(tmp_path / "nav.zip", device="cpu")
+    fe = loaded.actor.features_extractor
+    for k, v in enc.decoder.state_dict().items():
+        assert torch.equal(fe.crop.decoder.state_dict()[k], v), k
+    z = np.random.default_rng(0).uniform(-1, 1, (3, enc.latent_dim)).astype(np.float32)
+    img = enc.decode(z)                                          # (3, 64, 64)
+    owner = (np.arange(64) * 37) // 64
+    want = np.array([[[img[b][owner == r][:, owner == q].mean() for q in (0, 18, 36)] for r in (0, 18, 36)] for b in range(3)])
+    got = fe.crop(torch.as_tensor(z)).numpy()[:, [0, 18, 36]][:, :, [0, 18, 36]]
+    np.testing.assert_allclose(got, want, atol=1e-5)
