@@ -111,11 +111,15 @@ class LearnedNavigator:
     distance to the target has not shrunk by ``progress_eps`` px for ``stuck_ticks`` ticks
     (the classical navigator's rule: a robot pinned against a wall, or circling), so the
     planner picks another waypoint; the policy has no notion of an unreachable target.
+
+    ``shield``: an :class:`agents.planning.shield.SafetyShield` the accelerations pass before
+    they leave (planner ``learned-shield``); None: the policy acts alone, as in the paper.
     """
 
     def __init__(self, model, builder: ObservationBuilder, amax: float, max_ticks_per_target: int = 600,
-                 stuck_ticks: int = 100, progress_eps: float = 2.0) -> None:
+                 stuck_ticks: int = 100, progress_eps: float = 2.0, shield=None) -> None:
         self.model = model
+        self.shield = shield
         self.builder = builder
         self.amax = float(amax)
         self.max_ticks = int(max_ticks_per_target)
@@ -125,13 +129,20 @@ class LearnedNavigator:
         self._best: dict[int, tuple[float, int]] = {}
 
     @classmethod
-    def from_file(cls, path: str | Path, preset: Preset, encoder) -> "LearnedNavigator":
+    def from_file(cls, path: str | Path, preset: Preset, encoder, shield: bool = False) -> "LearnedNavigator":
         model, _ = load_policy(path, "navigation", preset, int(encoder.latent_dim))
-        return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration)
+        guard = None
+        if shield:
+            from agents.planning.shield import SafetyShield, ShieldParams
+
+            guard = SafetyShield(ShieldParams.from_world(preset.world))
+        return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration, shield=guard)
 
     def reset(self, ids: np.ndarray, rng=None) -> None:
         self._since = {}
         self._best = {}
+        if self.shield is not None:
+            self.shield.reset()
 
     def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = self.builder.navigation(view, targets)
@@ -147,7 +158,10 @@ class LearnedNavigator:
             if dist[i] < best - self.progress_eps:
                 self._best[rid] = best, at = float(dist[i]), tick
             stuck[i] = tick - self._since[rid] >= self.max_ticks or tick - at >= self.stuck_ticks
-        return scale_action(action, self.amax), stuck
+        accel = scale_action(action, self.amax)
+        if self.shield is not None:
+            accel, _ = self.shield.filter(view, accel)
+        return accel, stuck
 
 
 class LearnedPlanner:
@@ -172,10 +186,12 @@ class LearnedPlanner:
         return (a + 1.0) / 2.0 * np.array([w - 1.0, h - 1.0])
 
 
-def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None):
+def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None,
+                            shield: bool = False):
     """The learned hierarchical controller of ``preset``: exploration SAC picks a waypoint every
     macro step, navigation SAC flies to it.  ``encoder``: the map autoencoder (default: the
-    preset's shipped one, :func:`policies.latent_codec.load_autoencoder`).
+    preset's shipped one, :func:`policies.latent_codec.load_autoencoder`).  ``shield``: the
+    navigation policy's accelerations pass :class:`agents.planning.shield.SafetyShield`.
 
     Raises FileNotFoundError (path + training command) or ValueError (mismatch); never falls back.
     """
@@ -190,6 +206,6 @@ def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None
         if not path.exists():
             raise FileNotFoundError(f"no learned {task} policy for preset {p.name!r} at {path}; {_train_hint(task, p.name, path)}")
     enc = encoder if encoder is not None else load_autoencoder(p.name)
-    nav = LearnedNavigator.from_file(nav_path, p, enc)
+    nav = LearnedNavigator.from_file(nav_path, p, enc, shield=shield)
     planner = LearnedPlanner.from_file(expl_path, p, enc)
     return HierarchicalController(planner, nav, macro_step=p.episode.macro_step, arrival_radius=15.0)

@@ -58,6 +58,7 @@ from agents import bitmaps
 from agents.codec import LosslessCodec
 from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
 from agents.planning.navigation import NavParams, PathNavigator
+from agents.planning.shield import SafetyShield, ShieldParams
 from agents.team import EmbeddedTeam
 from agents.types import MapCodec, MindView
 from sim import kinematics, mapgen
@@ -148,6 +149,10 @@ class NavEnvConfig:
     keeps the paper's collision rule (``NavParams.paper_rule``)."""
     teacher_margin: float = 0.0
     """The teacher's extra obstacle clearance, px (``NavParams.obstacle_margin``)."""
+    shield: bool = False
+    """Filter the actions through :class:`agents.planning.shield.SafetyShield` before the world
+    applies them (a change of design on top of the paper; ``info["shielded"]`` says when it
+    replaced one).  The reward is that of the filtered action, which the world carried out."""
 
 
 @dataclass(frozen=True)
@@ -251,6 +256,7 @@ class NavigationVecEnv(_TeamVecEnv):
         self.teacher = (PathNavigator(NavParams.from_world(preset.world, paper_rule=True, obstacle_margin=cfg.teacher_margin))
                         if cfg.teacher else None)
         self.teacher_action: np.ndarray | None = None
+        self.shield = SafetyShield(ShieldParams.from_world(preset.world)) if cfg.shield else None
 
     # --- targets
     def _draw_targets(self, which: np.ndarray) -> None:
@@ -315,6 +321,8 @@ class NavigationVecEnv(_TeamVecEnv):
         self._draw_targets(np.ones(n, dtype=bool))
         if self.teacher is not None:
             self.teacher.reset(self.team.ids, 0)
+        if self.shield is not None:
+            self.shield.reset()
         _, obs = self._observe()
         self._teach()
         return obs
@@ -328,6 +336,9 @@ class NavigationVecEnv(_TeamVecEnv):
         w = self.preset.world
         n = self.num_envs
         accel = scale_action(self._actions, w.max_acceleration)
+        shielded = np.zeros(n, dtype=bool)
+        if self.shield is not None:
+            accel, shielded = self.shield.filter(self.view, accel)
         prev = self.team.state.pos.copy()
         res = self.ticker.end(accel, self.targets)
         pos, vel = res.state.pos, res.state.vel
@@ -345,7 +356,8 @@ class NavigationVecEnv(_TeamVecEnv):
         truncated = timeout | (~terminated & world_over)
         dones = terminated | truncated | world_over
         infos: list[dict[str, Any]] = [
-            {"terms": {k: float(v[i]) for k, v in terms.items()}, "world_hit": bool(res.obstacle_hit[i] | res.robot_hit[i])}
+            {"terms": {k: float(v[i]) for k, v in terms.items()}, "world_hit": bool(res.obstacle_hit[i] | res.robot_hit[i]),
+             "shielded": bool(shielded[i])}
             for i in range(n)
         ]
         respawn = terminated & ~arrived if self.cfg.respawn and not world_over else np.zeros(n, dtype=bool)

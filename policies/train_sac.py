@@ -86,6 +86,9 @@ class SacArgs:
     instead of the ridge probe."""
     teacher_margin: float = 0.0
     """Navigation teacher: extra obstacle clearance, px (:class:`policies.envs.NavEnvConfig`)."""
+    shield: bool = False
+    """Navigation: the policy's actions pass the classical safety shield in training and in the
+    evaluations (:class:`agents.planning.shield.SafetyShield`; a change of design on top of the paper)."""
     reward_scale: float = 1.0
     """Factor on the rewards the learner sees (replay buffer); evaluations report the paper's
     unscaled returns.  The +1500 arrival term puts Q-values in the thousands otherwise."""
@@ -186,7 +189,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
     if args.task == "navigation":
         cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
                            target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
-                           difficulty=tuple(args.difficulty))
+                           difficulty=tuple(args.difficulty), shield=bool(args.shield))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
         nav = None
@@ -460,9 +463,12 @@ def _bar(total: int, desc: str, enabled: bool):
 
 
 def _score(task: str, ev: dict) -> float:
-    """One number per evaluation, higher is better (navigation: arrivals minus twice collisions)."""
+    """One number per evaluation, higher is better (navigation: arrivals minus twice collisions,
+    as shares of all target episodes begun, so a robot that stalls to the end of the world
+    counts as a failure, not as nothing)."""
     if task == "navigation":
-        return ev["success_rate"] - 2.0 * ev["collision_rate"]
+        begun = ev["finished"] + ev["unfinished"]
+        return (ev["arrived"] - 2.0 * ev["collided"]) / begun if begun else 0.0
     return float(np.mean(ev["coverage"])) - 0.001 * float(np.mean([t or 0.0 for t in ev["t80_s"]]))
 
 
@@ -490,6 +496,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
     ticks = int(ticks or args.eval_ticks)
     out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
+    steps = shielded = 0
     kinds: dict[str, int] = {}
     for s in seeds:
         env = make_env(args, preset, encoder, seed=s, world_ticks=ticks, teacher=predict is None)
@@ -498,6 +505,8 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
         for _ in range(ticks):
             obs, rew, dones, infos = env.step(env.teacher_action.copy() if predict is None else predict(obs))
             ret += rew
+            steps += len(infos)
+            shielded += sum(bool(info.get("shielded")) for info in infos)
             for i in np.flatnonzero(dones):
                 info = infos[i]
                 if info.get("arrived"):
@@ -522,6 +531,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
         "world_collision_rate": out["world_collided"] / fin if fin else 0.0,
         "mean_ticks_to_arrive": float(np.mean(out["ticks_to_arrive"])) if out["ticks_to_arrive"] else None,
         "mean_return": float(np.mean(out["return"])) if out["return"] else 0.0,
+        "shielded_share": shielded / steps if steps else 0.0,
     }
 
 
@@ -767,6 +777,8 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                        help="read the latent through the autoencoder's frozen decoder + a CNN (instead of --probe-side)")
         p.add_argument("--teacher-margin", type=float, default=d.teacher_margin,
                        help="extra obstacle clearance (px) of the classical teacher")
+        p.add_argument("--shield", action="store_true",
+                       help="the policy acts through the classical safety shield (training and evaluations)")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
     p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
     p.add_argument("--features", choices=("flat", "relative"), default=None,
@@ -813,7 +825,7 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         raise ValueError(f"--bc-beta must be in [0, 1], got {a.bc_beta}")
     if task == "navigation":
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
-        a.crop_decoder, a.teacher_margin = bool(ns.crop_decoder), float(ns.teacher_margin)
+        a.crop_decoder, a.teacher_margin, a.shield = bool(ns.crop_decoder), float(ns.teacher_margin), bool(ns.shield)
         if a.crop_decoder and a.probe_side:
             raise ValueError("--crop-decoder and --probe-side are two ways to read the crop: give one")
         if not (0.0 <= a.teacher_margin <= 5.0):

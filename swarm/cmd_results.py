@@ -3,11 +3,14 @@
 One command measures and writes everything the page shows, on the same seeds for every
 planner (episode e of a cell uses run seed ``--seed + e``):
 
-1. the navigation policy on held-out worlds beside its classical teacher (arrival and
-   collision rates, both collision rules);
+1. the navigation policy on held-out worlds, alone and behind the safety shield, beside its
+   classical teacher (arrival and collision rates, both collision rules);
 2. the paper's Tables 3 and 4 (time and summed distance to 80 %) for the learned hierarchical
    policy beside nearest-frontier and cost-utility, with coverage-vs-time curves per N;
-3. the unfamiliar-map test (Sec. 7.2) for the three planners.
+3. the unfamiliar-map test (Sec. 7.2) for the same planners.
+
+``learned-shield`` is the learned policy with its accelerations filtered by
+:class:`agents.planning.shield.SafetyShield` (a change of design on top of the paper).
 
 The figures and per-episode logs go to ``<out without .md>/`` next to the page.  Times are
 simulated seconds; an episode that never reaches 80 % counts as the tick limit.
@@ -27,7 +30,7 @@ from .args import difficulty_list, int_list, positive_int
 
 __all__ = ["register_results", "main_results"]
 
-PLANNERS = ("learned", "frontier", "utility")
+PLANNERS = ("learned", "learned-shield", "frontier", "utility")
 
 
 def register_results(esub: argparse._SubParsersAction, common) -> None:
@@ -45,7 +48,7 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
 
 def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[str], dict]:
     """Held-out navigation check of the shipped policy and of its teacher."""
-    from policies.controllers import load_policy, policy_paths
+    from policies.controllers import load_policy, policy_paths, rowwise_actions
     from policies.latent_codec import load_autoencoder
     from policies.train_sac import SacArgs, evaluate_navigation
     from sim.config import get_preset
@@ -58,7 +61,11 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[s
     args = SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
                    target_max_px=tr.get("target_max_px", 100.0), target_timeout=int(tr.get("target_timeout", 600)),
                    difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), progress=False)
-    rows = {"learned": evaluate_navigation(lambda o: model.predict(o, deterministic=True)[0], args, preset, enc, seeds, ticks),
+    def predict(o):
+        return rowwise_actions(model, o)
+
+    rows = {"learned": evaluate_navigation(predict, args, preset, enc, seeds, ticks),
+            "learned + shield": evaluate_navigation(predict, replace(args, shield=True), preset, enc, seeds, ticks),
             "teacher (PathNavigator)": evaluate_navigation(None, args, preset, enc, seeds, ticks)}
     md = ["## Navigation policy on held-out worlds\n",
           f"`{path.name}`: {meta.get('timesteps')} SAC transitions after the warm start "
@@ -69,16 +76,21 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[s
           "into an obstacle's collision radius (or within 2 radii of a robot) next step, the world's rule when the "
           "world actually stopped the robot.  After a collision the robot restarts at rest at a random free spot "
           "(as a Gymnasium reset would), so each target episode is a fresh trial; the teacher keeps the paper's "
-          "rule too (`NavParams.paper_rule`).\n",
-          "| controller | finished target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind |",
-          "|---|---|---|---|---|---|---|---|"]
+          "rule too (`NavParams.paper_rule`).  With the shield (`agents.planning.shield.SafetyShield`) the "
+          "policy's accelerations pass the classical avoidance check first; a robot it stops short of a wall "
+          "stalls until the time limit unless the policy steers away, so *arrived of all begun* also counts "
+          "the target episodes the end of the world cut short as failures.\n",
+          "| controller | finished target episodes | arrived | arrived of all begun | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind | actions the shield replaced |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for name, ev in rows.items():
         fin = max(ev["finished"], 1)
         mt = ev["mean_ticks_to_arrive"]
         kinds = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in ev.get("collision_kinds", {}).items()) or "-"
+        begun = max(ev["finished"] + ev["unfinished"], 1)
         md.append(f"| {name} | {ev['finished']} | {ev['arrived']} ({100 * ev['arrived'] / fin:.1f} %) | "
-                  f"{ev['collided']} ({100 * ev['collided'] / fin:.1f} %) | {ev['world_collided']} "
-                  f"({100 * ev['world_collided'] / fin:.1f} %) | {ev['timeout']} | {'-' if mt is None else f'{mt:.0f}'} | {kinds} |")
+                  f"{100 * ev['arrived'] / begun:.1f} % | {ev['collided']} ({100 * ev['collided'] / fin:.1f} %) | {ev['world_collided']} "
+                  f"({100 * ev['world_collided'] / fin:.1f} %) | {ev['timeout']} | {'-' if mt is None else f'{mt:.0f}'} | {kinds} | "
+                  f"{100 * ev.get('shielded_share', 0.0):.1f} % |")
     md.append("")
     return md, rows
 
@@ -142,7 +154,7 @@ def main_results(args: argparse.Namespace) -> int:
     try:
         from policies.controllers import load_learned_controller
 
-        load_learned_controller(args.preset)  # the learned files exist and fit, before any episode runs
+        load_learned_controller(args.preset, shield=True)  # the learned files exist and fit, before any episode runs
     except (FileNotFoundError, ValueError, ImportError) as exc:
         raise UsageError(f"the learned planner cannot be loaded: {str(exc).splitlines()[0]}") from None
     page = Path(args.out)
@@ -172,7 +184,7 @@ def main_results(args: argparse.Namespace) -> int:
                         ("N", "d"), cells_nd, tables, "time", ".1f")
     md += _side_by_side("Table 4: average summed distance (px) to 80 %", ("N", "d"), cells_nd, tables, "distance", ".0f")
     md.append("\n## T80 by N (mean over difficulties)\n")
-    md.append("| N | " + " | ".join(PLANNERS) + " | collisions per episode (learned / frontier / utility) |")
+    md.append("| N | " + " | ".join(PLANNERS) + f" | collisions per episode ({' / '.join(PLANNERS)}) |")
     md.append("|---|" + "---|" * (len(PLANNERS) + 1))
     summary = {}
     for n in args.agents:

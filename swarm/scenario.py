@@ -14,7 +14,7 @@ from sim.config import Preset, get_preset
 
 __all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS"]
 
-PLANNERS = ("frontier", "utility", "learned", "random")
+PLANNERS = ("frontier", "utility", "learned", "learned-shield", "random")
 CODECS = ("lossless", "latent")
 
 
@@ -141,13 +141,13 @@ def make_controller(sc: Scenario):
         w = sc.preset.world
         return RandomWaypointController((w.size, w.size), macro_step=sc.preset.episode.macro_step,
                                         speed=w.max_velocity, dt=w.dt)
-    if sc.planner == "learned":
+    if sc.planner in ("learned", "learned-shield"):
         try:
             from policies.controllers import load_learned_controller
         except ImportError as exc:
             raise UsageError(f"the learned planner is not available in this checkout ({exc})") from None
         try:
-            return load_learned_controller(sc.preset)
+            return load_learned_controller(sc.preset, shield=sc.planner == "learned-shield")
         except (FileNotFoundError, ValueError) as exc:
             raise UsageError(str(exc)) from None
     raise UsageError(f"unknown planner {sc.planner!r} (known: {', '.join(PLANNERS)})")

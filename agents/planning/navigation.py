@@ -35,6 +35,7 @@ from .grid import CostField, GridParams, plan_grid_of, take_path
 from .avoidance import AvoidParams, Others, select_velocities
 from .local import BatchClearance, ClearanceCache, LocalClearance
 from .path import Polyline, shortcut_path
+from .shield import known_others
 
 __all__ = ["NavParams", "PathNavigator"]
 
@@ -253,28 +254,5 @@ class PathNavigator:
         return d * scale[:, None]
 
     def _others(self, view: MindView) -> Others:
-        """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
-        (column r = robot r) then this tick's real neighbours not in that memory,
-        extrapolated to now at their reported velocity."""
-        p = self.params
-        n = view.n
-        peers, nb = view.peers, view.neighbours
-        age = view.tick - peers.last_tick  # (n, R)
-        fresh = (peers.last_tick >= 0) & (age <= p.peer_window)
-        team = fresh.shape[1]
-        own = (view.ids[:, None] == np.arange(team)[None, :])
-        fresh &= ~own
-        nb_ids = nb.ids
-        in_memory = np.zeros(nb_ids.shape, dtype=bool)
-        real = nb_ids >= 0
-        rows, cols = np.nonzero(real)
-        ok = nb_ids[rows, cols] < team
-        in_memory[rows[ok], cols[ok]] = fresh[rows[ok], nb_ids[rows[ok], cols[ok]]]
-        nb_valid = real & ~in_memory & (nb_ids != view.ids[:, None])
-        pos = np.concatenate([peers.position + peers.velocity * (age * p.dt)[..., None], nb.position + nb.velocity * p.dt], axis=1)
-        vel = np.concatenate([peers.velocity, nb.velocity], axis=1)
-        valid = np.concatenate([fresh, nb_valid], axis=1)
-        ids = np.concatenate([np.broadcast_to(np.arange(team), (n, team)), nb_ids], axis=1)
-        gives_way = ids < view.ids[:, None]
-        pos = np.where(valid[..., None], pos, 1e9)
-        return Others(pos, np.where(valid[..., None], vel, 0.0), valid, gives_way & valid)
+        """Other robots each row knows of (:func:`agents.planning.shield.known_others`)."""
+        return known_others(view, self.params.peer_window, self.params.dt)

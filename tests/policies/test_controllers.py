@@ -96,3 +96,16 @@ def test_learned_navigator_gives_up_on_a_target_it_makes_no_progress_to():
     flags = np.array(flags)
     assert not flags[:100, 0].any() and flags[100:, 0].all()
     assert not flags[:, 1].any()
+
+
+def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not():
+    """``learned-shield`` loads the same policy with a SafetyShield on its navigator (the
+    embedded/distributed equivalence test drives it); ``learned`` has none: no hidden filter."""
+    from agents.planning.shield import SafetyShield
+    from swarm.scenario import make_controller
+    from swarm.nodes.testing import small_scenario
+
+    plain = make_controller(small_scenario(n=1, steps=1, planner="learned"))
+    shielded = make_controller(small_scenario(n=1, steps=1, planner="learned-shield"))
+    assert plain.navigator.shield is None
+    assert isinstance(shielded.navigator.shield, SafetyShield) and shielded.navigator.shield.params.paper_rule

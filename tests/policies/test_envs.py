@@ -199,3 +199,21 @@ def test_navigation_collision_respawns_the_robot_at_rest_in_free_space(ae, respa
         assert np.hypot(*(pos - before[0])) <= PRESET.world.max_velocity * PRESET.world.dt + 1e-9
     # robot 1 stood still throughout and is untouched
     assert not dones[1] or not infos[1].get("collided")
+
+
+def test_navigation_shield_lets_no_action_end_in_a_collision(ae):
+    """With ``shield`` even random actions end no target episode in a collision (either rule);
+    ``info["shielded"]`` marks the steps whose action it replaced."""
+    rng = np.random.default_rng(0)
+    ended = {}
+    for shield in (False, True):
+        env = NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=3, world_ticks=300, shield=shield), seed=5)
+        env.reset()
+        collided = replaced = 0
+        for _ in range(300):
+            _, _, dones, infos = env.step(rng.uniform(-1, 1, (3, 2)).astype(np.float32))
+            collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
+            replaced += sum(info["shielded"] for info in infos)
+        ended[shield] = collided
+        assert (replaced > 0) == shield
+    assert ended[False] > 0 and ended[True] == 0

@@ -1,7 +1,7 @@
 """THE central integration test: same seed and config, lossless radio, lockstep -> the embedded
 and the distributed runtimes give bit-for-bit the same trajectories and the same final maps of
 every robot (3 robots, small preset, 300 ticks), for the classical utility planner, for the learned
-hierarchical policy (shipped small-preset weights) and for the
+hierarchical policy behind its safety shield (shipped small-preset weights) and for the
 cheapest controller; and a robot's recording replays offline to the same outputs."""
 
 import pytest
@@ -22,7 +22,7 @@ SAME_METRICS = ("t80_s", "t90_s", "coverage", "distance_px", "distance_px_per_ro
                 "rejected_commands")
 
 
-@pytest.mark.parametrize("planner,record", [("utility", False), ("random", True), ("learned", False)])
+@pytest.mark.parametrize("planner,record", [("utility", False), ("random", True), ("learned-shield", False)])
 def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, record):
     sc = small_scenario(n=3, steps=300, planner=planner)
     out = tmp_path / "run"
@@ -37,6 +37,8 @@ def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, rec
     for key in SAME_METRICS:
         assert metrics[key] == ref["metrics"][key], key
     assert metrics["radio"]["delivered"] > 0  # they did talk
+    if planner == "learned-shield":
+        assert metrics["collisions"] == 0  # the shipped policy alone collides here (104 robot-ticks)
     assert metrics["distributed"]["missing_maps"] == []
     if record:
         replayed = verify_recording(out / "nodes" / "agent-1.rec")

@@ -1,0 +1,133 @@
+"""A safety shield: any navigator's accelerations, filtered by the classical avoidance rule.
+
+A learned navigation policy (:class:`policies.controllers.LearnedNavigator`) proposes an
+acceleration per robot.  :class:`SafetyShield` turns it into the velocity it would reach
+after one tick and asks :func:`agents.planning.avoidance.select_velocities` whether that
+command keeps one tick plus a full brake out of the cells the world forbids (and, with
+``paper_rule``, out of the paper's predicted collisions), and away from the other robots
+the mind knows of.  An admissible proposal that no robot penalises passes unchanged, bit
+for bit; otherwise the cheapest admissible alternative around it is used (the same
+candidates and costs as :class:`agents.planning.navigation.PathNavigator`).
+
+This is a change of design on top of the paper (whose policy acts alone): the policy still
+decides where to go, the shield only vetoes what would collide.  Per robot (keyed by id)
+and bit-identical alone or in a batch, so both runtimes give the same commands.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sim import kinematics
+from sim.config import WorldConfig
+
+from ..types import MindView
+from .avoidance import AvoidParams, Others, select_velocities
+from .local import BatchClearance, ClearanceCache
+
+__all__ = ["ShieldParams", "SafetyShield", "known_others"]
+
+
+@dataclass(frozen=True)
+class ShieldParams:
+    """Physics and tuning of :class:`SafetyShield` (px, px/s, px/s^2, ticks)."""
+
+    max_velocity: float = 10.0
+    max_acceleration: float = 5.0
+    dt: float = 0.1
+    collision_radius: float = 3.0
+    horizon: int = 15
+    comfort: float = 12.0
+    """Robots predicted to pass closer than this (px) are steered around (soft)."""
+    robot_margin: float = 1.0
+    peer_window: int = 10
+    """Radio memory of other robots is used while it is at most this old (ticks)."""
+    window_half: int = 20
+    window_reuse: int = 10
+    paper_rule: bool = True
+    """Keep the paper's predicted-collision test false too (:class:`AvoidParams.paper_rule`)."""
+    obstacle_margin: float = 0.0
+
+    @classmethod
+    def from_world(cls, world: WorldConfig, **overrides: Any) -> "ShieldParams":
+        """Physics from a :class:`sim.config.WorldConfig`, tuning from ``overrides``."""
+        return cls(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
+                   dt=float(world.dt), collision_radius=float(world.collision_radius), **overrides)
+
+    def avoid(self) -> AvoidParams:
+        return AvoidParams(max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, dt=self.dt,
+                           collision_radius=self.collision_radius, horizon=self.horizon, comfort=self.comfort,
+                           robot_margin=self.robot_margin, paper_rule=self.paper_rule,
+                           obstacle_margin=self.obstacle_margin)
+
+
+def known_others(view: MindView, peer_window: int, dt: float) -> Others:
+    """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
+    (column r = robot r) then this tick's real neighbours not in that memory,
+    extrapolated to now at their reported velocity (``dt`` s per tick)."""
+    n = view.n
+    peers, nb = view.peers, view.neighbours
+    age = view.tick - peers.last_tick  # (n, R)
+    fresh = (peers.last_tick >= 0) & (age <= peer_window)
+    team = fresh.shape[1]
+    own = (view.ids[:, None] == np.arange(team)[None, :])
+    fresh &= ~own
+    nb_ids = nb.ids
+    in_memory = np.zeros(nb_ids.shape, dtype=bool)
+    real = nb_ids >= 0
+    rows, cols = np.nonzero(real)
+    ok = nb_ids[rows, cols] < team
+    in_memory[rows[ok], cols[ok]] = fresh[rows[ok], nb_ids[rows[ok], cols[ok]]]
+    nb_valid = real & ~in_memory & (nb_ids != view.ids[:, None])
+    pos = np.concatenate([peers.position + peers.velocity * (age * dt)[..., None], nb.position + nb.velocity * dt], axis=1)
+    vel = np.concatenate([peers.velocity, nb.velocity], axis=1)
+    valid = np.concatenate([fresh, nb_valid], axis=1)
+    ids = np.concatenate([np.broadcast_to(np.arange(team), (n, team)), nb_ids], axis=1)
+    gives_way = ids < view.ids[:, None]
+    pos = np.where(valid[..., None], pos, 1e9)
+    return Others(pos, np.where(valid[..., None], vel, 0.0), valid, gives_way & valid)
+
+
+class SafetyShield:
+    """Filters accelerations (n, 2) px/s^2 so they keep the avoidance rule (module docstring)."""
+
+    def __init__(self, params: ShieldParams | None = None) -> None:
+        self.params = params or ShieldParams()
+        p = self.params
+        self._avoid = p.avoid()
+        # The brake of the check runs up to vmax^2 / (2 amax) + vmax dt px; the window covers it.
+        self._windows = ClearanceCache(p.window_half + int(math.ceil(p.collision_radius)) + 1, p.window_reuse)
+        self.checked = 0
+        """Robot-ticks filtered since the last reset."""
+        self.changed = 0
+        """Of those, the ones whose acceleration the shield replaced."""
+
+    def reset(self) -> None:
+        self._windows.clear()
+        self.checked = 0
+        self.changed = 0
+
+    def filter(self, view: MindView, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(safe accelerations (n, 2) px/s^2, replaced (n,) bool) for the proposals ``accel``
+        (n, 2) px/s^2 of ``view``'s rows.  Rows not replaced are returned unchanged."""
+        p = self.params
+        accel = np.asarray(accel, dtype=np.float64).reshape(-1, 2)
+        n = view.n
+        if accel.shape[0] != n:
+            raise ValueError(f"accel has {accel.shape[0]} rows, the view {n}")
+        windows = [self._windows.get(int(view.ids[i]), view.fused_obs[i], view.shape, view.pos[i]) for i in range(n)]
+        a = kinematics.clip_norm(accel, p.max_acceleration)
+        v_des = kinematics.clip_norm(view.vel + a * p.dt, p.max_velocity)
+        v_cmd = select_velocities(view.pos, view.vel, v_des, BatchClearance(windows),
+                                  known_others(view, p.peer_window, p.dt), self._avoid)
+        replaced = np.any(v_cmd != v_des, axis=1)
+        out = accel.copy()
+        out[replaced] = (v_cmd[replaced] - view.vel[replaced]) / p.dt
+        self.checked += n
+        self.changed += int(replaced.sum())
+        return out, replaced
+

@@ -1,0 +1,124 @@
+"""SafetyShield: a reckless navigator behind it keeps the world's and the paper's collision
+rules; safe proposals pass bit for bit; one robot alone equals the same robot in a batch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from agents.planning.shield import SafetyShield, ShieldParams
+from agents.types import PeerMemory
+from sim import kinematics, mapgen
+from sim.config import WorldConfig
+
+from .sim_loop import drive, make_view, row_view
+from .test_navigation import _paper_rule_hits, box
+
+CFG = WorldConfig(size=96)
+
+
+class Reckless:
+    """Full acceleration straight at the target, walls and robots ignored; or, with a
+    generator, random accelerations up to ``amax``."""
+
+    def __init__(self, amax: float, rng: np.random.Generator | None = None) -> None:
+        self.amax, self.rng = amax, rng
+
+    def reset(self, ids, seed=0) -> None:
+        pass
+
+    def accelerate(self, view, targets, new_target):
+        if self.rng is not None:
+            return self.rng.uniform(-self.amax, self.amax, (view.n, 2)), np.zeros(view.n, bool)
+        d = np.asarray(targets, float) - view.pos
+        return self.amax * d / np.maximum(np.hypot(*d.T), 1e-9)[:, None], np.zeros(view.n, bool)
+
+
+class Shielded:
+    """A navigator whose accelerations pass a shield (what LearnedNavigator does)."""
+
+    def __init__(self, nav, shield: SafetyShield) -> None:
+        self.nav, self.shield = nav, shield
+
+    def reset(self, ids, seed=0) -> None:
+        self.nav.reset(ids, seed)
+        self.shield.reset()
+
+    def accelerate(self, view, targets, new_target):
+        accel, stuck = self.nav.accelerate(view, targets, new_target)
+        return self.shield.filter(view, accel)[0], stuck
+
+
+def _shield(cfg: WorldConfig = CFG) -> SafetyShield:
+    return SafetyShield(ShieldParams.from_world(cfg))
+
+
+def test_a_robot_driven_at_a_wall_is_stopped_before_either_collision_rule() -> None:
+    g = box()
+    g[:, 60:64] = True
+    starts, goal = np.array([[20.5, 48.0]]), np.array([[85.5, 48.0]])
+    raw = drive(g, starts, goal, Reckless(CFG.max_acceleration), 150, CFG)
+    assert raw.obstacle_collisions > 0  # the test has teeth
+    res = drive(g, starts, goal, Shielded(Reckless(CFG.max_acceleration), _shield()), 150, CFG)
+    assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
+    # It got as close as the rules allow, not stopped far away: within one tick + a brake.
+    assert res.positions[-1, 0, 0] > 60 - CFG.collision_radius - 12.0
+
+
+def test_two_robots_driven_head_on_do_not_collide() -> None:
+    starts = np.array([[15.5, 48.0], [80.5, 48.0]])
+    goals = starts[::-1].copy()
+    raw = drive(box(), starts, goals, Reckless(CFG.max_acceleration), 200, CFG)
+    assert raw.robot_collisions > 0
+    res = drive(box(), starts, goals, Shielded(Reckless(CFG.max_acceleration), _shield()), 200, CFG)
+    assert res.robot_collisions == 0 and res.obstacle_collisions == 0
+    gap = np.hypot(*(res.positions[:, 0] - res.positions[:, 1]).T)
+    assert gap.min() >= 2 * CFG.collision_radius
+
+
+def test_random_accelerations_on_a_generated_map_never_collide() -> None:
+    rng = np.random.default_rng(3)
+    g = mapgen.generate_map(128, 0.4, rng, clearing_radius=16)
+    cfg = WorldConfig(size=128)
+    lab, _ = ndimage.label(~kinematics.forbidden_grid(g, cfg.collision_radius))
+    cells = np.argwhere(lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1)[:, ::-1] + 0.5
+    starts = cells[rng.choice(len(cells), 6, replace=False)]
+    raw = drive(g, starts, starts, Reckless(cfg.max_acceleration, np.random.default_rng(0)), 300, cfg)
+    assert raw.obstacle_collisions > 0
+    nav = Shielded(Reckless(cfg.max_acceleration, np.random.default_rng(0)), _shield(cfg))
+    res = drive(g, starts, starts, nav, 300, cfg)
+    assert res.obstacle_collisions == 0 and res.robot_collisions == 0
+    assert _paper_rule_hits(res, g, cfg) == 0
+    assert nav.shield.checked == 300 * 6 and 0 < nav.shield.changed < nav.shield.checked
+
+
+def test_a_safe_proposal_passes_bit_for_bit() -> None:
+    g = box()
+    obs = g[None].copy()
+    view = make_view(0, np.array([[48.3, 47.9]]), np.array([[1.3, -0.7]]), obs, np.ones_like(obs), obs,
+                     np.ones_like(obs), PeerMemory.empty(1, 1))
+    accel = np.array([[0.123456789, -2.5]])
+    out, replaced = _shield().filter(view, accel)
+    assert not replaced[0] and np.array_equal(out, accel)
+
+
+def test_one_robot_alone_equals_the_same_robot_in_a_batch() -> None:
+    g = box()
+    g[40:56, 40:56] = True
+    starts = np.array([[15.5, 15.5], [80.5, 20.5], [20.5, 80.5]])
+    goals = np.array([[80.5, 80.5], [15.5, 75.5], [78.5, 18.5]])
+    res = drive(g, starts, goals, Shielded(Reckless(CFG.max_acceleration), _shield()), 120, CFG, record=True)
+    for i in range(3):
+        alone, nav = _shield(), Reckless(CFG.max_acceleration)
+        for tick, view in enumerate(res.views):
+            one = row_view(view, i)
+            raw, _ = nav.accelerate(one, goals[i:i + 1], np.array([False]))
+            assert np.array_equal(alone.filter(one, raw)[0][0], res.accel[tick, i])
+
+
+def test_a_proposal_batch_of_the_wrong_size_is_refused() -> None:
+    obs = box()[None]
+    view = make_view(0, np.array([[48.0, 48.0]]), np.zeros((1, 2)), obs, obs, obs, obs, PeerMemory.empty(1, 1))
+    with pytest.raises(ValueError, match="accel has 2 rows, the view 1"):
+        _shield().filter(view, np.zeros((2, 2)))
