@@ -17,7 +17,7 @@ and bit-identical alone or in a batch, so both runtimes give the same commands.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -34,35 +34,22 @@ __all__ = ["ShieldParams", "SafetyShield", "known_others"]
 
 @dataclass(frozen=True)
 class ShieldParams:
-    """Physics and tuning of :class:`SafetyShield` (px, px/s, px/s^2, ticks)."""
+    """Tuning of :class:`SafetyShield`: the avoidance check (px, px/s, px/s^2, ticks) with the
+    paper's predicted-collision rule on, and how it knows the other robots and the obstacles."""
 
-    max_velocity: float = 10.0
-    max_acceleration: float = 5.0
-    dt: float = 0.1
-    collision_radius: float = 3.0
-    horizon: int = 15
-    comfort: float = 12.0
-    """Robots predicted to pass closer than this (px) are steered around (soft)."""
-    robot_margin: float = 1.0
+    avoid: AvoidParams = field(default_factory=lambda: AvoidParams(paper_rule=True))
     peer_window: int = 10
     """Radio memory of other robots is used while it is at most this old (ticks)."""
     window_half: int = 20
     window_reuse: int = 10
-    paper_rule: bool = True
-    """Keep the paper's predicted-collision test false too (:class:`AvoidParams.paper_rule`)."""
-    obstacle_margin: float = 0.0
+    """Obstacle clearance windows (cells), as :class:`agents.planning.navigation.NavParams`."""
 
     @classmethod
-    def from_world(cls, world: WorldConfig, **overrides: Any) -> "ShieldParams":
-        """Physics from a :class:`sim.config.WorldConfig`, tuning from ``overrides``."""
-        return cls(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
-                   dt=float(world.dt), collision_radius=float(world.collision_radius), **overrides)
-
-    def avoid(self) -> AvoidParams:
-        return AvoidParams(max_velocity=self.max_velocity, max_acceleration=self.max_acceleration, dt=self.dt,
-                           collision_radius=self.collision_radius, horizon=self.horizon, comfort=self.comfort,
-                           robot_margin=self.robot_margin, paper_rule=self.paper_rule,
-                           obstacle_margin=self.obstacle_margin)
+    def from_world(cls, world: WorldConfig, **avoid: Any) -> "ShieldParams":
+        """Physics from a :class:`sim.config.WorldConfig`; ``avoid`` overrides the check's tuning."""
+        return cls(avoid=AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
+                                     dt=float(world.dt), collision_radius=float(world.collision_radius),
+                                     **{"paper_rule": True, **avoid}))
 
 
 def known_others(view: MindView, peer_window: int, dt: float) -> Others:
@@ -98,9 +85,8 @@ class SafetyShield:
     def __init__(self, params: ShieldParams | None = None) -> None:
         self.params = params or ShieldParams()
         p = self.params
-        self._avoid = p.avoid()
         # The brake of the check runs up to vmax^2 / (2 amax) + vmax dt px; the window covers it.
-        self._windows = ClearanceCache(p.window_half + int(math.ceil(p.collision_radius)) + 1, p.window_reuse)
+        self._windows = ClearanceCache(p.window_half + int(math.ceil(p.avoid.collision_radius)) + 1, p.window_reuse)
         self.checked = 0
         """Robot-ticks filtered since the last reset."""
         self.changed = 0
@@ -114,19 +100,19 @@ class SafetyShield:
     def filter(self, view: MindView, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(safe accelerations (n, 2) px/s^2, replaced (n,) bool) for the proposals ``accel``
         (n, 2) px/s^2 of ``view``'s rows.  Rows not replaced are returned unchanged."""
-        p = self.params
+        p, a_p = self.params, self.params.avoid
         accel = np.asarray(accel, dtype=np.float64).reshape(-1, 2)
         n = view.n
         if accel.shape[0] != n:
             raise ValueError(f"accel has {accel.shape[0]} rows, the view {n}")
         windows = [self._windows.get(int(view.ids[i]), view.fused_obs[i], view.shape, view.pos[i]) for i in range(n)]
-        a = kinematics.clip_norm(accel, p.max_acceleration)
-        v_des = kinematics.clip_norm(view.vel + a * p.dt, p.max_velocity)
+        a = kinematics.clip_norm(accel, a_p.max_acceleration)
+        v_des = kinematics.clip_norm(view.vel + a * a_p.dt, a_p.max_velocity)
         v_cmd = select_velocities(view.pos, view.vel, v_des, BatchClearance(windows),
-                                  known_others(view, p.peer_window, p.dt), self._avoid)
+                                  known_others(view, p.peer_window, a_p.dt), a_p)
         replaced = np.any(v_cmd != v_des, axis=1)
         out = accel.copy()
-        out[replaced] = (v_cmd[replaced] - view.vel[replaced]) / p.dt
+        out[replaced] = (v_cmd[replaced] - view.vel[replaced]) / a_p.dt
         self.checked += n
         self.changed += int(replaced.sum())
         return out, replaced

@@ -108,4 +108,4 @@ def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not()
     plain = make_controller(small_scenario(n=1, steps=1, planner="learned"))
     shielded = make_controller(small_scenario(n=1, steps=1, planner="learned-shield"))
     assert plain.navigator.shield is None
-    assert isinstance(shielded.navigator.shield, SafetyShield) and shielded.navigator.shield.params.paper_rule
+    assert isinstance(shielded.navigator.shield, SafetyShield) and shielded.navigator.shield.params.avoid.paper_rule

@@ -18,6 +18,20 @@ from sim import kinematics, sensing
 from sim.config import WorldConfig
 
 
+def generated_spots(seed: int, k: int, size: int = 128, difficulty: float = 0.4) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
+    """A seeded generated map (size, size) bool, ``k`` distinct free spots (k, 2) ``(x, y)`` px
+    of its largest free component, and the generator after drawing them."""
+    from scipy import ndimage
+
+    from sim import mapgen
+
+    rng = np.random.default_rng(seed)
+    g = mapgen.generate_map(size, difficulty, rng, clearing_radius=16)
+    lab, _ = ndimage.label(~kinematics.forbidden_grid(g, WorldConfig(size=size).collision_radius))
+    cells = np.argwhere(lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1)[:, ::-1] + 0.5
+    return g, cells[rng.choice(len(cells), k, replace=False)], rng
+
+
 def room_map(size: int = 128) -> np.ndarray:
     """A hand-made map: border, two walls with doorways, a few boxes. (size, size) bool."""
     g = np.zeros((size, size), dtype=bool)

@@ -7,12 +7,11 @@ import numpy as np
 from agents.planning.avoidance import held_positions
 from agents.planning.local import braking_positions
 from agents.planning.navigation import NavParams, PathNavigator
-from scipy import ndimage
 
-from sim import kinematics, mapgen
+from sim import kinematics
 from sim.config import WorldConfig
 
-from .sim_loop import drive, make_view, row_view
+from .sim_loop import drive, generated_spots, make_view, row_view
 
 CFG = WorldConfig(size=96)
 
@@ -173,12 +172,8 @@ def _paper_rule_hits(res, grid: np.ndarray, cfg: WorldConfig) -> int:
 
 def test_paper_rule_keeps_the_predicted_position_clear_too() -> None:
     # A seeded generated map (d = 0.4) where the world's rule alone lets robots skim walls.
-    rng = np.random.default_rng(1)
-    g = mapgen.generate_map(128, 0.4, rng, clearing_radius=16)
+    g, pick, _ = generated_spots(1, 8)
     cfg = WorldConfig(size=128)
-    lab, _ = ndimage.label(~kinematics.forbidden_grid(g, cfg.collision_radius))
-    cells = np.argwhere(lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1)[:, ::-1] + 0.5
-    pick = cells[rng.choice(len(cells), 8, replace=False)]
     starts, goals = pick[:4], pick[4:]
     plain = drive(g, starts, goals, PathNavigator(NavParams.from_world(cfg)), 400, cfg)
     strict = drive(g, starts, goals, PathNavigator(NavParams.from_world(cfg, paper_rule=True)), 400, cfg)

@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import ndimage
-
 from agents.planning.shield import SafetyShield, ShieldParams
 from agents.types import PeerMemory
-from sim import kinematics, mapgen
 from sim.config import WorldConfig
 
-from .sim_loop import drive, make_view, row_view
+from .sim_loop import drive, generated_spots, make_view, row_view
 from .test_navigation import _paper_rule_hits, box
 
 CFG = WorldConfig(size=96)
@@ -78,12 +75,8 @@ def test_two_robots_driven_head_on_do_not_collide() -> None:
 
 
 def test_random_accelerations_on_a_generated_map_never_collide() -> None:
-    rng = np.random.default_rng(3)
-    g = mapgen.generate_map(128, 0.4, rng, clearing_radius=16)
+    g, starts, _ = generated_spots(3, 6)
     cfg = WorldConfig(size=128)
-    lab, _ = ndimage.label(~kinematics.forbidden_grid(g, cfg.collision_radius))
-    cells = np.argwhere(lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1)[:, ::-1] + 0.5
-    starts = cells[rng.choice(len(cells), 6, replace=False)]
     raw = drive(g, starts, starts, Reckless(cfg.max_acceleration, np.random.default_rng(0)), 300, cfg)
     assert raw.obstacle_collisions > 0
     nav = Shielded(Reckless(cfg.max_acceleration, np.random.default_rng(0)), _shield(cfg))
