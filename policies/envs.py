@@ -46,7 +46,7 @@ coordinates).  The episode ends for all robots at ``stop_coverage`` (terminated)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Sequence
 
 import gymnasium as gym
@@ -149,6 +149,11 @@ class NavEnvConfig:
     keeps the paper's collision rule (``NavParams.paper_rule``)."""
     teacher_margin: float = 0.0
     """The teacher's extra obstacle clearance, px (``NavParams.obstacle_margin``)."""
+    teacher_sight: int = 0
+    """The teacher plans on the fused obstacles of the square window ``2 * teacher_sight + 1``
+    cells around the robot only (the rest counts as free), replanning every 10 ticks: with the
+    crop's half side (0.6 Rs) it sees what the policy sees, so its label is a function of the
+    observation rather than of a path through walls the policy cannot see.  0: the whole map."""
     shield: bool = False
     """Filter the actions through :class:`agents.planning.shield.SafetyShield` before the world
     applies them (a change of design on top of the paper; ``info["shielded"]`` says when it
@@ -168,6 +173,17 @@ class ExplEnvConfig:
     """With ``teacher``: also label every ``label_every``-th tick inside a macro step (the
     observation then and the teacher's action for it), collected in ``extra_labels``; 0: off.
     A macro step costs 50 ticks, so this gives behaviour cloning several labels per step."""
+
+
+def sight_limited(view: MindView, half: int) -> MindView:
+    """``view`` with each row's fused obstacles cleared outside the square of half side
+    ``half`` cells around the robot (its own derived-data cache)."""
+    h, w = view.shape
+    cell = np.floor(view.pos).astype(np.int64)  # (n, 2) (col, row)
+    rows = np.abs(np.arange(h)[None, :] - cell[:, 1:2]) <= half  # (n, H)
+    cols = np.abs(np.arange(w)[None, :] - cell[:, 0:1]) <= half  # (n, W)
+    obs = bitmaps.unpack(view.fused_obs, w) & rows[:, :, None] & cols[:, None, :]
+    return replace(view, fused_obs=bitmaps.pack(obs), _cache={})
 
 
 def _new_grid(preset: Preset, rng: np.random.Generator, difficulty: tuple[float, float]) -> np.ndarray:
@@ -253,8 +269,10 @@ class NavigationVecEnv(_TeamVecEnv):
         self.difficulty = cfg.difficulty
         super().__init__(preset, encoder, cfg.n_agents, seed, codec,
                          nav_bounds(int(encoder.latent_dim), preset.mind.max_neighbours))
-        self.teacher = (PathNavigator(NavParams.from_world(preset.world, paper_rule=True, obstacle_margin=cfg.teacher_margin))
-                        if cfg.teacher else None)
+        tune = dict(paper_rule=True, obstacle_margin=cfg.teacher_margin)
+        if cfg.teacher_sight:
+            tune["replan_every"] = 10
+        self.teacher = PathNavigator(NavParams.from_world(preset.world, **tune)) if cfg.teacher else None
         self.teacher_action: np.ndarray | None = None
         self.shield = SafetyShield(ShieldParams.from_world(preset.world)) if cfg.shield else None
 
@@ -307,7 +325,8 @@ class NavigationVecEnv(_TeamVecEnv):
 
     def _teach(self) -> None:
         if self.teacher is not None:
-            accel, _ = self.teacher.accelerate(self.view, self.targets, self.new_target)
+            view = sight_limited(self.view, self.cfg.teacher_sight) if self.cfg.teacher_sight else self.view
+            accel, _ = self.teacher.accelerate(view, self.targets, self.new_target)
             a = kinematics.clip_norm(accel, self.preset.world.max_acceleration) / self.preset.world.max_acceleration
             self.teacher_action = a.astype(np.float32)
         self.new_target[:] = False

@@ -86,6 +86,9 @@ class SacArgs:
     instead of the ridge probe."""
     teacher_margin: float = 0.0
     """Navigation teacher: extra obstacle clearance, px (:class:`policies.envs.NavEnvConfig`)."""
+    teacher_sight: int = 0
+    """Navigation teacher: plan on the crop's window only (cells of half side; 0: whole map;
+    :class:`policies.envs.NavEnvConfig`)."""
     shield: bool = False
     """Navigation: the policy's actions pass the classical safety shield in training and in the
     evaluations (:class:`agents.planning.shield.SafetyShield`; a change of design on top of the paper)."""
@@ -189,7 +192,8 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
     if args.task == "navigation":
         cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
                            target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
-                           difficulty=tuple(args.difficulty), shield=bool(args.shield))
+                           difficulty=tuple(args.difficulty), shield=bool(args.shield),
+                           teacher_sight=int(args.teacher_sight))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
         nav = None
@@ -777,6 +781,8 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                        help="read the latent through the autoencoder's frozen decoder + a CNN (instead of --probe-side)")
         p.add_argument("--teacher-margin", type=float, default=d.teacher_margin,
                        help="extra obstacle clearance (px) of the classical teacher")
+        p.add_argument("--teacher-sight", type=int, default=d.teacher_sight,
+                       help="the teacher plans on this many cells around the robot only (18 = the crop; 0: whole map)")
         p.add_argument("--shield", action="store_true",
                        help="the policy acts through the classical safety shield (training and evaluations)")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
@@ -826,6 +832,9 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     if task == "navigation":
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
         a.crop_decoder, a.teacher_margin, a.shield = bool(ns.crop_decoder), float(ns.teacher_margin), bool(ns.shield)
+        a.teacher_sight = int(ns.teacher_sight)
+        if a.teacher_sight < 0:
+            raise ValueError(f"--teacher-sight must be >= 0 cells, got {a.teacher_sight}")
         if a.crop_decoder and a.probe_side:
             raise ValueError("--crop-decoder and --probe-side are two ways to read the crop: give one")
         if not (0.0 <= a.teacher_margin <= 5.0):

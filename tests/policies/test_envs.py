@@ -155,11 +155,13 @@ def test_exploration_dense_labels_inside_a_macro_step(ae):
     assert not np.array_equal(env.extra_labels[0][0], env.extra_labels[-1][0])  # the robots moved between labels
 
 
-def test_navigation_teacher_keeps_the_papers_collision_rule(ae):
+@pytest.mark.parametrize("sight", [0, 18])
+def test_navigation_teacher_keeps_the_papers_collision_rule(ae, sight):
     """The teacher the policy is cloned from never ends a target episode in a collision, the
-    paper's predicted rule included (it plans with ``paper_rule``), and it arrives."""
+    paper's predicted rule included (it plans with ``paper_rule``), and it arrives, also when
+    it plans on the crop's window only (``teacher_sight``)."""
     env = NavigationVecEnv(get_preset("small"), ae, NavEnvConfig(n_agents=4, world_ticks=400, target_max_px=60,
-                                                                 teacher=True), seed=3)
+                                                                 teacher=True, teacher_sight=sight), seed=3)
     env.reset()
     arrived = collided = 0
     for _ in range(400):
@@ -217,3 +219,24 @@ def test_navigation_shield_lets_no_action_end_in_a_collision(ae):
         ended[shield] = collided
         assert (replaced > 0) == shield
     assert ended[False] > 0 and ended[True] == 0
+
+
+def test_sight_limited_clears_the_obstacles_outside_the_window_only():
+    """The local teacher's map: fused obstacles within ``half`` cells (Chebyshev) of the robot's
+    cell stay, all others are gone; the original view is untouched."""
+    from agents import bitmaps
+    from agents.types import NeighbourSet, PeerMemory, MindView
+    from policies.envs import sight_limited
+
+    obs = np.zeros((2, 12, 70), dtype=bool)
+    obs[:, 3, 3] = obs[:, 5, 8] = obs[:, 9, 9] = obs[:, 6, 66] = True
+    packed = bitmaps.pack(obs)
+    nb = NeighbourSet(np.full((2, 1), -1), np.zeros((2, 1, 2)), np.zeros((2, 1, 2)), np.zeros((2, 1, 2)))
+    view = MindView(0, np.arange(2), np.array([[5.7, 5.2], [65.1, 6.9]]), np.zeros((2, 2)), (12, 70), packed,
+                    packed.copy(), packed.copy(), packed.copy(), nb, PeerMemory.empty(2, 2))
+    got = bitmaps.unpack(sight_limited(view, 3).fused_obs, 70)
+    want = np.zeros_like(obs)
+    want[0, 3, 3] = want[0, 5, 8] = True       # robot 0 at cell (row 5, col 5): |dr|, |dc| <= 3
+    want[1, 6, 66] = True                       # robot 1 at cell (row 6, col 65)
+    assert np.array_equal(got, want)
+    assert np.array_equal(view.fused_obs, packed)

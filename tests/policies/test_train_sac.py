@@ -161,7 +161,8 @@ def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
 
 @pytest.mark.parametrize("flag,value,words", [("--probe-side", "4", "--probe-side must be 0 or an odd number"),
                                               ("--bc-beta", "1.5", "--bc-beta must be in [0, 1]"),
-                                              ("--reward-scale", "0", "--reward-scale must be a finite number > 0")])
+                                              ("--reward-scale", "0", "--reward-scale must be a finite number > 0"),
+                                              ("--teacher-sight", "-1", "--teacher-sight must be >= 0 cells")])
 def test_bad_training_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
     from swarm.cli import main
 
