@@ -392,7 +392,7 @@ def connector_config(settings, keys_dir: PathLike, role: str, robot: Optional[in
 
 def outside_connector(settings, keys_dir: Optional[PathLike], role: str, missing_keys: str):
     """:func:`connector_config` for a CLI tool joining a ``--secure`` run as ``role``, with the
-    user's mistakes as one-line :class:`swarm.cli.UsageError`\ s: no key directory
+    user's mistakes as one-line :class:`swarm.cli.UsageError` messages: no key directory
     (``missing_keys`` says how to give one), client mode, or no readable credential."""
     from .cli import UsageError
     from .keystore import KeyStoreError

@@ -40,6 +40,7 @@ import secrets
 import shlex
 import signal
 import subprocess
+import threading
 import sys
 import time
 from pathlib import Path
@@ -511,11 +512,22 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                             f"the sim exited with code {rc['sim']}: {group.tail('sim')} (logs in {group.logs})")
                     if timeout is not None and time.monotonic() - t0 > timeout:
                         return f"the run did not finish within {timeout:g} s (logs in {group.logs})"
+                    if interrupted.is_set():
+                        raise KeyboardInterrupt
                     await asyncio.sleep(0.1)
         finally:
             bar.close()
 
-    status = asyncio.run(main())
+    # Ctrl-C sets a flag the loop reads every 0.1 s, rather than relying on asyncio.run cancelling
+    # the task: a SIGINT that arrived while zenoh was opening the session was seen to be lost.
+    interrupted = threading.Event()
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.set()) if main_thread else None
+    try:
+        status = asyncio.run(main())
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     if status == "ok":
         # the sim told the others to stop; give them time to write their results
         others = [nm for nm in group.procs if nm != "sim"]
