@@ -40,8 +40,8 @@ import secrets
 import shlex
 import signal
 import subprocess
-import threading
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Optional
@@ -519,7 +519,7 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
             bar.close()
 
     # Ctrl-C sets a flag the loop reads every 0.1 s, rather than relying on asyncio.run cancelling
-    # the task: a SIGINT that arrived while zenoh was opening the session was seen to be lost.
+    # the task: under heavy load a SIGINT was once ignored for a minute that way.
     interrupted = threading.Event()
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.set()) if main_thread else None
