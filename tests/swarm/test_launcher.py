@@ -90,7 +90,15 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path):
             pids = pids_alive(out)
             assert len(pids) == 5
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=60) == 130
+            try:
+                code = proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                code = None
+            if code != 130:  # say what the launcher and the sim were doing (a rare flake on loaded machines)
+                log.flush()
+                tail = (tmp_path / "launcher.log").read_bytes()[-400:].decode(errors="replace")
+                sim = (out / "logs" / "sim.log").read_text()[-400:] if (out / "logs" / "sim.log").is_file() else ""
+                pytest.fail(f"launcher exit code {code} after SIGINT (want 130); launcher log ...{tail!r}; sim log ...{sim!r}")
         finally:
             _kill(proc)
     assert not pids_alive(out), "a node outlived the launcher"
