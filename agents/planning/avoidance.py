@@ -28,12 +28,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .local import BatchClearance, braking_positions
 
-__all__ = ["AvoidParams", "Others", "held_positions", "candidates", "nearest_others", "select_velocities"]
+if TYPE_CHECKING:
+    from ..types import MindView
+
+__all__ = ["AvoidParams", "Others", "known_others", "held_positions", "candidates", "nearest_others", "select_velocities"]
 
 _ANGLES = (30, -30, 60, -60, 90, -90, 135, -135, 180)
 _FAR = 1e9
@@ -74,6 +78,33 @@ class Others:
     vel: np.ndarray
     valid: np.ndarray
     gives_way: np.ndarray
+
+
+def known_others(view: "MindView", peer_window: int, dt: float) -> Others:
+    """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
+    (column r = robot r) then this tick's real neighbours not in that memory,
+    extrapolated to now at their reported velocity (``dt`` s per tick)."""
+    n = view.n
+    peers, nb = view.peers, view.neighbours
+    age = view.tick - peers.last_tick  # (n, R)
+    fresh = (peers.last_tick >= 0) & (age <= peer_window)
+    team = fresh.shape[1]
+    own = (view.ids[:, None] == np.arange(team)[None, :])
+    fresh &= ~own
+    nb_ids = nb.ids
+    in_memory = np.zeros(nb_ids.shape, dtype=bool)
+    real = nb_ids >= 0
+    rows, cols = np.nonzero(real)
+    ok = nb_ids[rows, cols] < team
+    in_memory[rows[ok], cols[ok]] = fresh[rows[ok], nb_ids[rows[ok], cols[ok]]]
+    nb_valid = real & ~in_memory & (nb_ids != view.ids[:, None])
+    pos = np.concatenate([peers.position + peers.velocity * (age * dt)[..., None], nb.position + nb.velocity * dt], axis=1)
+    vel = np.concatenate([peers.velocity, nb.velocity], axis=1)
+    valid = np.concatenate([fresh, nb_valid], axis=1)
+    ids = np.concatenate([np.broadcast_to(np.arange(team), (n, team)), nb_ids], axis=1)
+    gives_way = ids < view.ids[:, None]
+    pos = np.where(valid[..., None], pos, 1e9)
+    return Others(pos, np.where(valid[..., None], vel, 0.0), valid, gives_way & valid)
 
 
 def held_positions(pos: np.ndarray, vel: np.ndarray, v_cmd: np.ndarray, amax: float, dt: float, horizon: int) -> np.ndarray:

@@ -32,10 +32,9 @@ from sim.config import WorldConfig
 
 from ..types import MindView
 from .grid import CostField, GridParams, plan_grid_of, take_path
-from .avoidance import AvoidParams, Others, select_velocities
+from .avoidance import AvoidParams, Others, known_others, select_velocities
 from .local import BatchClearance, ClearanceCache, LocalClearance
 from .path import Polyline, shortcut_path
-from .shield import known_others
 
 __all__ = ["NavParams", "PathNavigator"]
 
@@ -254,5 +253,5 @@ class PathNavigator:
         return d * scale[:, None]
 
     def _others(self, view: MindView) -> Others:
-        """Other robots each row knows of (:func:`agents.planning.shield.known_others`)."""
+        """Other robots each row knows of (:func:`agents.planning.avoidance.known_others`)."""
         return known_others(view, self.params.peer_window, self.params.dt)

@@ -26,10 +26,10 @@ from sim import kinematics
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .avoidance import AvoidParams, Others, select_velocities
+from .avoidance import AvoidParams, known_others, select_velocities
 from .local import BatchClearance, ClearanceCache
 
-__all__ = ["ShieldParams", "SafetyShield", "known_others"]
+__all__ = ["ShieldParams", "SafetyShield"]
 
 
 @dataclass(frozen=True)
@@ -50,33 +50,6 @@ class ShieldParams:
         return cls(avoid=AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
                                      dt=float(world.dt), collision_radius=float(world.collision_radius),
                                      **{"paper_rule": True, **avoid}))
-
-
-def known_others(view: MindView, peer_window: int, dt: float) -> Others:
-    """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
-    (column r = robot r) then this tick's real neighbours not in that memory,
-    extrapolated to now at their reported velocity (``dt`` s per tick)."""
-    n = view.n
-    peers, nb = view.peers, view.neighbours
-    age = view.tick - peers.last_tick  # (n, R)
-    fresh = (peers.last_tick >= 0) & (age <= peer_window)
-    team = fresh.shape[1]
-    own = (view.ids[:, None] == np.arange(team)[None, :])
-    fresh &= ~own
-    nb_ids = nb.ids
-    in_memory = np.zeros(nb_ids.shape, dtype=bool)
-    real = nb_ids >= 0
-    rows, cols = np.nonzero(real)
-    ok = nb_ids[rows, cols] < team
-    in_memory[rows[ok], cols[ok]] = fresh[rows[ok], nb_ids[rows[ok], cols[ok]]]
-    nb_valid = real & ~in_memory & (nb_ids != view.ids[:, None])
-    pos = np.concatenate([peers.position + peers.velocity * (age * dt)[..., None], nb.position + nb.velocity * dt], axis=1)
-    vel = np.concatenate([peers.velocity, nb.velocity], axis=1)
-    valid = np.concatenate([fresh, nb_valid], axis=1)
-    ids = np.concatenate([np.broadcast_to(np.arange(team), (n, team)), nb_ids], axis=1)
-    gives_way = ids < view.ids[:, None]
-    pos = np.where(valid[..., None], pos, 1e9)
-    return Others(pos, np.where(valid[..., None], vel, 0.0), valid, gives_way & valid)
 
 
 class SafetyShield:
