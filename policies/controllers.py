@@ -27,7 +27,14 @@ from sim.config import Preset, get_preset
 from .envs import scale_action
 from .observations import ObservationBuilder
 
-__all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy", "WEIGHTS_DIR"]
+__all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
+           "WEIGHTS_DIR", "SHIELD_TUNING"]
+
+SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100}
+"""How the shield of planner ``learned-shield`` steers a replaced action
+(:class:`agents.planning.shield.ShieldParams`): half of vmax toward the waypoint, and a
+100-tick slide along a wall that would otherwise hold the robot at rest.  Chosen on held-out
+navigation worlds 90001-90012 (``docs/results_notes.md``)."""
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 _TASK_FILE = {"navigation": "nav", "exploration": "expl"}
@@ -135,7 +142,7 @@ class LearnedNavigator:
         if shield:
             from agents.planning.shield import SafetyShield, ShieldParams
 
-            guard = SafetyShield(ShieldParams.from_world(preset.world))
+            guard = SafetyShield(ShieldParams.from_world(preset.world, **SHIELD_TUNING))
         return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration, shield=guard)
 
     def reset(self, ids: np.ndarray, rng=None) -> None:
@@ -160,7 +167,7 @@ class LearnedNavigator:
             stuck[i] = tick - self._since[rid] >= self.max_ticks or tick - at >= self.stuck_ticks
         accel = scale_action(action, self.amax)
         if self.shield is not None:
-            accel, _ = self.shield.filter(view, accel)
+            accel, _ = self.shield.filter(view, accel, goals=targets)
         return accel, stuck
 
 

@@ -158,6 +158,11 @@ class NavEnvConfig:
     """Filter the actions through :class:`agents.planning.shield.SafetyShield` before the world
     applies them (a change of design on top of the paper; ``info["shielded"]`` says when it
     replaced one).  The reward is that of the filtered action, which the world carried out."""
+    shield_goal_pull: float = 0.0
+    """The shield's :attr:`agents.planning.shield.ShieldParams.goal_pull` (the robots' targets
+    are its goals)."""
+    shield_slide_ticks: int = 0
+    """The shield's :attr:`agents.planning.shield.ShieldParams.slide_ticks`."""
 
 
 @dataclass(frozen=True)
@@ -274,7 +279,8 @@ class NavigationVecEnv(_TeamVecEnv):
             tune["replan_every"] = 10
         self.teacher = PathNavigator(NavParams.from_world(preset.world, **tune)) if cfg.teacher else None
         self.teacher_action: np.ndarray | None = None
-        self.shield = SafetyShield(ShieldParams.from_world(preset.world)) if cfg.shield else None
+        self.shield = SafetyShield(ShieldParams.from_world(preset.world, goal_pull=cfg.shield_goal_pull,
+                                                             slide_ticks=cfg.shield_slide_ticks)) if cfg.shield else None
 
     # --- targets
     def _draw_targets(self, which: np.ndarray) -> None:
@@ -357,7 +363,7 @@ class NavigationVecEnv(_TeamVecEnv):
         accel = scale_action(self._actions, w.max_acceleration)
         shielded = np.zeros(n, dtype=bool)
         if self.shield is not None:
-            accel, shielded = self.shield.filter(self.view, accel)
+            accel, shielded = self.shield.filter(self.view, accel, goals=self.targets)
         prev = self.team.state.pos.copy()
         res = self.ticker.end(accel, self.targets)
         pos, vel = res.state.pos, res.state.vel

@@ -92,6 +92,12 @@ class SacArgs:
     shield: bool = False
     """Navigation: the policy's actions pass the classical safety shield in training and in the
     evaluations (:class:`agents.planning.shield.SafetyShield`; a change of design on top of the paper)."""
+    shield_goal_pull: float = 0.0
+    """With ``shield``: how strongly a replaced action is steered toward the target
+    (:attr:`agents.planning.shield.ShieldParams.goal_pull`)."""
+    shield_slide_ticks: int = 0
+    """With ``shield_goal_pull``: ticks a robot held at rest slides along the wall
+    (:attr:`agents.planning.shield.ShieldParams.slide_ticks`)."""
     reward_scale: float = 1.0
     """Factor on the rewards the learner sees (replay buffer); evaluations report the paper's
     unscaled returns.  The +1500 arrival term puts Q-values in the thousands otherwise."""
@@ -193,7 +199,8 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
         cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
                            target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
                            difficulty=tuple(args.difficulty), shield=bool(args.shield),
-                           teacher_sight=int(args.teacher_sight))
+                           teacher_sight=int(args.teacher_sight), shield_goal_pull=float(args.shield_goal_pull),
+                           shield_slide_ticks=int(args.shield_slide_ticks))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
         nav = None
@@ -539,6 +546,35 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
     }
 
 
+def merge_navigation_evals(evals: list[dict[str, Any]]) -> dict[str, Any]:
+    """One :func:`evaluate_navigation` record from several over disjoint worlds of the same
+    length (counts summed, means weighted by what they average over)."""
+    if not evals:
+        raise ValueError("no navigation evaluations to merge")
+    if len({int(e["ticks"]) for e in evals}) != 1:
+        raise ValueError("navigation evaluations of different world lengths cannot be merged")
+    counts = ("finished", "arrived", "collided", "world_collided", "timeout", "unfinished")
+    out: dict[str, Any] = {"seeds": [s for e in evals for s in e["seeds"]], "ticks": int(evals[0]["ticks"])}
+    out.update({k: int(sum(e[k] for e in evals)) for k in counts})
+    kinds: dict[str, int] = {}
+    for e in evals:
+        for k, v in e["collision_kinds"].items():
+            kinds[k] = kinds.get(k, 0) + int(v)
+    out["collision_kinds"] = dict(sorted(kinds.items()))
+    fin = out["finished"]
+    out["success_rate"] = out["arrived"] / fin if fin else 0.0
+    out["collision_rate"] = out["collided"] / fin if fin else 0.0
+    out["world_collision_rate"] = out["world_collided"] / fin if fin else 0.0
+    arrived = [(e["mean_ticks_to_arrive"], e["arrived"]) for e in evals if e["mean_ticks_to_arrive"] is not None]
+    out["mean_ticks_to_arrive"] = (sum(m * n for m, n in arrived) / sum(n for _, n in arrived)) if arrived else None
+    ended = [(e["mean_return"], e["finished"] + e["unfinished"]) for e in evals]
+    total = sum(n for _, n in ended)
+    out["mean_return"] = sum(m * n for m, n in ended) / total if total else 0.0
+    worlds = [(e["shielded_share"], len(e["seeds"])) for e in evals]  # every world: same robots x ticks
+    out["shielded_share"] = sum(m * n for m, n in worlds) / sum(n for _, n in worlds)
+    return out
+
+
 def evaluate_exploration(predict, args: SacArgs, preset, encoder, seeds=None) -> dict[str, Any]:
     """Held-out worlds: one exploration episode each; final coverage and T80 (s)."""
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
@@ -785,6 +821,10 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                        help="the teacher plans on this many cells around the robot only (18 = the crop; 0: whole map)")
         p.add_argument("--shield", action="store_true",
                        help="the policy acts through the classical safety shield (training and evaluations)")
+        p.add_argument("--shield-goal-pull", type=float, default=d.shield_goal_pull,
+                       help="with --shield: a replaced action is steered this much (share of vmax) toward the target")
+        p.add_argument("--shield-slide-ticks", type=int, default=d.shield_slide_ticks,
+                       help="with --shield-goal-pull: ticks a robot the shield holds at rest slides along the wall (0: off)")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
     p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
     p.add_argument("--features", choices=("flat", "relative"), default=None,
@@ -832,7 +872,12 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     if task == "navigation":
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
         a.crop_decoder, a.teacher_margin, a.shield = bool(ns.crop_decoder), float(ns.teacher_margin), bool(ns.shield)
-        a.teacher_sight = int(ns.teacher_sight)
+        a.teacher_sight, a.shield_goal_pull = int(ns.teacher_sight), float(ns.shield_goal_pull)
+        a.shield_slide_ticks = int(ns.shield_slide_ticks)
+        if a.shield_slide_ticks < 0:
+            raise ValueError(f"--shield-slide-ticks must be >= 0 ticks, got {a.shield_slide_ticks}")
+        if not (0.0 <= a.shield_goal_pull <= 2.0):
+            raise ValueError(f"--shield-goal-pull must be in [0, 2] (share of vmax), got {a.shield_goal_pull}")
         if a.teacher_sight < 0:
             raise ValueError(f"--teacher-sight must be >= 0 cells, got {a.teacher_sight}")
         if a.crop_decoder and a.probe_side:

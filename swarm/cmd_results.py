@@ -20,10 +20,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
+
+from sim.config import get_preset
 
 from .args import difficulty_list, int_list, positive_int
 
@@ -39,34 +44,70 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
     r.add_argument("--difficulty", type=difficulty_list, default=[0.1, 0.2, 0.3, 0.4])
     r.add_argument("--unfamiliar-agents", type=int_list, default=[10])
     r.add_argument("--unfamiliar-episodes", type=positive_int, default=1)
-    r.add_argument("--nav-seeds", type=int_list, default=[90001, 90002, 90003], help="held-out navigation worlds")
+    r.add_argument("--nav-seeds", type=int_list, default=list(range(90001, 90013)),
+                   help="held-out navigation worlds (difficulty drawn per world: a few worlds swing the rates by tens of points)")
     r.add_argument("--nav-ticks", type=positive_int, default=800, help="ticks per navigation world")
     r.add_argument("--notes", default=None, help="a markdown file appended to the page (the reading of the numbers)")
     common(r)
     r.set_defaults(func=main_results)
 
 
-def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[str], dict]:
-    """Held-out navigation check of the shipped policy and of its teacher."""
-    from policies.controllers import load_policy, policy_paths, rowwise_actions
-    from policies.latent_codec import load_autoencoder
-    from policies.train_sac import SacArgs, evaluate_navigation
-    from sim.config import get_preset
+NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")
 
+
+def _nav_job(job: tuple[str, str, int, int]) -> dict:
+    """One row of the navigation table on one world: (preset, row, seed, ticks) -> the
+    :func:`policies.train_sac.evaluate_navigation` record (a picklable worker function)."""
+    from policies.controllers import SHIELD_TUNING, load_policy, policy_paths, rowwise_actions
+    from policies.latent_codec import load_autoencoder
+    from policies.train_sac import evaluate_navigation
+
+    preset_name, row, seed, ticks = job
     preset = get_preset(preset_name)
     path, _ = policy_paths(preset_name, "navigation")
     model, meta = load_policy(path, "navigation", preset)
-    enc = load_autoencoder(preset_name)
+    args = _nav_args(preset, meta)
+    if row == "learned + shield":
+        args = replace(args, shield=True, shield_goal_pull=SHIELD_TUNING["goal_pull"], shield_slide_ticks=SHIELD_TUNING["slide_ticks"])
+    predict = None if row.startswith("teacher") else (lambda o: rowwise_actions(model, o))
+    return evaluate_navigation(predict, args, preset, load_autoencoder(preset_name), [seed], ticks)
+
+
+def _nav_args(preset, meta: dict):
+    from policies.train_sac import SacArgs
+
     tr = meta.get("args", {})
-    args = SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
+    return SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
                    target_max_px=tr.get("target_max_px", 100.0), target_timeout=int(tr.get("target_timeout", 600)),
                    difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), progress=False)
-    def predict(o):
-        return rowwise_actions(model, o)
 
-    rows = {"learned": evaluate_navigation(predict, args, preset, enc, seeds, ticks),
-            "learned + shield": evaluate_navigation(predict, replace(args, shield=True), preset, enc, seeds, ticks),
-            "teacher (PathNavigator)": evaluate_navigation(None, args, preset, enc, seeds, ticks)}
+
+def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 1) -> tuple[list[str], dict]:
+    """Held-out navigation check of the shipped policy and of its teacher, one job per
+    (row, world) in ``workers`` processes."""
+    from policies.controllers import SHIELD_TUNING, load_policy, policy_paths
+    from policies.train_sac import merge_navigation_evals
+
+    from .cmd_eval import _one_thread
+
+    preset = get_preset(preset_name)
+    path, _ = policy_paths(preset_name, "navigation")
+    _, meta = load_policy(path, "navigation", preset)
+    args = _nav_args(preset, meta)
+    jobs = [(preset_name, row, int(s), int(ticks)) for row in NAV_ROWS for s in seeds]
+    # spawn, not fork: see cmd_eval._run_all
+    pool = (ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
+            if workers > 1 else None)
+    done = []
+    try:
+        with tqdm(total=len(jobs), desc="navigation worlds", unit="world") as bar:
+            for ev in (map(_nav_job, jobs) if pool is None else pool.map(_nav_job, jobs)):
+                done.append(ev)
+                bar.update(1)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    rows = {row: merge_navigation_evals([ev for (_, r, _, _), ev in zip(jobs, done) if r == row]) for row in NAV_ROWS}
     md = ["## Navigation policy on held-out worlds\n",
           f"`{path.name}`: {meta.get('timesteps')} SAC transitions after the warm start "
           f"({_warm_start(meta)}); {args.n_agents} robots per world, targets "
@@ -77,9 +118,11 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int) -> tuple[list[s
           "world actually stopped the robot.  After a collision the robot restarts at rest at a random free spot "
           "(as a Gymnasium reset would), so each target episode is a fresh trial; the teacher keeps the paper's "
           "rule too (`NavParams.paper_rule`).  With the shield (`agents.planning.shield.SafetyShield`) the "
-          "policy's accelerations pass the classical avoidance check first; a robot it stops short of a wall "
-          "stalls until the time limit unless the policy steers away, so *arrived of all begun* also counts "
-          "the target episodes the end of the world cut short as failures.\n",
+          "policy's accelerations pass the classical avoidance check first; a replaced action is searched "
+          f"around the policy's plus {SHIELD_TUNING['goal_pull']} vmax toward the target, and a robot the check "
+          f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks.  A robot "
+          "that stalls holds its target until the time limit, so *arrived of all begun* also counts the target "
+          "episodes the end of the world cut short as failures.\n",
           "| controller | finished target episodes | arrived | arrived of all begun | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind | actions the shield replaced |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for name, ev in rows.items():
@@ -169,7 +212,7 @@ def main_results(args: argparse.Namespace) -> int:
     if args.notes and not Path(args.notes).is_file():
         raise UsageError(f"--notes {args.notes}: no such file")
     md += _training_section(args.preset)
-    nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks))
+    nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks), int(args.workers))
     md += nav_md
     cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
     tables, curves = {}, {}

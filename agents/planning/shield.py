@@ -7,7 +7,11 @@ command keeps one tick plus a full brake out of the cells the world forbids (and
 ``paper_rule``, out of the paper's predicted collisions), and away from the other robots
 the mind knows of.  An admissible proposal that no robot penalises passes unchanged, bit
 for bit; otherwise the cheapest admissible alternative around it is used (the same
-candidates and costs as :class:`agents.planning.navigation.PathNavigator`).
+candidates and costs as :class:`agents.planning.navigation.PathNavigator`).  Given the
+robots' goals and a ``goal_pull``, a replaced proposal is searched around the proposal plus
+a pull toward the goal: a policy pushing into a wall is then slid along it rather than held
+at rest in front of it (the nearest safe command to "into the wall" is "stay", and a
+memoryless policy proposes the same again next tick).
 
 This is a change of design on top of the paper (whose policy acts alone): the policy still
 decides where to go, the shield only vetoes what would collide.  Per robot (keyed by id)
@@ -31,6 +35,9 @@ from .local import BatchClearance, ClearanceCache
 
 __all__ = ["ShieldParams", "SafetyShield"]
 
+_AT_REST = 1e-6
+"""Speeds (px/s) below this are rest: a robot held there by the check would stay for good."""
+
 
 @dataclass(frozen=True)
 class ShieldParams:
@@ -43,11 +50,24 @@ class ShieldParams:
     window_half: int = 20
     window_reuse: int = 10
     """Obstacle clearance windows (cells), as :class:`agents.planning.navigation.NavParams`."""
+    goal_pull: float = 0.0
+    """When a proposal is replaced and :meth:`SafetyShield.filter` is given the robots' goals,
+    the alternative is chosen around the proposal plus ``goal_pull * vmax`` toward the goal
+    instead of around the proposal alone (0: off).  Without it a policy that keeps pushing
+    into a wall is held at rest there for good: the nearest safe command to "into the wall"
+    is "stay"."""
+    slide_ticks: int = 0
+    """With ``goal_pull``: a robot the check would hold at rest even so (a wall square across
+    its way to the goal) slides along the wall instead: for this many ticks, or until its goal
+    changes, the pull of its replaced proposals points along the wall rather than at the goal
+    (the other way round if it is held at rest again while sliding).  0: off."""
+    slide_speed: float = 3.0
+    """Speed (px/s) of the first command of a slide."""
 
     @classmethod
-    def from_world(cls, world: WorldConfig, **avoid: Any) -> "ShieldParams":
+    def from_world(cls, world: WorldConfig, goal_pull: float = 0.0, slide_ticks: int = 0, **avoid: Any) -> "ShieldParams":
         """Physics from a :class:`sim.config.WorldConfig`; ``avoid`` overrides the check's tuning."""
-        return cls(avoid=AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
+        return cls(goal_pull=float(goal_pull), slide_ticks=int(slide_ticks), avoid=AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
                                      dt=float(world.dt), collision_radius=float(world.collision_radius),
                                      **{"paper_rule": True, **avoid}))
 
@@ -64,29 +84,75 @@ class SafetyShield:
         """Robot-ticks filtered since the last reset."""
         self.changed = 0
         """Of those, the ones whose acceleration the shield replaced."""
+        self._slides: dict[int, tuple[np.ndarray, int, np.ndarray]] = {}
+        """Robot id -> (unit direction (2,) of its slide along a wall, tick it began, the goal
+        (2,) it slides for: a new goal ends the slide)."""
 
     def reset(self) -> None:
         self._windows.clear()
+        self._slides = {}
         self.checked = 0
         self.changed = 0
 
-    def filter(self, view: MindView, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def filter(self, view: MindView, accel: np.ndarray, goals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(safe accelerations (n, 2) px/s^2, replaced (n,) bool) for the proposals ``accel``
-        (n, 2) px/s^2 of ``view``'s rows.  Rows not replaced are returned unchanged."""
+        (n, 2) px/s^2 of ``view``'s rows.  Rows not replaced are returned unchanged.
+        ``goals`` (n, 2) px: where each robot is heading, used by ``goal_pull`` only."""
         p, a_p = self.params, self.params.avoid
         accel = np.asarray(accel, dtype=np.float64).reshape(-1, 2)
         n = view.n
         if accel.shape[0] != n:
             raise ValueError(f"accel has {accel.shape[0]} rows, the view {n}")
+        if goals is not None:
+            goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
+            if goals.shape[0] != n:
+                raise ValueError(f"goals has {goals.shape[0]} rows, the view {n}")
         windows = [self._windows.get(int(view.ids[i]), view.fused_obs[i], view.shape, view.pos[i]) for i in range(n)]
         a = kinematics.clip_norm(accel, a_p.max_acceleration)
         v_des = kinematics.clip_norm(view.vel + a * a_p.dt, a_p.max_velocity)
-        v_cmd = select_velocities(view.pos, view.vel, v_des, BatchClearance(windows),
-                                  known_others(view, p.peer_window, a_p.dt), a_p)
+        clear = BatchClearance(windows)
+        others = known_others(view, p.peer_window, a_p.dt)
+        v_cmd = select_velocities(view.pos, view.vel, v_des, clear, others, a_p)
         replaced = np.any(v_cmd != v_des, axis=1)
+        if goals is not None and p.goal_pull > 0.0 and replaced.any():
+            v_cmd = self._pull(view, goals, v_des, v_cmd, replaced, clear, others)
         out = accel.copy()
         out[replaced] = (v_cmd[replaced] - view.vel[replaced]) / a_p.dt
         self.checked += n
         self.changed += int(replaced.sum())
         return out, replaced
 
+    def _pull(self, view: MindView, goals: np.ndarray, v_des: np.ndarray, v_cmd: np.ndarray, replaced: np.ndarray,
+              clear: BatchClearance, others) -> np.ndarray:
+        """Commands (n, 2) px/s of the replaced rows searched around ``v_des`` plus the pull
+        toward the goal, or along the wall while a slide lasts (``goal_pull``, ``slide_ticks``)."""
+        p, a_p = self.params, self.params.avoid
+        tick = int(view.tick)
+        ids = view.ids.tolist()
+        way = kinematics.clip_norm(goals - view.pos, 1.0)
+        sliding = np.zeros(view.n, dtype=bool)
+        for i in np.flatnonzero(replaced):
+            slide = self._slides.get(int(ids[i]))
+            if slide is not None and tick - slide[1] < p.slide_ticks and np.array_equal(slide[2], goals[i]):
+                way[i], sliding[i] = slide[0], True
+        v_alt = kinematics.clip_norm(v_des + p.goal_pull * a_p.max_velocity * way, a_p.max_velocity)
+        v_alt = np.where(replaced[:, None], v_alt, v_des)
+        v_cmd = np.where(replaced[:, None], select_velocities(view.pos, view.vel, v_alt, clear, others, a_p), v_cmd)
+        if p.slide_ticks <= 0:
+            return v_cmd
+        held = replaced & (np.hypot(v_cmd[:, 0], v_cmd[:, 1]) < _AT_REST) & (np.hypot(view.vel[:, 0], view.vel[:, 1]) < _AT_REST)
+        if not held.any():
+            return v_cmd
+        unit = kinematics.clip_norm((goals - view.pos) * 1e9, 1.0)
+        left = np.stack([-unit[:, 1], unit[:, 0]], axis=1)  # the side the avoidance rule's bias turns to
+        # A fresh hold slides left of the goal first; one held again mid-slide turns back.
+        first = np.where(sliding[:, None], -way, left)
+        todo = held & np.any(first != 0.0, axis=1)
+        for cand in (first, -first):
+            v_try = p.slide_speed * cand
+            ok = todo & np.all(select_velocities(view.pos, view.vel, v_try, clear, others, a_p) == v_try, axis=1)
+            v_cmd[ok] = v_try[ok]
+            for i in np.flatnonzero(ok):
+                self._slides[int(ids[i])] = (cand[i].copy(), tick, goals[i].copy())
+            todo &= ~ok
+        return v_cmd

@@ -109,3 +109,43 @@ def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not()
     shielded = make_controller(small_scenario(n=1, steps=1, planner="learned-shield"))
     assert plain.navigator.shield is None
     assert isinstance(shielded.navigator.shield, SafetyShield) and shielded.navigator.shield.params.avoid.paper_rule
+    from policies.controllers import SHIELD_TUNING
+
+    p = shielded.navigator.shield.params
+    assert (p.goal_pull, p.slide_ticks) == (SHIELD_TUNING["goal_pull"], SHIELD_TUNING["slide_ticks"]) and p.goal_pull > 0
+
+
+def test_the_learned_navigator_tells_its_shield_the_waypoints():
+    """The shield's goal pull needs each robot's waypoint: LearnedNavigator passes its targets."""
+    from policies.controllers import LearnedNavigator
+
+    seen = {}
+
+    class Actor:
+        def __call__(self, obs, deterministic=True):
+            return torch.ones((1, 2))
+
+    class Model:
+        actor = Actor()
+
+    class Builder:
+        def navigation(self, view, targets):
+            return np.zeros((view.n, 4), dtype=np.float32)
+
+    class Shield:
+        def reset(self):
+            pass
+
+        def filter(self, view, accel, goals=None):
+            seen["goals"] = goals
+            return accel, np.zeros(view.n, bool)
+
+    from agents.types import PeerMemory
+    from tests.agents.planning.sim_loop import make_view
+
+    obs = np.zeros((2, 16, 16), bool)
+    view = make_view(0, np.array([[4.0, 4.0], [9.0, 9.0]]), np.zeros((2, 2)), obs, obs, obs, obs, PeerMemory.empty(2, 2))
+    nav = LearnedNavigator(Model(), Builder(), 5.0, shield=Shield())
+    targets = np.array([[12.0, 3.0], [1.0, 14.0]])
+    accel, _ = nav.accelerate(view, targets, np.array([True, True]))
+    assert np.array_equal(seen["goals"], targets) and np.allclose(accel, 5.0 / np.sqrt(2.0))

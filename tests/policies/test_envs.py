@@ -240,3 +240,21 @@ def test_sight_limited_clears_the_obstacles_outside_the_window_only():
     want[1, 6, 66] = True                       # robot 1 at cell (row 6, col 65)
     assert np.array_equal(got, want)
     assert np.array_equal(view.fused_obs, packed)
+
+
+def test_navigation_shield_goal_pull_uses_the_targets_and_keeps_every_rule(ae):
+    """``shield_goal_pull`` reaches the shield with the env's targets: the same random actions
+    are carried out differently once a replaced one is pulled, and still none collides."""
+    runs = {}
+    for pull in (0.0, 0.5):
+        rng = np.random.default_rng(0)
+        env = NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=3, world_ticks=200, shield=True, shield_goal_pull=pull), seed=5)
+        env.reset()
+        collided, track = 0, []
+        for _ in range(150):
+            _, _, dones, infos = env.step(rng.uniform(-1, 1, (3, 2)).astype(np.float32))
+            collided += sum(bool(infos[i].get("collided")) for i in np.flatnonzero(dones))
+            track.append(env.team.state.pos.copy())
+        assert collided == 0
+        runs[pull] = np.array(track)
+    assert not np.array_equal(runs[0.0], runs[0.5])

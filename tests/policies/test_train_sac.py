@@ -162,7 +162,9 @@ def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
 @pytest.mark.parametrize("flag,value,words", [("--probe-side", "4", "--probe-side must be 0 or an odd number"),
                                               ("--bc-beta", "1.5", "--bc-beta must be in [0, 1]"),
                                               ("--reward-scale", "0", "--reward-scale must be a finite number > 0"),
-                                              ("--teacher-sight", "-1", "--teacher-sight must be >= 0 cells")])
+                                              ("--teacher-sight", "-1", "--teacher-sight must be >= 0 cells"),
+                                              ("--shield-goal-pull", "-0.5", "--shield-goal-pull must be in [0, 2]"),
+                                              ("--shield-slide-ticks", "-3", "--shield-slide-ticks must be >= 0 ticks")])
 def test_bad_training_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
     from swarm.cli import main
 
@@ -207,3 +209,36 @@ def test_crop_decoder_policy_saves_its_decoder_and_loads_back(tmp_path):
     want = np.array([[[img[b][owner == r][:, owner == q].mean() for q in (0, 18, 36)] for r in (0, 18, 36)] for b in range(3)])
     got = fe.crop(torch.as_tensor(z)).numpy()[:, [0, 18, 36]][:, :, [0, 18, 36]]
     np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_navigation_evaluations_merged_over_worlds_equal_one_evaluation_of_them_all(shield):
+    """``merge_navigation_evals`` of per-world records = the record of one evaluation over the
+    same worlds: counts exactly, the means up to rounding (what ``swarm eval results`` relies on
+    when it spreads the worlds over processes)."""
+    from policies.autoencoder import MapAutoencoder
+    from policies.train_sac import merge_navigation_evals
+
+    torch.manual_seed(0)
+    enc = MapAutoencoder(PRESET.autoencoder).eval()
+    args = _args("unused.zip", n_agents=3, eval_ticks=120, world_ticks=120, difficulty=(0.3, 0.3), shield=shield,
+                 shield_goal_pull=0.5 if shield else 0.0, shield_slide_ticks=50 if shield else 0)
+    w = np.random.default_rng(1).normal(size=(4096, 2)) * 0.05
+
+    def predict(o):  # a fixed, deterministic reckless policy
+        return np.tanh(o @ w[: o.shape[1]]).astype(np.float32)
+
+    seeds = (31, 32, 33)
+    whole = evaluate_navigation(predict, args, PRESET, enc, seeds)
+    merged = merge_navigation_evals([evaluate_navigation(predict, args, PRESET, enc, (s,)) for s in seeds])
+    assert whole["finished"] > 0 and (whole["collided"] > 0) != shield
+    for k in ("seeds", "finished", "arrived", "collided", "world_collided", "timeout", "unfinished", "collision_kinds"):
+        assert merged[k] == whole[k], k
+    for k in ("success_rate", "collision_rate", "mean_return", "shielded_share"):
+        assert merged[k] == pytest.approx(whole[k], rel=1e-9, abs=1e-12), k
+    if whole["mean_ticks_to_arrive"] is None:
+        assert merged["mean_ticks_to_arrive"] is None
+    else:
+        assert merged["mean_ticks_to_arrive"] == pytest.approx(whole["mean_ticks_to_arrive"], rel=1e-9)
+    with pytest.raises(ValueError, match="different world lengths"):
+        merge_navigation_evals([whole, {**whole, "ticks": 7}])

@@ -47,6 +47,28 @@ class Shielded:
         return self.shield.filter(view, accel)[0], stuck
 
 
+class Pusher:
+    """Full acceleration down and to the right, whatever the target (a policy that keeps
+    pushing into the floor below it)."""
+
+    def __init__(self, amax: float) -> None:
+        self.amax = amax
+
+    def reset(self, ids, seed=0) -> None:
+        pass
+
+    def accelerate(self, view, targets, new_target):
+        return np.tile([self.amax / np.sqrt(2.0)] * 2, (view.n, 1)), np.zeros(view.n, bool)
+
+
+class GoalShielded(Shielded):
+    """A shielded navigator that also tells the shield where each robot is heading."""
+
+    def accelerate(self, view, targets, new_target):
+        accel, stuck = self.nav.accelerate(view, targets, new_target)
+        return self.shield.filter(view, accel, goals=targets)[0], stuck
+
+
 def _shield(cfg: WorldConfig = CFG) -> SafetyShield:
     return SafetyShield(ShieldParams.from_world(cfg))
 
@@ -96,18 +118,20 @@ def test_a_safe_proposal_passes_bit_for_bit() -> None:
     assert not replaced[0] and np.array_equal(out, accel)
 
 
-def test_one_robot_alone_equals_the_same_robot_in_a_batch() -> None:
+@pytest.mark.parametrize("tuning", [{}, {"goal_pull": 0.5, "slide_ticks": 50}])
+def test_one_robot_alone_equals_the_same_robot_in_a_batch(tuning) -> None:
     g = box()
     g[40:56, 40:56] = True
     starts = np.array([[15.5, 15.5], [80.5, 20.5], [20.5, 80.5]])
     goals = np.array([[80.5, 80.5], [15.5, 75.5], [78.5, 18.5]])
-    res = drive(g, starts, goals, Shielded(Reckless(CFG.max_acceleration), _shield()), 120, CFG, record=True)
+    params = ShieldParams.from_world(CFG, **tuning)
+    res = drive(g, starts, goals, GoalShielded(Reckless(CFG.max_acceleration), SafetyShield(params)), 120, CFG, record=True)
     for i in range(3):
-        alone, nav = _shield(), Reckless(CFG.max_acceleration)
+        alone, nav = SafetyShield(params), Reckless(CFG.max_acceleration)
         for tick, view in enumerate(res.views):
             one = row_view(view, i)
             raw, _ = nav.accelerate(one, goals[i:i + 1], np.array([False]))
-            assert np.array_equal(alone.filter(one, raw)[0][0], res.accel[tick, i])
+            assert np.array_equal(alone.filter(one, raw, goals=goals[i:i + 1])[0][0], res.accel[tick, i])
 
 
 def test_a_proposal_batch_of_the_wrong_size_is_refused() -> None:
@@ -115,3 +139,72 @@ def test_a_proposal_batch_of_the_wrong_size_is_refused() -> None:
     view = make_view(0, np.array([[48.0, 48.0]]), np.zeros((1, 2)), obs, obs, obs, obs, PeerMemory.empty(1, 1))
     with pytest.raises(ValueError, match="accel has 2 rows, the view 1"):
         _shield().filter(view, np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize("pull", [0.25, 0.5, 1.0])
+def test_goal_pull_frees_a_robot_the_shield_holds_against_a_floor(pull) -> None:
+    g = box()
+    g[60:64, :] = True
+    starts, goal = np.array([[15.5, 45.5]]), np.array([[80.5, 52.5]])
+    held = drive(g, starts, goal, GoalShielded(Pusher(CFG.max_acceleration), _shield()), 300, CFG)
+    stay = np.hypot(*(held.positions[-1, 0] - goal[0]))
+    assert stay > 40.0 and np.hypot(*(held.positions[-1, 0] - held.positions[-50, 0])) < 1e-6  # the stall
+    guard = SafetyShield(ShieldParams.from_world(CFG, goal_pull=pull))
+    res = drive(g, starts, goal, GoalShielded(Pusher(CFG.max_acceleration), guard), 300, CFG)
+    # The floor stops it 3 px + a tick of travel above the line y = 60, so 5 px from the goal.
+    assert np.hypot(*(res.positions[:, 0] - goal[0]).T).min() < 6.0
+    assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
+
+
+def test_goal_pull_leaves_safe_proposals_and_a_pull_of_zero_alone() -> None:
+    g = box()
+    g[40:56, 40:56] = True
+    starts = np.array([[15.5, 15.5], [80.5, 20.5], [20.5, 80.5]])
+    goals = np.array([[80.5, 80.5], [15.5, 75.5], [78.5, 18.5]])
+    plain = drive(g, starts, goals, Shielded(Reckless(CFG.max_acceleration), _shield()), 120, CFG, record=True)
+    zero = drive(g, starts, goals, GoalShielded(Reckless(CFG.max_acceleration), _shield()), 120, CFG)
+    assert np.array_equal(plain.accel, zero.accel)
+    pulled = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5))
+    raw = Reckless(CFG.max_acceleration)
+    for view in plain.views:
+        proposal, _ = raw.accelerate(view, goals, np.zeros(3, bool))
+        out, replaced = pulled.filter(view, proposal, goals=goals)
+        assert np.array_equal(out[~replaced], proposal[~replaced])
+
+
+def test_goals_of_the_wrong_size_are_refused() -> None:
+    obs = box()[None]
+    view = make_view(0, np.array([[48.0, 48.0]]), np.zeros((1, 2)), obs, obs, obs, obs, PeerMemory.empty(1, 1))
+    guard = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5))
+    with pytest.raises(ValueError, match="goals has 2 rows, the view 1"):
+        guard.filter(view, np.zeros((1, 2)), goals=np.zeros((2, 2)))  # even when nothing is replaced
+
+
+def test_a_robot_held_at_a_wall_square_across_its_way_slides_around_it() -> None:
+    """The goal straight behind a wall: the pull points into the wall too, so only a slide
+    along it frees the robot; it then goes round the wall's end, colliding by neither rule."""
+    g = box()
+    g[20:76, 46:50] = True
+    starts, goal = np.array([[20.5, 50.0]]), np.array([[75.5, 46.0]])
+    pulled = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5))
+    held = drive(g, starts, goal, GoalShielded(Reckless(CFG.max_acceleration), pulled), 600, CFG)
+    assert held.positions[-1, 0, 0] < 46.0 and np.hypot(*(held.positions[-1, 0] - held.positions[-100, 0])) < 1e-6
+    sliding = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, slide_ticks=100))
+    res = drive(g, starts, goal, GoalShielded(Reckless(CFG.max_acceleration), sliding), 600, CFG)
+    assert np.hypot(*(res.positions[:, 0] - goal[0]).T).min() < 6.0  # round the wall, at the goal
+    assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
+
+
+def test_a_slide_that_runs_into_a_corner_turns_back() -> None:
+    """The slide goes left of the goal first (+y here) into a closed pocket; held again at
+    its corner, the robot slides back the other way and round the wall's far end."""
+    g = box()
+    g[10:76, 46:50] = True  # the wall across the way
+    g[72:76, 20:50] = True  # closes the pocket below
+    starts, goal = np.array([[30.5, 50.0]]), np.array([[75.5, 46.0]])
+    sliding = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, slide_ticks=100))
+    res = drive(g, starts, goal, GoalShielded(Reckless(CFG.max_acceleration), sliding), 900, CFG)
+    ys = res.positions[:, 0, 1]
+    assert ys.max() > 60.0 and ys.min() < 10.0  # first down into the pocket, then up round the end
+    assert np.hypot(*(res.positions[:, 0] - goal[0]).T).min() < 6.0
+    assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
