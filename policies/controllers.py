@@ -33,8 +33,8 @@ __all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learne
 SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100}
 """How the shield of planner ``learned-shield`` steers a replaced action
 (:class:`agents.planning.shield.ShieldParams`): half of vmax toward the waypoint, and a
-100-tick slide along a wall that would otherwise hold the robot at rest.  Chosen on held-out
-navigation worlds 90001-90012 (``docs/results_notes.md``)."""
+100-tick slide along a wall that would otherwise hold the robot at rest.  The pull was chosen
+on navigation worlds 90001-90003 and checked on 90004-90024 (``docs/results_notes.md``)."""
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 _TASK_FILE = {"navigation": "nav", "exploration": "expl"}
