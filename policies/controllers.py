@@ -194,11 +194,13 @@ class LearnedPlanner:
 
 
 def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None,
-                            shield: bool = False):
+                            shield: bool = False, waypoints: str = "learned"):
     """The learned hierarchical controller of ``preset``: exploration SAC picks a waypoint every
     macro step, navigation SAC flies to it.  ``encoder``: the map autoencoder (default: the
     preset's shipped one, :func:`policies.latent_codec.load_autoencoder`).  ``shield``: the
     navigation policy's accelerations pass :class:`agents.planning.shield.SafetyShield`.
+    ``waypoints="frontier"``: the classical nearest-frontier planner picks the waypoints instead
+    (the navigation policy in the whole exploration loop, without the exploration policy).
 
     Raises FileNotFoundError (path + training command) or ValueError (mismatch); never falls back.
     """
@@ -206,13 +208,21 @@ def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None
 
     from .latent_codec import load_autoencoder
 
+    if waypoints not in ("learned", "frontier"):
+        raise ValueError(f"waypoints must be 'learned' or 'frontier', got {waypoints!r}")
     p = get_preset(preset) if isinstance(preset, str) else preset
     nav_path, _ = policy_paths(p.name, "navigation", weights_dir)
     expl_path, _ = policy_paths(p.name, "exploration", weights_dir)
-    for task, path in (("navigation", nav_path), ("exploration", expl_path)):
+    needed = (("navigation", nav_path),) + ((("exploration", expl_path),) if waypoints == "learned" else ())
+    for task, path in needed:
         if not path.exists():
             raise FileNotFoundError(f"no learned {task} policy for preset {p.name!r} at {path}; {_train_hint(task, p.name, path)}")
     enc = encoder if encoder is not None else load_autoencoder(p.name)
     nav = LearnedNavigator.from_file(nav_path, p, enc, shield=shield)
-    planner = LearnedPlanner.from_file(expl_path, p, enc)
+    if waypoints == "frontier":
+        from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
+
+        planner = NearestFrontierPlanner(FrontierParams.from_world(p.world))
+    else:
+        planner = LearnedPlanner.from_file(expl_path, p, enc)
     return HierarchicalController(planner, nav, macro_step=p.episode.macro_step, arrival_radius=15.0)

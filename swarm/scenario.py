@@ -14,7 +14,9 @@ from sim.config import Preset, get_preset
 
 __all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS"]
 
-PLANNERS = ("frontier", "utility", "learned", "learned-shield", "random")
+PLANNERS = ("frontier", "utility", "learned", "learned-shield", "frontier-learned-nav", "random")
+"""``frontier-learned-nav``: nearest-frontier waypoints flown by the learned navigation policy
+behind the shield, an ablation that sets the navigation policy apart from the exploration one."""
 CODECS = ("lossless", "latent")
 
 
@@ -141,12 +143,14 @@ def make_controller(sc: Scenario):
         w = sc.preset.world
         return RandomWaypointController((w.size, w.size), macro_step=sc.preset.episode.macro_step,
                                         speed=w.max_velocity, dt=w.dt)
-    if sc.planner in ("learned", "learned-shield"):
+    if sc.planner in ("learned", "learned-shield", "frontier-learned-nav"):
         try:
             from policies.controllers import load_learned_controller
         except ImportError as exc:
             raise UsageError(f"the learned planner is not available in this checkout ({exc})") from None
         try:
+            if sc.planner == "frontier-learned-nav":
+                return load_learned_controller(sc.preset, shield=True, waypoints="frontier")
             return load_learned_controller(sc.preset, shield=sc.planner == "learned-shield")
         except (FileNotFoundError, ValueError) as exc:
             raise UsageError(str(exc)) from None

@@ -149,3 +149,26 @@ def test_the_learned_navigator_tells_its_shield_the_waypoints():
     targets = np.array([[12.0, 3.0], [1.0, 14.0]])
     accel, _ = nav.accelerate(view, targets, np.array([True, True]))
     assert np.array_equal(seen["goals"], targets) and np.allclose(accel, 5.0 / np.sqrt(2.0))
+
+
+def test_frontier_waypoints_over_the_learned_navigator_need_no_exploration_policy(tmp_path, monkeypatch):
+    """Planner ``frontier-learned-nav``: nearest-frontier waypoints, the shielded navigation
+    policy; it loads with the navigation files alone, and a bad ``waypoints`` is refused."""
+    import shutil
+
+    import policies.controllers as controllers
+    from agents.planning.frontier import NearestFrontierPlanner
+    from policies.controllers import LearnedNavigator
+    from swarm.nodes.testing import small_scenario
+    from swarm.scenario import make_controller
+
+    for name in ("nav_small.zip", "nav_small.json"):
+        shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
+    monkeypatch.setattr(controllers, "WEIGHTS_DIR", tmp_path)
+    ctrl = make_controller(small_scenario(n=1, steps=1, planner="frontier-learned-nav"))
+    assert isinstance(ctrl.planner, NearestFrontierPlanner) and isinstance(ctrl.navigator, LearnedNavigator)
+    assert ctrl.navigator.shield is not None
+    with pytest.raises(FileNotFoundError, match="no learned exploration policy"):
+        load_learned_controller("small")
+    with pytest.raises(ValueError, match="waypoints must be 'learned' or 'frontier'"):
+        load_learned_controller("small", waypoints="nearest")

@@ -22,7 +22,8 @@ SAME_METRICS = ("t80_s", "t90_s", "coverage", "distance_px", "distance_px_per_ro
                 "rejected_commands")
 
 
-@pytest.mark.parametrize("planner,record", [("utility", False), ("random", True), ("learned-shield", False)])
+@pytest.mark.parametrize("planner,record", [("utility", False), ("random", True), ("learned-shield", False),
+                                            ("frontier-learned-nav", False)])
 def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, record):
     sc = small_scenario(n=3, steps=300, planner=planner)
     out = tmp_path / "run"
@@ -37,7 +38,7 @@ def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, rec
     for key in SAME_METRICS:
         assert metrics[key] == ref["metrics"][key], key
     assert metrics["radio"]["delivered"] > 0  # they did talk
-    if planner == "learned-shield":
+    if planner in ("learned-shield", "frontier-learned-nav"):
         assert metrics["collisions"] == 0  # the shipped policy alone collides here (104 robot-ticks)
     assert metrics["distributed"]["missing_maps"] == []
     if record:
