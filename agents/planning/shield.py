@@ -9,9 +9,11 @@ the mind knows of.  An admissible proposal that no robot penalises passes unchan
 for bit; otherwise the cheapest admissible alternative around it is used (the same
 candidates and costs as :class:`agents.planning.navigation.PathNavigator`).  Given the
 robots' goals and a ``goal_pull``, a replaced proposal is searched around the proposal plus
-a pull toward the goal: a policy pushing into a wall is then slid along it rather than held
-at rest in front of it (the nearest safe command to "into the wall" is "stay", and a
-memoryless policy proposes the same again next tick).
+a pull toward the goal: a policy pushing into a wall at a slant is then slid along it
+rather than held at rest in front of it (the nearest safe command to "into the wall" is
+"stay", and a memoryless policy proposes the same again next tick).  With ``slide_ticks``,
+a robot held at rest even so (the wall square across its way) slides along the wall for a
+while, and turns back if it is held again at a corner.
 
 This is a change of design on top of the paper (whose policy acts alone): the policy still
 decides where to go, the shield only vetoes what would collide.  Per robot (keyed by id)
@@ -66,10 +68,12 @@ class ShieldParams:
 
     @classmethod
     def from_world(cls, world: WorldConfig, goal_pull: float = 0.0, slide_ticks: int = 0, **avoid: Any) -> "ShieldParams":
-        """Physics from a :class:`sim.config.WorldConfig`; ``avoid`` overrides the check's tuning."""
-        return cls(goal_pull=float(goal_pull), slide_ticks=int(slide_ticks), avoid=AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
-                                     dt=float(world.dt), collision_radius=float(world.collision_radius),
-                                     **{"paper_rule": True, **avoid}))
+        """Physics from a :class:`sim.config.WorldConfig`; ``goal_pull``/``slide_ticks`` as the
+        fields; ``avoid`` overrides the check's tuning."""
+        check = AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
+                            dt=float(world.dt), collision_radius=float(world.collision_radius),
+                            **{"paper_rule": True, **avoid})
+        return cls(avoid=check, goal_pull=float(goal_pull), slide_ticks=int(slide_ticks))
 
 
 class SafetyShield:
