@@ -32,7 +32,7 @@ from sim import kinematics
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .avoidance import AvoidParams, known_others, select_velocities
+from .avoidance import AvoidParams, Others, known_others, select_velocities
 from .local import BatchClearance, ClearanceCache
 
 __all__ = ["ShieldParams", "SafetyShield"]
@@ -140,8 +140,9 @@ class SafetyShield:
             if slide is not None and tick - slide[1] < p.slide_ticks and np.array_equal(slide[2], goals[i]):
                 way[i], sliding[i] = slide[0], True
         v_alt = kinematics.clip_norm(v_des + p.goal_pull * a_p.max_velocity * way, a_p.max_velocity)
-        v_alt = np.where(replaced[:, None], v_alt, v_des)
-        v_cmd = np.where(replaced[:, None], select_velocities(view.pos, view.vel, v_alt, clear, others, a_p), v_cmd)
+        v_cmd = v_cmd.copy()
+        rows = np.flatnonzero(replaced)
+        v_cmd[rows] = _select_rows(rows, view, v_alt, clear, others, a_p)
         if p.slide_ticks <= 0:
             return v_cmd
         held = replaced & (np.hypot(v_cmd[:, 0], v_cmd[:, 1]) < _AT_REST) & (np.hypot(view.vel[:, 0], view.vel[:, 1]) < _AT_REST)
@@ -153,10 +154,22 @@ class SafetyShield:
         first = np.where(sliding[:, None], -way, left)
         todo = held & np.any(first != 0.0, axis=1)
         for cand in (first, -first):
-            v_try = p.slide_speed * cand
-            ok = todo & np.all(select_velocities(view.pos, view.vel, v_try, clear, others, a_p) == v_try, axis=1)
-            v_cmd[ok] = v_try[ok]
-            for i in np.flatnonzero(ok):
-                self._slides[int(ids[i])] = (cand[i].copy(), tick, goals[i].copy())
-            todo &= ~ok
+            rows = np.flatnonzero(todo)
+            if rows.size == 0:
+                break
+            slide = p.slide_speed * cand
+            ok = np.all(_select_rows(rows, view, slide, clear, others, a_p) == slide[rows], axis=1)
+            for i, take in zip(rows.tolist(), ok.tolist()):
+                if take:
+                    v_cmd[i] = slide[i]
+                    self._slides[int(ids[i])] = (cand[i].copy(), tick, goals[i].copy())
+                    todo[i] = False
         return v_cmd
+
+
+def _select_rows(rows: np.ndarray, view: MindView, v_des: np.ndarray, clear: BatchClearance, others: Others,
+                 params: AvoidParams) -> np.ndarray:
+    """:func:`select_velocities` (k, 2) px/s for batch rows ``rows`` (k,) only, of ``v_des``
+    (n, 2): rows are independent, so this equals those rows of the whole batch's answer."""
+    sub = Others(others.pos[rows], others.vel[rows], others.valid[rows], others.gives_way[rows])
+    return select_velocities(view.pos[rows], view.vel[rows], v_des[rows], clear.select(rows), sub, params)
