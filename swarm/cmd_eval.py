@@ -125,26 +125,28 @@ def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str, epis
     out.mkdir(parents=True, exist_ok=True)
     results: list[dict] = []
     with open(out / "episodes.jsonl", "w") as log, tqdm(total=len(scenarios), desc=desc, unit="episode") as bar:
-        if workers <= 1:
-            it = map(episode, (s.to_dict() for s in scenarios))
-            pool = None
-        else:
-            # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_one_thread)
-            it = pool.map(episode, [s.to_dict() for s in scenarios])
-        try:
-            for r in it:
-                results.append(r)
-                log.write(json.dumps({k: v for k, v in r.items() if k != "curve"}, default=float) + "\n")
-                log.flush()
-                bar.update(1)
-                t = r.get("t80_s")
-                bar.set_postfix_str(f"last T80 {t:.0f}s" if t is not None else "last: limit")
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)
+        for r in map_in_workers(episode, [s.to_dict() for s in scenarios], workers):
+            results.append(r)
+            log.write(json.dumps({k: v for k, v in r.items() if k != "curve"}, default=float) + "\n")
+            log.flush()
+            bar.update(1)
+            t = r.get("t80_s")
+            bar.set_postfix_str(f"last T80 {t:.0f}s" if t is not None else "last: limit")
     return results
+
+
+def map_in_workers(fn, items: list, workers: int):
+    """``fn`` (picklable) over ``items``, in order, in ``workers`` one-thread processes (1: in
+    this one); yields each result as it comes.  Unstarted work is cancelled on an error."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
+    try:
+        yield from pool.map(fn, items)
+    finally:
+        pool.shutdown(cancel_futures=True)
 
 
 def episode_time(m: dict) -> float:

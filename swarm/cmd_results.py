@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -88,25 +86,18 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
     from policies.controllers import SHIELD_TUNING, load_policy, policy_paths
     from policies.train_sac import merge_navigation_evals
 
-    from .cmd_eval import _one_thread
+    from .cmd_eval import map_in_workers
 
     preset = get_preset(preset_name)
     path, _ = policy_paths(preset_name, "navigation")
     _, meta = load_policy(path, "navigation", preset)
     args = _nav_args(preset, meta)
     jobs = [(preset_name, row, int(s), int(ticks)) for row in NAV_ROWS for s in seeds]
-    # spawn, not fork: see cmd_eval._run_all
-    pool = (ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
-            if workers > 1 else None)
     done = []
-    try:
-        with tqdm(total=len(jobs), desc="navigation worlds", unit="world") as bar:
-            for ev in (map(_nav_job, jobs) if pool is None else pool.map(_nav_job, jobs)):
-                done.append(ev)
-                bar.update(1)
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+    with tqdm(total=len(jobs), desc="navigation worlds", unit="world") as bar:
+        for ev in map_in_workers(_nav_job, jobs, workers):
+            done.append(ev)
+            bar.update(1)
     rows = {row: merge_navigation_evals([ev for (_, r, _, _), ev in zip(jobs, done) if r == row]) for row in NAV_ROWS}
     md = ["## Navigation policy on held-out worlds\n",
           f"`{path.name}`: {meta.get('timesteps')} SAC transitions after the warm start "
