@@ -25,6 +25,12 @@ and only the network differs:
   full-resolution crop (37 x 37 occupancy in [0, 1]), read by a small CNN, plus the same 8
   free-run rays at full resolution.
 
+- exploration, ``decoder_config`` given (``--map-decoder``): the frozen decoder turns the
+  latent back into the fused exploration map, block-averaged to ``map_grid x map_grid`` cells,
+  and :func:`centre_on_robot` shifts it onto a ``(2 g - 1)``-cell canvas with the robot's cell
+  in the middle (cells off the map read as explored, plus a channel that marks the map), read
+  by a small CNN.
+
 ``W`` is the map side in px, so ``* W`` undoes the observation's normalisation.
 
 Why the probe: on held-out states a ridge fit of the latent predicts the 37 x 37 crop's centre
@@ -38,6 +44,13 @@ on the crop's centre 11 x 11 cells, 0.94 on the whole crop), where a skim of one
 collision under the paper's rule; the decoder the latent was trained with gives 0.996 and
 0.994 on the same states (``test_shipped_decoder_recovers_the_robots_crop``).  It costs one
 decoder pass per robot and tick (about 7 ms on one core at 256 x 256).
+
+Why the robot-centred map for exploration: the waypoint the nearest-frontier teacher picks is
+the closest boundary between explored and unexplored cells, a function of the map *relative
+to the robot*.  From the 2048 raw latent values (absolute layout) the cloned MLP learned it
+poorly: over the shipped shielded navigator it reached 80 % coverage in 3 of the results
+page's 8 cells.  Centred on the robot, "where is the nearest unexplored region" is the same
+pattern wherever the robot is, which a convolution learns from few labels.
 """
 
 from __future__ import annotations
@@ -48,7 +61,7 @@ from torch import nn
 
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-__all__ = ["RelativeFeatures", "CropDecoder", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
+__all__ = ["RelativeFeatures", "CropDecoder", "centre_on_robot", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
 
 RAY_DIRECTIONS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
 """(drow, dcol) of the 8 free-run rays (east first, clockwise in image coordinates)."""
@@ -120,6 +133,25 @@ class CropDecoder(nn.Module):
             return self.pool @ img @ self.pool.T
 
 
+def centre_on_robot(grid: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Global maps (B, g, g) in [0, 1] -> robot-centred canvases (B, 2, 2g - 1, 2g - 1).
+
+    ``pos`` (B, 2): the robot's position / map side (x, y) in [0, 1]; its cell
+    ``(floor(y g), floor(x g))`` lands on the canvas centre ``(g - 1, g - 1)``.  Channel 0 is
+    the map shifted there, cells off the map set to 1 (explored: nothing to find there);
+    channel 1 is 1 on the map and 0 off it.  Pure indexing: exact, no interpolation."""
+    b, g = grid.shape[0], grid.shape[-1]
+    cell = (pos.clamp(0.0, 1.0) * g).long().clamp(0, g - 1)  # (B, 2) as (col, row)
+    off = torch.arange(-(g - 1), g, device=grid.device)
+    rows = cell[:, 1:2] + off  # (B, 2g - 1)
+    cols = cell[:, 0:1] + off
+    inside = ((rows >= 0) & (rows < g))[:, :, None] & ((cols >= 0) & (cols < g))[:, None, :]
+    r, c = rows.clamp(0, g - 1), cols.clamp(0, g - 1)
+    shifted = grid[torch.arange(b, device=grid.device)[:, None, None], r[:, :, None], c[:, None, :]]
+    mask = inside.to(grid.dtype)
+    return torch.stack([shifted * mask + (1.0 - mask), mask], dim=1)
+
+
 class RelativeFeatures(BaseFeaturesExtractor):
     """Observation (B, D + 4 [+ 2] + 4M) -> features (B, latent_features + extra).
 
@@ -130,7 +162,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
     def __init__(self, observation_space: gym.spaces.Box, *, task: str, latent_dim: int, max_neighbours: int,
                  map_side: float, target_scale: float = 50.0, neighbour_scale: float = 30.0,
                  clip: float = 3.0, latent_features: int = 128, probe_side: int = 0,
-                 decoder_config: dict | None = None, crop_side: int = 37) -> None:
+                 decoder_config: dict | None = None, crop_side: int = 37, map_grid: int = 32) -> None:
         if task not in ("navigation", "exploration"):
             raise ValueError(f"task must be 'navigation' or 'exploration', got {task!r}")
         d, m = int(latent_dim), int(max_neighbours)
@@ -144,16 +176,19 @@ class RelativeFeatures(BaseFeaturesExtractor):
         if side < 0 or (side and side % 2 == 0):
             raise ValueError(f"probe_side must be 0 (off) or odd, got {probe_side}")
         use_decoder = has_target and decoder_config is not None
+        use_map = not has_target and decoder_config is not None
         if use_decoder and side:
             raise ValueError("use either the crop probe (probe_side) or the crop decoder, not both")
         extra += (64 + len(RAY_DIRECTIONS)) if side else 0
         extra += (128 + len(RAY_DIRECTIONS)) if use_decoder else 0
+        extra += 256 if use_map else 0
         super().__init__(observation_space, features_dim=int(latent_features) + extra)
         self.side_cells = side
         self.crop: CropDecoder | None = None
         self.occupancy_override: torch.Tensor | None = None
-        """Decoded crops (B, c, c) of the next forward's batch, set by behaviour cloning so that
-        each labelled state is decoded once rather than once per epoch."""
+        """Decoded crops (B, c, c) (exploration: global maps (B, g, g)) of the next forward's
+        batch, set by behaviour cloning so that each labelled state is decoded once rather than
+        once per epoch."""
         if use_decoder:
             c = int(crop_side)
             self.crop = CropDecoder(decoder_config, c)
@@ -166,6 +201,17 @@ class RelativeFeatures(BaseFeaturesExtractor):
             h = c // 2
             rays = [[(h + k * dr) * c + (h + k * dc) for k in range(1, h + 1)] for dr, dc in RAY_DIRECTIONS]
             self.register_buffer("crop_rays", torch.tensor(rays, dtype=torch.long))
+        if use_map:
+            g = int(map_grid)
+            if g < 4:
+                raise ValueError(f"map_grid must be at least 4 cells, got {map_grid}")
+            self.crop = CropDecoder(decoder_config, g)
+            q = -(-(2 * g - 1) // 8)
+            self.cnn = nn.Sequential(
+                nn.Conv2d(2, 16, 3, stride=2, padding=1), nn.LeakyReLU(),
+                nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.LeakyReLU(),
+                nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.LeakyReLU(),
+                nn.Flatten(), nn.Linear(32 * q * q, 256), nn.LeakyReLU())
         if side:
             self.register_buffer("probe_w", torch.zeros(d + 1, side * side))
             self.register_buffer("probe_fitted", torch.zeros((), dtype=torch.bool))
@@ -199,7 +245,10 @@ class RelativeFeatures(BaseFeaturesExtractor):
         pos, vel = obs[:, d:d + 2], obs[:, d + 2:d + 4]
         k = d + 4
         parts = [self.latent(latent), pos, vel]
-        if self.crop is not None:
+        if self.crop is not None and not self.has_target:
+            grid = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
+            parts.append(self.cnn(centre_on_robot(grid, pos)))
+        elif self.crop is not None:
             occ = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
             flat = occ.reshape(occ.shape[0], -1)
             free = torch.cumprod(1.0 - flat[:, self.crop_rays], dim=2).sum(dim=2)

@@ -84,6 +84,12 @@ class SacArgs:
     """Navigation with relative features: read the latent through the autoencoder's frozen
     decoder into the full-resolution crop and a small CNN (:class:`policies.features.CropDecoder`)
     instead of the ridge probe."""
+    map_decoder: bool = False
+    """Exploration with relative features: read the latent through the autoencoder's frozen
+    decoder into the exploration map, centred on the robot, and a small CNN
+    (:func:`policies.features.centre_on_robot`)."""
+    map_grid: int = 32
+    """With ``map_decoder``: cells per side of the decoded map the CNN reads (block averages)."""
     teacher_margin: float = 0.0
     """Navigation teacher: extra obstacle clearance, px (:class:`policies.envs.NavEnvConfig`)."""
     teacher_sight: int = 0
@@ -221,6 +227,8 @@ def make_model(args: SacArgs, env, preset, encoder=None):
     arch = list(args.net_arch or net_arch_for(args.task, preset.name))
     obs_dim = int(env.observation_space.shape[0])
     policy_kwargs: dict[str, Any] = dict(net_arch=dict(pi=arch, qf=arch), activation_fn=torch.nn.LeakyReLU)
+    if features_for(args, preset) != "relative" and (args.crop_decoder or args.map_decoder):
+        raise ValueError("the crop / map decoder read-outs are part of the relative features: drop --features flat")
     if features_for(args, preset) == "relative":
         from .features import RelativeFeatures
 
@@ -236,6 +244,13 @@ def make_model(args: SacArgs, env, preset, encoder=None):
                 raise ValueError("the crop decoder needs the autoencoder the observations are encoded with")
             policy_kwargs["features_extractor_kwargs"].update(
                 decoder_config=config_to_dict(encoder.cfg), crop_side=2 * round(0.6 * preset.world.sensing_radius) + 1)
+        if args.map_decoder and args.task == "exploration":
+            from .autoencoder import config_to_dict
+
+            if encoder is None:
+                raise ValueError("the map decoder needs the autoencoder the observations are encoded with")
+            policy_kwargs["features_extractor_kwargs"].update(decoder_config=config_to_dict(encoder.cfg),
+                                                              map_grid=int(args.map_grid))
     demos = args.bc_steps * env.num_envs
     buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
     model = SAC(
@@ -245,7 +260,7 @@ def make_model(args: SacArgs, env, preset, encoder=None):
         device="cpu", verbose=0,
         policy_kwargs=policy_kwargs,
     )
-    if args.crop_decoder and args.task == "navigation":
+    if (args.crop_decoder and args.task == "navigation") or (args.map_decoder and args.task == "exploration"):
         for net in (model.actor, model.critic, model.critic_target):
             net.features_extractor.crop.load_from(encoder)
     return model, arch, buf
@@ -846,6 +861,10 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
         p.add_argument("--max-ticks", type=int, default=None, help="tick limit per exploration episode")
         p.add_argument("--label-every", type=int, default=0, help="DAgger: extra teacher labels every K ticks of a macro step")
+        p.add_argument("--map-decoder", action="store_true",
+                       help="read the latent through the autoencoder's frozen decoder: the exploration map centred on "
+                            "the robot, into a CNN")
+        p.add_argument("--map-grid", type=int, default=d.map_grid, help="with --map-decoder: cells per side of that map")
 
 
 def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
@@ -886,6 +905,9 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
             raise ValueError(f"--teacher-margin must be in [0, 5] px, got {a.teacher_margin}")
     else:
         a.nav_policy, a.expl_max_ticks, a.label_every = ns.nav_policy, ns.max_ticks, max(0, ns.label_every)
+        a.map_decoder, a.map_grid = bool(ns.map_decoder), int(ns.map_grid)
+        if not 4 <= a.map_grid <= 256:
+            raise ValueError(f"--map-grid must be in [4, 256] cells, got {a.map_grid}")
     return a
 
 

@@ -145,3 +145,68 @@ def test_shipped_decoder_recovers_the_robots_crop():
     centre = slice(13, 24)
     iou_c = (got[:, centre, centre] & want[:, centre, centre]).sum() / max(1, (got[:, centre, centre] | want[:, centre, centre]).sum())
     assert iou >= 0.98 and iou_c >= 0.98, (iou, iou_c)
+
+
+# ------------------------------------------------------------------ exploration map read-out
+def test_centre_on_robot_puts_the_robots_cell_in_the_middle_and_fills_off_map_cells():
+    from policies.features import centre_on_robot
+
+    g = 4
+    grid = torch.arange(2 * g * g, dtype=torch.float32).reshape(2, g, g) / 100.0
+    pos = torch.tensor([[0.0, 0.0], [0.99, 0.30]])  # (x, y): cell (row 0, col 0); cell (row 1, col 3)
+    out = centre_on_robot(grid, pos)
+    assert out.shape == (2, 2, 2 * g - 1, 2 * g - 1)
+    c = g - 1
+    # robot 0 at the top-left corner: the map fills the bottom-right quarter of the canvas
+    np.testing.assert_array_equal(out[0, 0, c:, c:].numpy(), grid[0].numpy())
+    np.testing.assert_array_equal(out[0, 1, c:, c:].numpy(), np.ones((g, g)))
+    assert float(out[0, 1, :c].sum()) == 0.0 and float(out[0, 1, :, :c].sum()) == 0.0
+    np.testing.assert_array_equal(out[0, 0, :c].numpy(), 1.0)  # off the map reads as explored
+    # robot 1 at (row 1, col 3): canvas cell (r, q) shows map cell (r - 2, q)... i.e. (1 + r - c, 3 + q - c)
+    for r in range(2 * g - 1):
+        for q in range(2 * g - 1):
+            mr, mq = 1 + r - c, 3 + q - c
+            inside = 0 <= mr < g and 0 <= mq < g
+            assert float(out[1, 1, r, q]) == float(inside)
+            assert float(out[1, 0, r, q]) == (float(grid[1, mr, mq]) if inside else 1.0)
+
+
+def test_map_readout_reads_the_decoded_map_around_the_robot():
+    """Exploration with the decoder: the same surroundings give the same canvas wherever the
+    robot is; the CNN features change when the robot's surroundings do."""
+    from policies.autoencoder import config_to_dict
+    from policies.features import centre_on_robot
+
+    ae = _tiny_ae()
+    lo, hi = expl_bounds(ae.latent_dim, M)
+    f = RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="exploration", latent_dim=ae.latent_dim,
+                         max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), map_grid=8)
+    f.crop.load_from(ae)
+    k = 128 + 4 + 5 * M
+    assert f.features_dim == k + 256
+    g = 8
+    a, b = torch.zeros(1, g, g), torch.zeros(1, g, g)
+    a[0, 1:4, 1:3] = 1.0          # explored patch around the robot at cell (2, 1) ...
+    b[0, 4:7, 3:5] = 1.0          # ... the same patch moved by (3, 2) cells, robot moved with it
+    pa, pb = torch.tensor([[1.5 / g, 2.5 / g]]), torch.tensor([[3.5 / g, 5.5 / g]])
+    ca, cb = centre_on_robot(a, pa)[0], centre_on_robot(b, pb)[0]
+    both = (ca[1] > 0) & (cb[1] > 0)
+    assert int(both.sum()) > 20
+    np.testing.assert_array_equal(ca[0][both].numpy(), cb[0][both].numpy())
+    obs = torch.zeros(2, lo.size)
+    obs[:, ae.latent_dim:ae.latent_dim + 2] = pa
+    c = a.clone()
+    c[0, 2, 1] = 0.0              # the robot's own cell unexplored: a different scene
+    f.occupancy_override = torch.cat([a, c])
+    out = f(obs)[:, k:].detach()
+    f.occupancy_override = None
+    assert out.shape == (2, 256) and not torch.allclose(out[0], out[1])
+    # From the latent equals from the precomputed decoded grid (what behaviour cloning feeds).
+    z = torch.as_tensor(np.random.default_rng(1).uniform(lo, hi, (3, lo.size)).astype(np.float32))
+    plain = f(z)
+    f.occupancy_override = f.crop(z[:, :ae.latent_dim])
+    np.testing.assert_array_equal(f(z).detach().numpy(), plain.detach().numpy())
+    f.occupancy_override = None
+    with pytest.raises(ValueError, match="map_grid must be at least 4"):
+        RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="exploration", latent_dim=ae.latent_dim,
+                         max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), map_grid=2)

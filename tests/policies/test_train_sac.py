@@ -211,6 +211,46 @@ def test_crop_decoder_policy_saves_its_decoder_and_loads_back(tmp_path):
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_map_decoder_exploration_policy_saves_its_decoder_and_acts_the_same_after_loading(tmp_path):
+    """--map-decoder: the exploration actor reads the decoded map centred on the robot; the
+    decoder travels in the policy file, and the robots' planner loads it."""
+    from stable_baselines3 import SAC
+
+    from policies import train_sac as T
+
+    args = _args(tmp_path / "expl.zip", task="exploration", steps=0, bc_steps=3, bc_rounds=1, bc_epochs=1,
+                 expl_max_ticks=100, eval_seeds=(5,), map_decoder=True, map_grid=16)
+    meta = train(args, log=lambda s: None)
+    assert meta["args"]["map_decoder"] is True and meta["args"]["map_grid"] == 16
+    enc, _ = T._encoder(args, PRESET)
+    loaded = SAC.load(tmp_path / "expl.zip", device="cpu")
+    fe = loaded.actor.features_extractor
+    assert fe.crop is not None and fe.features_dim == 128 + 4 + 5 * PRESET.mind.max_neighbours + 256
+    for k, v in enc.decoder.state_dict().items():
+        assert torch.equal(fe.crop.decoder.state_dict()[k], v), k
+    env = T.make_env(args, PRESET, enc, seed=5)
+    env.reset()
+    from policies.controllers import LearnedPlanner
+
+    planner = LearnedPlanner.from_file(tmp_path / "expl.zip", PRESET, enc)
+    wp = planner.choose(env.view, np.ones(env.num_envs, dtype=bool))
+    assert wp.shape == (env.num_envs, 2) and np.all((wp >= 0) & (wp <= PRESET.world.size - 1))
+    np.testing.assert_array_equal(wp, planner.choose(env.view, np.ones(env.num_envs, dtype=bool)))
+    with pytest.raises(ValueError, match="drop --features flat"):
+        T.make_model(SacArgs(**{**vars(args), "features": "flat"}), env, PRESET, enc)
+
+
+@pytest.mark.parametrize("flag,value,words", [("--map-grid", "2", "--map-grid must be in [4, 256] cells")])
+def test_bad_exploration_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
+    from swarm.cli import main
+
+    out = tmp_path / "expl.zip"
+    rc = main(["train", "exploration", "--preset", "small", "--map-decoder", flag, value, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and words in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("shield", [False, True])
 def test_navigation_evaluations_merged_over_worlds_equal_one_evaluation_of_them_all(shield):
     """``merge_navigation_evals`` of per-world records = the record of one evaluation over the
