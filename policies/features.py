@@ -181,7 +181,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
             raise ValueError("use either the crop probe (probe_side) or the crop decoder, not both")
         extra += (64 + len(RAY_DIRECTIONS)) if side else 0
         extra += (128 + len(RAY_DIRECTIONS)) if use_decoder else 0
-        extra += 256 if use_map else 0
+        extra += (256 + 2) if use_map else 0
         super().__init__(observation_space, features_dim=int(latent_features) + extra)
         self.side_cells = side
         self.crop: CropDecoder | None = None
@@ -212,6 +212,18 @@ class RelativeFeatures(BaseFeaturesExtractor):
                 nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.LeakyReLU(),
                 nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.LeakyReLU(),
                 nn.Flatten(), nn.Linear(32 * q * q, 256), nn.LeakyReLU())
+            # The waypoint proposal: a local "is this a frontier" score per canvas cell plus a
+            # learned score per offset from the robot (initialised to prefer near cells), i.e.
+            # "the nearest frontier" as a classification over cells (trained by cross-entropy
+            # on the teacher's cell, :meth:`proposal_loss`), read out as its arg max.
+            self.frontier = nn.Sequential(nn.Conv2d(2, 8, 3, padding=1), nn.LeakyReLU(),
+                                          nn.Conv2d(8, 8, 3, padding=1), nn.LeakyReLU(), nn.Conv2d(8, 1, 1))
+            off = torch.arange(-(g - 1), g, dtype=torch.float32)
+            self.offset_score = nn.Parameter(-0.1 * torch.sqrt(off[:, None] ** 2 + off[None, :] ** 2))
+            self.register_buffer("canvas_offsets", torch.stack(torch.meshgrid(off, off, indexing="ij"), dim=-1).reshape(-1, 2))
+            self.map_grid = g
+            self.proposal_logits: torch.Tensor | None = None
+            """(B, (2g - 1)^2) scores of the last forward's batch (for :meth:`proposal_loss`)."""
         if side:
             self.register_buffer("probe_w", torch.zeros(d + 1, side * side))
             self.register_buffer("probe_fitted", torch.zeros((), dtype=torch.bool))
@@ -239,6 +251,32 @@ class RelativeFeatures(BaseFeaturesExtractor):
         """(B, D) latents -> (B, side^2) probe occupancy in [0, 1]."""
         return (latent @ self.probe_w[:-1] + self.probe_w[-1]).clamp(0.0, 1.0)
 
+    def _robot_cell(self, pos: torch.Tensor) -> torch.Tensor:
+        """(B, 2) positions / map side -> (B, 2) integer (row, col) cells of the decoded grid."""
+        g = self.map_grid
+        cell = (pos.clamp(0.0, 1.0) * g).long().clamp(0, g - 1)
+        return cell.flip(1)
+
+    def _propose(self, canvas: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """Canvases (B, 2, 2g-1, 2g-1) -> the arg max cell's centre as an action (B, 2) in [-1, 1]
+        (x, y), i.e. a waypoint in the observation's normalised map coordinates."""
+        logits = self.frontier(canvas)[:, 0] + self.offset_score
+        logits = logits.masked_fill(canvas[:, 1] < 0.5, -1e4).reshape(canvas.shape[0], -1)
+        self.proposal_logits = logits
+        best = self.canvas_offsets[logits.argmax(dim=1)]           # (B, 2) (drow, dcol) cells
+        cell = self._robot_cell(pos).to(best.dtype) + best
+        return (2.0 * (cell.flip(1) + 0.5) / self.map_grid - 1.0).detach()
+
+    def proposal_loss(self, pos: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the last forward's proposal scores against the cells of the
+        teacher's waypoints ``actions`` (B, 2) in [-1, 1]; ``pos`` (B, 2) as in the observation."""
+        if self.proposal_logits is None:
+            raise RuntimeError("proposal_loss needs a forward pass of an exploration map read-out first")
+        g = self.map_grid
+        target = ((actions.clamp(-1.0, 1.0) + 1.0) / 2.0 * g).long().clamp(0, g - 1).flip(1)  # (row, col)
+        rel = target - self._robot_cell(pos) + (g - 1)
+        return nn.functional.cross_entropy(self.proposal_logits, rel[:, 0] * (2 * g - 1) + rel[:, 1])
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         d, m = self.d, self.m
         latent = obs[:, :d]
@@ -247,7 +285,8 @@ class RelativeFeatures(BaseFeaturesExtractor):
         parts = [self.latent(latent), pos, vel]
         if self.crop is not None and not self.has_target:
             grid = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
-            parts.append(self.cnn(centre_on_robot(grid, pos)))
+            canvas = centre_on_robot(grid, pos)
+            parts += [self.cnn(canvas), self._propose(canvas, pos)]
         elif self.crop is not None:
             occ = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
             flat = occ.reshape(occ.shape[0], -1)

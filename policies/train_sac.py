@@ -365,7 +365,9 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     The Gaussian's log std (which MSE never sees) is pulled toward ``log(std)`` at the same
     time, so the SAC rollouts that follow start from a policy that acts like the clone plus
     modest noise rather than from a near-uniform one (SB3 initialises log std at 0, i.e. std 1
-    before the tanh).  ``occupancy``: :func:`decode_crops` of ``x``, for a crop-decoder actor."""
+    before the tanh).  ``occupancy``: :func:`decode_crops` of ``x``, for a crop-decoder actor.
+    An exploration map read-out (``--map-decoder``) also learns its waypoint proposal: the
+    cross-entropy of its cell scores against the teacher's waypoint cell is added to the loss."""
     import torch
 
     actor = model.actor
@@ -375,10 +377,11 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     g = torch.Generator().manual_seed(int(seed))
     xt, yt = torch.as_tensor(x), torch.as_tensor(np.clip(y, -0.995, 0.995))
     losses = []
+    propose = hasattr(fe, "proposal_loss") and getattr(fe, "map_grid", None) is not None
     actor.train()
     for ep in range(int(epochs)):
         perm = torch.randperm(len(xt), generator=g)
-        total = 0.0
+        total = total_ce = 0.0
         for k in range(0, len(xt), batch):
             idx = perm[k: k + batch]
             if occ is not None:
@@ -390,12 +393,17 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
             loss = torch.nn.functional.mse_loss(torch.tanh(mean), yt[idx])
             reg = ((log_std - math.log(std)) ** 2).mean()
             loss_all = loss + 0.1 * reg
+            if propose:
+                ce = fe.proposal_loss(xt[idx][:, fe.d:fe.d + 2], yt[idx])
+                loss_all = loss_all + ce
+                total_ce += float(ce.detach()) * len(idx)
             opt.zero_grad()
             loss_all.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
         losses.append(total / len(xt))
-        log(f"behaviour cloning epoch {ep + 1}/{epochs}: mse {losses[-1]:.4f}")
+        log(f"behaviour cloning epoch {ep + 1}/{epochs}: mse {losses[-1]:.4f}"
+            + (f", waypoint-cell cross-entropy {total_ce / len(xt):.3f}" if propose else ""))
     actor.train(False)
     return losses
 
@@ -491,21 +499,26 @@ def _bar(total: int, desc: str, enabled: bool):
 def _score(task: str, ev: dict) -> float:
     """One number per evaluation, higher is better (navigation: arrivals minus twice collisions,
     as shares of all target episodes begun, so a robot that stalls to the end of the world
-    counts as a failure, not as nothing)."""
+    counts as a failure, not as nothing; exploration: mean coverage plus a bonus per world that
+    reached 80 %, 1 / (1 + T80 / 100 s))."""
     if task == "navigation":
         begun = ev["finished"] + ev["unfinished"]
         return (ev["arrived"] - 2.0 * ev["collided"]) / begun if begun else 0.0
-    return float(np.mean(ev["coverage"])) - 0.001 * float(np.mean([t or 0.0 for t in ev["t80_s"]]))
+    # Exploration: mean coverage, plus for each world that reached 80 % a bonus in (0, 1] that
+    # falls with T80, so reaching beats not reaching and sooner beats later.
+    bonus = [1.0 / (1.0 + t / 100.0) if t is not None else 0.0 for t in ev["t80_s"]]
+    return float(np.mean(ev["coverage"])) + float(np.mean(bonus))
 
 
 def _quick_eval(model, args: SacArgs, preset, encoder) -> dict[str, Any]:
-    """The short held-out check of a DAgger round: the first evaluation seed only."""
+    """The held-out check of a DAgger round: navigation on the first evaluation seed only (a
+    short world), exploration on every evaluation seed (one episode each)."""
     def predict(o):
         return model.predict(o, deterministic=True)[0]
-    seed = (args.eval_seeds or (NAV_EVAL_SEEDS if args.task == "navigation" else EXPL_EVAL_SEEDS))[0]
+    seeds = tuple(args.eval_seeds or (NAV_EVAL_SEEDS if args.task == "navigation" else EXPL_EVAL_SEEDS))
     if args.task == "navigation":
-        return evaluate_navigation(predict, args, preset, encoder, seeds=(seed,), ticks=min(400, args.eval_ticks))
-    return evaluate_exploration(predict, args, preset, encoder, seeds=(seed,))
+        return evaluate_navigation(predict, args, preset, encoder, seeds=seeds[:1], ticks=min(400, args.eval_ticks))
+    return evaluate_exploration(predict, args, preset, encoder, seeds=seeds)
 
 
 # ------------------------------------------------------------------------------ evaluation

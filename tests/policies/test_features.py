@@ -182,8 +182,8 @@ def test_map_readout_reads_the_decoded_map_around_the_robot():
     f = RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="exploration", latent_dim=ae.latent_dim,
                          max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), map_grid=8)
     f.crop.load_from(ae)
-    k = 128 + 4 + 5 * M
-    assert f.features_dim == k + 256
+    k = 128 + 4                   # latent features, own position and velocity, then the CNN's 256
+    assert f.features_dim == k + 256 + 2 + 5 * M
     g = 8
     a, b = torch.zeros(1, g, g), torch.zeros(1, g, g)
     a[0, 1:4, 1:3] = 1.0          # explored patch around the robot at cell (2, 1) ...
@@ -198,9 +198,9 @@ def test_map_readout_reads_the_decoded_map_around_the_robot():
     c = a.clone()
     c[0, 2, 1] = 0.0              # the robot's own cell unexplored: a different scene
     f.occupancy_override = torch.cat([a, c])
-    out = f(obs)[:, k:].detach()
+    out = f(obs)[:, k:k + 256].detach()
     f.occupancy_override = None
-    assert out.shape == (2, 256) and not torch.allclose(out[0], out[1])
+    assert not torch.allclose(out[0], out[1])
     # From the latent equals from the precomputed decoded grid (what behaviour cloning feeds).
     z = torch.as_tensor(np.random.default_rng(1).uniform(lo, hi, (3, lo.size)).astype(np.float32))
     plain = f(z)
@@ -210,3 +210,34 @@ def test_map_readout_reads_the_decoded_map_around_the_robot():
     with pytest.raises(ValueError, match="map_grid must be at least 4"):
         RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="exploration", latent_dim=ae.latent_dim,
                          max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), map_grid=2)
+
+
+def test_waypoint_proposal_is_the_arg_max_cell_and_its_loss_the_cross_entropy_of_the_teachers_cell():
+    from policies.autoencoder import config_to_dict
+
+    ae = _tiny_ae()
+    lo, hi = expl_bounds(ae.latent_dim, M)
+    g = 8
+    f = RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="exploration", latent_dim=ae.latent_dim,
+                         max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), map_grid=g)
+    with torch.no_grad():
+        for mod in f.frontier.modules():
+            if isinstance(mod, torch.nn.Conv2d):
+                mod.weight.zero_()
+                mod.bias.zero_()
+    obs = torch.zeros(1, lo.size)
+    obs[0, ae.latent_dim:ae.latent_dim + 2] = torch.tensor([2.5 / g, 5.5 / g])  # robot at cell (row 5, col 2)
+    f.occupancy_override = torch.zeros(1, g, g)
+    k = 128 + 4 + 256             # the proposal follows the CNN's features
+    # the prior prefers near cells: with no frontier score the robot's own cell wins
+    np.testing.assert_allclose(f(obs)[0, k:k + 2].detach().numpy(), [2 * 2.5 / g - 1, 2 * 5.5 / g - 1], atol=1e-6)
+    with torch.no_grad():
+        f.offset_score.zero_()
+        f.offset_score[g - 1 - 3, g - 1 + 4] = 5.0          # 3 rows up, 4 columns right: cell (2, 6)
+        f.offset_score[g - 1 + 4, g - 1 + 4] = 9.0          # (9, 6) would be off the map: never chosen
+    np.testing.assert_allclose(f(obs)[0, k:k + 2].detach().numpy(), [2 * 6.5 / g - 1, 2 * 2.5 / g - 1], atol=1e-6)
+    teacher = torch.tensor([[2 * 6.5 / g - 1, 2 * 2.5 / g - 1]])
+    logits = f.proposal_logits[0]
+    want = -torch.log_softmax(logits, dim=0)[(g - 1 - 3) * (2 * g - 1) + (g - 1 + 4)]
+    torch.testing.assert_close(f.proposal_loss(obs[:, ae.latent_dim:ae.latent_dim + 2], teacher), want)
+    f.occupancy_override = None

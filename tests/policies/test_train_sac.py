@@ -225,7 +225,7 @@ def test_map_decoder_exploration_policy_saves_its_decoder_and_acts_the_same_afte
     enc, _ = T._encoder(args, PRESET)
     loaded = SAC.load(tmp_path / "expl.zip", device="cpu")
     fe = loaded.actor.features_extractor
-    assert fe.crop is not None and fe.features_dim == 128 + 4 + 5 * PRESET.mind.max_neighbours + 256
+    assert fe.crop is not None and fe.features_dim == 128 + 4 + 5 * PRESET.mind.max_neighbours + 256 + 2
     for k, v in enc.decoder.state_dict().items():
         assert torch.equal(fe.crop.decoder.state_dict()[k], v), k
     env = T.make_env(args, PRESET, enc, seed=5)
@@ -282,3 +282,16 @@ def test_navigation_evaluations_merged_over_worlds_equal_one_evaluation_of_them_
         assert merged["mean_ticks_to_arrive"] == pytest.approx(whole["mean_ticks_to_arrive"], rel=1e-9)
     with pytest.raises(ValueError, match="different world lengths"):
         merge_navigation_evals([whole, {**whole, "ticks": 7}])
+
+
+def test_exploration_score_ranks_reaching_80_percent_above_any_coverage_short_of_it():
+    from policies.train_sac import _score
+
+    def ev(cov, t80):
+        return {"coverage": cov, "t80_s": t80}
+
+    slow = _score("exploration", ev([0.80], [290.0]))
+    fast = _score("exploration", ev([0.80], [40.0]))
+    close = _score("exploration", ev([0.79], [None]))
+    assert fast > slow > close
+    assert _score("exploration", ev([0.80, 0.5], [40.0, None])) == pytest.approx((0.80 + 0.5) / 2 + 0.5 / (1 + 0.4))
