@@ -224,6 +224,9 @@ class RelativeFeatures(BaseFeaturesExtractor):
             self.map_grid = g
             self.proposal_logits: torch.Tensor | None = None
             """(B, (2g - 1)^2) scores of the last forward's batch (for :meth:`proposal_loss`)."""
+            self.last_proposal: torch.Tensor | None = None
+            """(B, 2) the last forward's proposed waypoints, as actions in [-1, 1]
+            (:class:`policies.waypoint_policy.ProposalActor` uses them as its mean)."""
         if side:
             self.register_buffer("probe_w", torch.zeros(d + 1, side * side))
             self.register_buffer("probe_fitted", torch.zeros((), dtype=torch.bool))
@@ -265,7 +268,8 @@ class RelativeFeatures(BaseFeaturesExtractor):
         self.proposal_logits = logits
         best = self.canvas_offsets[logits.argmax(dim=1)]           # (B, 2) (drow, dcol) cells
         cell = self._robot_cell(pos).to(best.dtype) + best
-        return (2.0 * (cell.flip(1) + 0.5) / self.map_grid - 1.0).detach()
+        self.last_proposal = (2.0 * (cell.flip(1) + 0.5) / self.map_grid - 1.0).detach()
+        return self.last_proposal
 
     def proposal_loss(self, pos: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Cross-entropy of the last forward's proposal scores against the cells of the

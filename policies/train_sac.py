@@ -253,8 +253,13 @@ def make_model(args: SacArgs, env, preset, encoder=None):
                                                               map_grid=int(args.map_grid))
     demos = args.bc_steps * env.num_envs
     buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
+    policy: Any = "MlpPolicy"
+    if args.map_decoder and args.task == "exploration":
+        from .waypoint_policy import ProposalSACPolicy
+
+        policy = ProposalSACPolicy
     model = SAC(
-        "MlpPolicy", env, learning_rate=args.learning_rate, buffer_size=buf, batch_size=args.batch_size,
+        policy, env, learning_rate=args.learning_rate, buffer_size=buf, batch_size=args.batch_size,
         gamma=args.gamma, tau=args.tau, train_freq=1, gradient_steps=args.gradient_steps,
         learning_starts=0 if demos else args.learning_starts, ent_coef=args.ent_coef, seed=args.seed,
         device="cpu", verbose=0,

@@ -1,0 +1,50 @@
+"""ProposalActor: the exploration actor's mean waypoint is the map read-out's proposal."""
+
+import numpy as np
+import torch
+
+from policies import train_sac as T
+from policies.waypoint_policy import RESIDUAL, ProposalActor, ProposalSACPolicy
+from sim.config import get_preset
+
+torch.set_num_threads(1)
+PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
+                                            autoencoder={"input_size": 64, "blocks": 4})
+
+
+def _model():
+    args = T.SacArgs(task="exploration", preset=PRESET, out="unused.zip", steps=0, n_agents=3, autoencoder="random",
+                     net_arch=[32, 32], map_decoder=True, map_grid=16, expl_max_ticks=100, progress=False, seed=3)
+    enc, _ = T._encoder(args, PRESET)
+    env = T.make_env(args, PRESET, enc, seed=7)
+    model, _, _ = T.make_model(args, env, PRESET, enc)
+    return model, env
+
+
+def test_deterministic_action_is_the_proposal_moved_by_a_bounded_residual():
+    model, env = _model()
+    assert isinstance(model.policy, ProposalSACPolicy) and isinstance(model.actor, ProposalActor)
+    obs = torch.as_tensor(env.reset())
+    with torch.no_grad():
+        torch.nn.init.zeros_(model.actor.mu.weight)
+        torch.nn.init.zeros_(model.actor.mu.bias)
+        act = model.actor(obs, deterministic=True)
+        prop = model.actor.features_extractor.last_proposal
+        np.testing.assert_allclose(act.numpy(), prop.clamp(-0.99, 0.99).numpy(), atol=1e-6)
+        torch.nn.init.normal_(model.actor.mu.weight, std=10.0)
+        act = model.actor(obs, deterministic=True)
+    base = torch.atanh(prop.clamp(-0.99, 0.99))
+    lo, hi = torch.tanh(base - RESIDUAL), torch.tanh(base + RESIDUAL)
+    assert bool(((act >= lo - 1e-6) & (act <= hi + 1e-6)).all())
+    assert not torch.allclose(act, prop)  # the residual does act
+
+
+def test_stochastic_actions_spread_around_the_proposal():
+    model, env = _model()
+    obs = torch.as_tensor(env.reset())
+    with torch.no_grad():
+        samples = torch.stack([model.actor(obs, deterministic=False) for _ in range(200)])
+        det = model.actor(obs, deterministic=True)
+    assert float(samples.std(dim=0).min()) > 0.0
+    assert bool((samples.abs() <= 1.0).all())
+    assert float((samples.median(dim=0).values - det).abs().max()) < 0.5
