@@ -29,7 +29,11 @@ and only the network differs:
   latent back into the fused exploration map, block-averaged to ``map_grid x map_grid`` cells,
   and :func:`centre_on_robot` shifts it onto a ``(2 g - 1)``-cell canvas with the robot's cell
   in the middle (cells off the map read as explored, plus a channel that marks the map), read
-  by a small CNN.
+  by a small CNN; and a *waypoint proposal*: per canvas cell a local frontier score (two 3 x 3
+  convolutions) plus a learned score per offset from the robot, whose arg max cell is the
+  proposed waypoint (2 features, and the actor's mean with
+  :class:`policies.waypoint_policy.ProposalActor`).  The scores are trained by cross-entropy
+  on the teacher's waypoint cell (:meth:`RelativeFeatures.proposal_loss`).
 
 ``W`` is the map side in px, so ``* W`` undoes the observation's normalisation.
 
@@ -50,7 +54,13 @@ the closest boundary between explored and unexplored cells, a function of the ma
 to the robot*.  From the 2048 raw latent values (absolute layout) the cloned MLP learned it
 poorly: over the shipped shielded navigator it reached 80 % coverage in 3 of the results
 page's 8 cells.  Centred on the robot, "where is the nearest unexplored region" is the same
-pattern wherever the robot is, which a convolution learns from few labels.
+pattern wherever the robot is, which a convolution learns from few labels.  And "nearest" is
+a preference over offsets from the robot, which the per-offset score holds directly (it starts
+at -0.1 per cell of distance). As a classification the choice stays decisive where two
+frontiers compete; a regression averages them into explored space. Measured: the proposal
+alone, trained by cross-entropy on ~3800 teacher labels from three training worlds, explores
+the held-out worlds 91001 / 91002 to 80 % in 103 s / 78 s (5 robots, classical navigator; the
+teacher 43 s / 77 s), where the regression clone of the raw latent never reached 80 % on 91001.
 """
 
 from __future__ import annotations
