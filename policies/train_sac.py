@@ -864,7 +864,8 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                    help="network input layer (default: flat = the paper's MLP for paper, relative for small)")
     p.add_argument("--bc-steps", type=int, default=0,
                    help="teacher VecEnv steps per round of the behaviour-cloning warm start (0: SAC from scratch; "
-                        "the shipped small weights used 2000 x 6 rounds for navigation (--teacher-sight 18), 80 x 10 for exploration, "
+                        "the shipped small weights used 2000 x 6 rounds for navigation (--teacher-sight 18), 80 x 10 for exploration "
+                        "(--map-decoder), "
                         "see policies/weights/*.json)")
     p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
     p.add_argument("--bc-noise", type=float, default=d.bc_noise if task == "navigation" else 0.1)

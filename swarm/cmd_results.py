@@ -144,6 +144,9 @@ def _training_section(preset_name: str) -> list[str]:
                   f"{a.get('learning_rate')} | {a.get('features') or 'default'} features"
                   + (f" + {a['probe_side']}x{a['probe_side']} crop probe" if a.get("probe_side") else "")
                   + (" + frozen autoencoder decoder to the 37x37 crop + CNN" if a.get("crop_decoder") else "")
+                  + (f" + frozen autoencoder decoder to the {a.get('map_grid', 32)}x{a.get('map_grid', 32)} exploration map "
+                     "centred on the robot + CNN, waypoint proposal as the mean (ProposalActor)"
+                     if a.get("map_decoder") else "")
                   + f", {meta.get('net_arch')} LeakyReLU | "
                   f"{meta.get('wall_s', 0) / 60:.0f} min | at {best.get('timesteps', '-')} transitions |")
     md.append("")

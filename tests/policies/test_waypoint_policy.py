@@ -48,3 +48,20 @@ def test_stochastic_actions_spread_around_the_proposal():
     assert float(samples.std(dim=0).min()) > 0.0
     assert bool((samples.abs() <= 1.0).all())
     assert float((samples.median(dim=0).values - det).abs().max()) < 0.5
+
+
+def test_same_seed_map_decoder_clones_give_identical_waypoints(tmp_path):
+    from stable_baselines3 import SAC
+
+    def run(sub):
+        args = T.SacArgs(task="exploration", preset=PRESET, out=str(tmp_path / sub / "expl.zip"), steps=0, n_agents=2,
+                         autoencoder="random", net_arch=[32, 32], batch_size=8, map_decoder=True, map_grid=16,
+                         bc_steps=3, bc_rounds=2, bc_epochs=2, label_every=10, expl_max_ticks=100, eval_seeds=(5,),
+                         progress=False, seed=3)
+        T.train(args, log=lambda s: None)
+        return SAC.load(tmp_path / sub / "expl.zip", device="cpu")
+
+    a, b = run("a"), run("b")
+    obs = np.random.default_rng(0).uniform(0, 1, (16, a.observation_space.shape[0])).astype(np.float32)
+    obs[:, :-4 - 4 * PRESET.mind.max_neighbours] = obs[:, :-4 - 4 * PRESET.mind.max_neighbours] * 2 - 1  # latents in (-1, 1)
+    np.testing.assert_array_equal(a.predict(obs, deterministic=True)[0], b.predict(obs, deterministic=True)[0])
