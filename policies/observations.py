@@ -133,19 +133,25 @@ class ObservationBuilder:
         return c[:, self._up][:, :, self._up].astype(np.float32)
 
     def exploration_images(self, view: MindView) -> np.ndarray:
-        """(n, S, S) float32: each robot's fused exploration map at the encoder side."""
+        """(n, S, S) float32: each robot's fused exploration map at the encoder side.
+
+        Each axis is scaled by its own factor (block means down, nearest-neighbour up), so a
+        map that is not square is stretched, not padded: image pixel (r, c) is the map's point
+        (x, y) = (c W / S, r H / S), the same normalisation as the observation's position
+        (x / W, y / H).  Padding would show the pad as unexplored land (a phantom frontier)
+        and put the robot off its place on the decoded map (:mod:`policies.features`)."""
         h, w = view.shape
         maps = bitmaps.unpack(view.fused_exp, w)
         s = self.size_in
         if (h, w) == (s, s):
             return maps.astype(np.float32)
-        p = max(h, w)
-        sq = np.zeros((view.n, p, p), dtype=np.float32)
-        sq[:, :h, :w] = maps
         import torch
         import torch.nn.functional as F
-        t = torch.from_numpy(sq)[:, None]
-        t = F.adaptive_avg_pool2d(t, s) if p > s else F.interpolate(t, size=(s, s), mode="nearest")
+        t = torch.from_numpy(maps.astype(np.float32))[:, None]
+        if h <= s and w <= s:
+            t = F.interpolate(t, size=(s, s), mode="nearest")
+        else:
+            t = F.adaptive_avg_pool2d(t, (s, s))
         return t[:, 0].numpy()
 
     def own_state(self, view: MindView) -> np.ndarray:

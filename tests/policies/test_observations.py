@@ -65,6 +65,27 @@ def test_exploration_layout(builder):
     np.testing.assert_allclose(obs[0, lay["vel"]], [0.0, -1.0])
 
 
+@pytest.mark.parametrize("shape", [(32, 128), (128, 48), (40, 40), (128, 128)])
+def test_exploration_image_is_the_map_stretched_to_the_encoder_side(builder, shape):
+    """Any map shape: image pixel (r, c) shows map point (c W / S, r H / S), i.e. the same
+    normalisation as the observation's position; nothing is padded (a pad would read as
+    unexplored land)."""
+    h, w = shape
+    s = PRESET.autoencoder.input_size
+    explored = np.zeros(shape, dtype=bool)
+    explored[: h // 2, : w // 4] = True          # the top half of the left quarter
+    pos = [[w * 0.125, h * 0.25]]                # the middle of that block, as (x, y) px
+    view = _view(explored, pos, [[0.0, 0.0]], [[-1, -1, -1]], [[[0.0, 0.0]] * 3], [[[0.0, 0.0]] * 3])
+    img = builder.exploration_images(view)[0]
+    assert img.shape == (s, s)
+    want = np.zeros((s, s))
+    want[: s // 2, : s // 4] = 1.0
+    np.testing.assert_allclose(img, want, atol=1e-6)
+    x, y = np.asarray(pos[0]) / np.array([w, h])          # what the observation holds
+    assert img[int(y * s), int(x * s)] == 1.0
+    assert img.mean() == pytest.approx(explored.mean())
+
+
 def test_crop_is_centred_dilated_and_walls_outside(builder):
     grid = np.zeros((64, 64), dtype=bool)
     grid[20, 30] = True  # one obstacle 10 px right of the robot at (20.5, 20.5)
