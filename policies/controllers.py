@@ -17,6 +17,7 @@ preset / observation layout is a ValueError.  There is never a fallback to anoth
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +85,8 @@ def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2
     return model, meta
 
 
-def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
+def rowwise_actions(model, obs: np.ndarray, prepare_row: Callable[[int], None] | None = None,
+                    after_row: Callable[[int], None] | None = None) -> np.ndarray:
     """Deterministic actions (n, 2) of an SB3 SAC ``model``, one robot (row) at a time.
 
     A matrix product of n rows does not round like n products of one row (the BLAS kernels
@@ -93,7 +95,9 @@ def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
     (all robots in one batch) bit-for-bit equal to the distributed one (one robot per
     process).  The same holds for torch's thread count (the embedded process uses the cores,
     a robot process one thread), so the rows run on one thread.  The encoder before it is
-    batch- and thread-invariant as it is (tested)."""
+    batch- and thread-invariant as it is (tested).  ``prepare_row(i)`` / ``after_row(i)`` run
+    before / after row ``i`` (the learned planner sets that robot's blacklist and reads its
+    proposal there)."""
     import torch
 
     obs = np.asarray(obs, dtype=np.float32)
@@ -104,7 +108,11 @@ def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
             torch.set_num_threads(1)
         with torch.no_grad():
             for i in range(len(obs)):
+                if prepare_row is not None:
+                    prepare_row(i)
                 out[i] = model.actor(torch.as_tensor(obs[i:i + 1]), deterministic=True)[0].numpy()
+                if after_row is not None:
+                    after_row(i)
     finally:
         if threads != 1:
             torch.set_num_threads(threads)
@@ -124,7 +132,7 @@ class LearnedNavigator:
     """
 
     def __init__(self, model, builder: ObservationBuilder, amax: float, max_ticks_per_target: int = 600,
-                 stuck_ticks: int = 100, progress_eps: float = 2.0, shield=None) -> None:
+                 stuck_ticks: int = 100, progress_eps: float = 2.0, shield=None, retarget_px: float = 8.0) -> None:
         self.model = model
         self.shield = shield
         self.builder = builder
@@ -132,8 +140,10 @@ class LearnedNavigator:
         self.max_ticks = int(max_ticks_per_target)
         self.stuck_ticks = int(stuck_ticks)
         self.progress_eps = float(progress_eps)
+        self.retarget_px = float(retarget_px)
         self._since: dict[int, int] = {}
         self._best: dict[int, tuple[float, int]] = {}
+        self._target: dict[int, np.ndarray] = {}
 
     @classmethod
     def from_file(cls, path: str | Path, preset: Preset, encoder, shield: bool = False) -> "LearnedNavigator":
@@ -148,6 +158,7 @@ class LearnedNavigator:
     def reset(self, ids: np.ndarray, rng=None) -> None:
         self._since = {}
         self._best = {}
+        self._target = {}
         if self.shield is not None:
             self.shield.reset()
 
@@ -157,10 +168,16 @@ class LearnedNavigator:
         stuck = np.zeros(view.n, dtype=bool)
         dist = np.hypot(*(np.asarray(targets, dtype=np.float64).reshape(-1, 2) - view.pos).T)
         tick = int(view.tick)
+        tgt = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
         for i, rid in enumerate(view.ids.tolist()):
-            if new_target[i] or rid not in self._since:
+            # A waypoint re-chosen within ``retarget_px`` of the last one is the same target:
+            # the learned planner re-picks nearly the same point every macro step when it is
+            # stuck, and restarting the count each time would hide that it is stuck.
+            moved = rid not in self._target or float(np.hypot(*(tgt[i] - self._target[rid]))) > self.retarget_px
+            if (new_target[i] and moved) or rid not in self._since:
                 self._since[rid] = tick
                 self._best[rid] = (float(dist[i]), tick)
+                self._target[rid] = tgt[i].copy()
             best, at = self._best[rid]
             if dist[i] < best - self.progress_eps:
                 self._best[rid] = best, at = float(dist[i]), tick
@@ -172,11 +189,27 @@ class LearnedNavigator:
 
 
 class LearnedPlanner:
-    """The exploration SAC actor as a :class:`agents.types.WaypointPlanner`."""
+    """The exploration SAC actor as a :class:`agents.types.WaypointPlanner`.
 
-    def __init__(self, model, builder: ObservationBuilder) -> None:
+    With a waypoint-proposal actor (``--map-decoder``), waypoints the navigator gave up on
+    (:meth:`notify_stuck`) are blacklisted for that robot: for ``blacklist_ticks`` ticks the
+    proposal skips the map cells within ``blacklist_radius`` px of them, as the classical
+    frontier planners do with theirs.  The policy has no memory, so without it a robot whose
+    waypoint lies behind a wall is sent to the same point every macro step for ever (seen on
+    the results grid at d = 0.4: coverage frozen at 45 % from tick 900 to 3000).  Other actors
+    ignore the blacklist (``blacklist_ticks = 0`` turns it off).
+    """
+
+    def __init__(self, model, builder: ObservationBuilder, blacklist_ticks: int = 300,
+                 blacklist_radius: float = 12.0) -> None:
         self.model = model
         self.builder = builder
+        self.blacklist_ticks = int(blacklist_ticks)
+        self.blacklist_radius = float(blacklist_radius)
+        fe = model.actor.features_extractor
+        self._grid = int(getattr(fe, "map_grid", 0) or 0) if hasattr(fe, "proposal_loss") else 0
+        self._blacklist: dict[int, list[tuple[np.ndarray, int]]] = {}
+        self._proposed: dict[int, np.ndarray] = {}
 
     @classmethod
     def from_file(cls, path: str | Path, preset: Preset, encoder) -> "LearnedPlanner":
@@ -184,13 +217,62 @@ class LearnedPlanner:
         return cls(model, ObservationBuilder(encoder, preset))
 
     def reset(self, ids: np.ndarray, rng=None) -> None:
-        pass
+        self._blacklist = {}
+        self._proposed = {}
+
+    def notify_stuck(self, ids: np.ndarray, targets: np.ndarray, tick: int) -> None:
+        """Robots ``ids`` (k,) gave up on waypoints ``targets`` (k, 2) px at ``tick``: those
+        and the proposal cells they came from (the actor's residual can move a waypoint
+        ~13 px off its cell, out of a disc around the waypoint alone) are blacklisted."""
+        if not self._grid or self.blacklist_ticks <= 0:
+            return
+        for rid, t in zip(np.asarray(ids).reshape(-1).tolist(), np.asarray(targets, dtype=np.float64).reshape(-1, 2)):
+            entries = self._blacklist.setdefault(int(rid), [])
+            for point in (t, self._proposed.get(int(rid))):
+                if point is not None and np.all(np.isfinite(point)):
+                    entries.append((np.array(point, dtype=np.float64), int(tick)))
+
+    def blocked_cells(self, rid: int, tick: int, shape: tuple[int, int]) -> np.ndarray:
+        """(g, g) bool: the proposal grid's cells robot ``rid`` may not pick at ``tick``."""
+        g = self._grid
+        h, w = shape
+        live = [(t, at) for t, at in self._blacklist.get(int(rid), []) if tick - at < self.blacklist_ticks]
+        self._blacklist[int(rid)] = live
+        out = np.zeros((g, g), dtype=bool)
+        if not live:
+            return out
+        centres = (np.arange(g) + 0.5) / g
+        cx, cy = centres[None, :] * w, centres[:, None] * h  # cell centres in px (x along columns)
+        for t, _ in live:
+            out |= np.hypot(cx - t[0], cy - t[1]) <= self.blacklist_radius + 0.5 * max(h, w) / g
+        return out
 
     def choose(self, view: MindView, which: np.ndarray) -> np.ndarray:
         h, w = view.shape
         obs = self.builder.exploration(view)
-        a = rowwise_actions(self.model, obs)
-        return (a + 1.0) / 2.0 * np.array([w - 1.0, h - 1.0])
+        prepare = after = None
+        scale = np.array([w - 1.0, h - 1.0])
+        if self._grid:
+            fe = self.model.actor.features_extractor
+            ids = view.ids.tolist()
+
+            def after(i: int) -> None:
+                self._proposed[int(ids[i])] = (fe.last_proposal[0].numpy().astype(np.float64) + 1.0) / 2.0 * scale
+        if self._grid and self._blacklist:
+            import torch
+
+            fe = self.model.actor.features_extractor
+            tick = int(view.tick)
+            blocked = [self.blocked_cells(int(r), tick, (h, w)) for r in view.ids]
+
+            def prepare(i: int) -> None:
+                fe.blocked = torch.as_tensor(blocked[i][None]) if blocked[i].any() else None
+        try:
+            a = rowwise_actions(self.model, obs, prepare, after)
+        finally:
+            if prepare is not None:
+                self.model.actor.features_extractor.blocked = None
+        return (a + 1.0) / 2.0 * scale
 
 
 def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None,

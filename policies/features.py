@@ -234,6 +234,9 @@ class RelativeFeatures(BaseFeaturesExtractor):
             self.map_grid = g
             self.proposal_logits: torch.Tensor | None = None
             """(B, (2g - 1)^2) scores of the last forward's batch (for :meth:`proposal_loss`)."""
+            self.blocked: torch.Tensor | None = None
+            """(B, g, g) bool map cells the next forward's proposals may not pick (the
+            learned planner's blacklist, :class:`policies.controllers.LearnedPlanner`)."""
             self.last_proposal: torch.Tensor | None = None
             """(B, 2) the last forward's proposed waypoints, as actions in [-1, 1]
             (:class:`policies.waypoint_policy.ProposalActor` uses them as its mean)."""
@@ -274,7 +277,10 @@ class RelativeFeatures(BaseFeaturesExtractor):
         """Canvases (B, 2, 2g-1, 2g-1) -> the arg max cell's centre as an action (B, 2) in [-1, 1]
         (x, y), i.e. a waypoint in the observation's normalised map coordinates."""
         logits = self.frontier(canvas)[:, 0] + self.offset_score
-        logits = logits.masked_fill(canvas[:, 1] < 0.5, -1e4).reshape(canvas.shape[0], -1)
+        mask = canvas[:, 1] < 0.5
+        if self.blocked is not None:
+            mask = mask | (centre_on_robot(self.blocked.to(canvas.dtype), pos)[:, 0] > 0.5)
+        logits = logits.masked_fill(mask, -1e4).reshape(canvas.shape[0], -1)
         self.proposal_logits = logits
         best = self.canvas_offsets[logits.argmax(dim=1)]           # (B, 2) (drow, dcol) cells
         cell = self._robot_cell(pos).to(best.dtype) + best

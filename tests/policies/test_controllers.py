@@ -98,6 +98,66 @@ def test_learned_navigator_gives_up_on_a_target_it_makes_no_progress_to():
     assert not flags[:, 1].any()
 
 
+def test_a_waypoint_re_chosen_nearly_in_place_does_not_restart_the_stuck_count():
+    """The learned planner re-picks nearly the same point every macro step when its robot is
+    stuck; within ``retarget_px`` that is the same target, farther it is a new one."""
+    from types import SimpleNamespace
+
+    from policies.controllers import LearnedNavigator
+
+    class Actor:
+        def __call__(self, obs, deterministic=True):
+            return torch.zeros(len(obs), 2)
+
+    builder = SimpleNamespace(navigation=lambda view, targets: np.zeros((view.n, 4), np.float32))
+    nav = LearnedNavigator(SimpleNamespace(actor=Actor()), builder, amax=5.0, stuck_ticks=100, retarget_px=8.0)
+    nav.reset(np.arange(2))
+    flags = []
+    for t in range(160):
+        jitter = 3.0 if (t // 50) % 2 else 0.0       # robot 0: a new choice every 50 ticks, 3 px apart
+        hop = 20.0 if (t // 50) % 2 else 0.0         # robot 1: every 50 ticks 20 px elsewhere
+        targets = np.array([[200.0 + jitter, 100.0], [200.0 + hop, 100.0]])
+        view = SimpleNamespace(n=2, ids=np.arange(2), tick=t, pos=np.array([[50.0, 100.0], [50.0, 100.0]]))
+        _, stuck = nav.accelerate(view, targets, np.full(2, t % 50 == 0))
+        flags.append(stuck.copy())
+    flags = np.array(flags)
+    assert not flags[:100, 0].any() and flags[100:, 0].all()
+    assert not flags[:, 1].any()
+
+
+def test_learned_planner_blacklists_given_up_waypoints_for_its_proposal(tmp_path):
+    """notify_stuck -> the proposal skips cells near that waypoint for that robot, for
+    ``blacklist_ticks``; other robots and later ticks are not affected."""
+    from policies import train_sac as T
+    from policies.controllers import LearnedPlanner
+
+    preset = SMALL.with_overrides(world={"size": 64, "clearing_radius": 12}, autoencoder={"input_size": 64, "blocks": 4})
+    args = T.SacArgs(task="exploration", preset=preset, out=str(tmp_path / "e.zip"), steps=0, n_agents=2,
+                     autoencoder="random", net_arch=[16], map_decoder=True, map_grid=16, expl_max_ticks=100,
+                     progress=False, seed=1)
+    enc, _ = T._encoder(args, preset)
+    env = T.make_env(args, preset, enc, seed=4)
+    env.reset()
+    model, _, _ = T.make_model(args, env, preset, enc)
+    planner = LearnedPlanner(model, env.builder, blacklist_ticks=300, blacklist_radius=12.0)
+    view = env.view
+    everyone = np.ones(view.n, dtype=bool)
+    first = planner.choose(view, everyone)
+    tick = int(view.tick)
+    planner.notify_stuck(view.ids[:1], first[:1], tick)
+    blocked = planner.blocked_cells(int(view.ids[0]), tick, view.shape)
+    g = 16
+    cell = np.minimum((first[0] / 64.0 * g).astype(int), g - 1)
+    assert blocked[cell[1], cell[0]] and 0 < blocked.sum() < g * g
+    second = planner.choose(view, everyone)
+    assert np.hypot(*(second[0] - first[0])) > 12.0          # robot 0 goes elsewhere
+    np.testing.assert_array_equal(second[1], first[1])        # robot 1 is not affected
+    assert model.actor.features_extractor.blocked is None      # nothing leaks into later calls
+    assert not planner.blocked_cells(int(view.ids[0]), tick + 300, view.shape).any()
+    planner.reset(view.ids)
+    np.testing.assert_array_equal(planner.choose(view, everyone), first)
+
+
 def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not():
     """``learned-shield`` loads the same policy with a SafetyShield on its navigator (the
     embedded/distributed equivalence test drives it); ``learned`` has none: no hidden filter."""
