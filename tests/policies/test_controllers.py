@@ -72,9 +72,8 @@ def test_actions_and_latents_do_not_depend_on_torch_threads(nav_model):
     np.testing.assert_array_equal(z1, z2)
 
 
-def test_learned_navigator_gives_up_on_a_target_it_makes_no_progress_to():
-    """A robot pinned against a wall (no progress for ``stuck_ticks``) reports ``stuck``, so
-    the planner picks another waypoint; a robot closing in never does."""
+def _still_navigator(**kw):
+    """A LearnedNavigator for two robots over an actor that always says "no acceleration"."""
     from types import SimpleNamespace
 
     from policies.controllers import LearnedNavigator
@@ -84,8 +83,17 @@ def test_learned_navigator_gives_up_on_a_target_it_makes_no_progress_to():
             return torch.zeros(len(obs), 2)
 
     builder = SimpleNamespace(navigation=lambda view, targets: np.zeros((view.n, 4), np.float32))
-    nav = LearnedNavigator(SimpleNamespace(actor=Actor()), builder, amax=5.0, stuck_ticks=100, progress_eps=2.0)
+    nav = LearnedNavigator(SimpleNamespace(actor=Actor()), builder, amax=5.0, stuck_ticks=100, **kw)
     nav.reset(np.arange(2))
+    return nav
+
+
+def test_learned_navigator_gives_up_on_a_target_it_makes_no_progress_to():
+    """A robot pinned against a wall (no progress for ``stuck_ticks``) reports ``stuck``, so
+    the planner picks another waypoint; a robot closing in never does."""
+    from types import SimpleNamespace
+
+    nav = _still_navigator(progress_eps=2.0)
     targets = np.array([[200.0, 100.0], [200.0, 100.0]])
     flags = []
     for t in range(160):
@@ -103,15 +111,7 @@ def test_a_waypoint_re_chosen_nearly_in_place_does_not_restart_the_stuck_count()
     stuck; within ``retarget_px`` that is the same target, farther it is a new one."""
     from types import SimpleNamespace
 
-    from policies.controllers import LearnedNavigator
-
-    class Actor:
-        def __call__(self, obs, deterministic=True):
-            return torch.zeros(len(obs), 2)
-
-    builder = SimpleNamespace(navigation=lambda view, targets: np.zeros((view.n, 4), np.float32))
-    nav = LearnedNavigator(SimpleNamespace(actor=Actor()), builder, amax=5.0, stuck_ticks=100, retarget_px=8.0)
-    nav.reset(np.arange(2))
+    nav = _still_navigator(retarget_px=8.0)
     flags = []
     for t in range(160):
         jitter = 3.0 if (t // 50) % 2 else 0.0       # robot 0: a new choice every 50 ticks, 3 px apart
