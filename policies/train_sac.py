@@ -268,7 +268,18 @@ def make_model(args: SacArgs, env, preset, encoder=None):
     if (args.crop_decoder and args.task == "navigation") or (args.map_decoder and args.task == "exploration"):
         for net in (model.actor, model.critic, model.critic_target):
             net.features_extractor.crop.load_from(encoder)
+        share_frozen_decoder(model)
     return model, arch, buf
+
+
+def share_frozen_decoder(model) -> None:
+    """Let the critic use the actor's frozen decoder module (same tensors), so a saved policy
+    file holds that decoder twice rather than three times (torch stores shared storage once).
+    Safe because nothing trains it.  The target critic keeps its own copy: SB3's Polyak update
+    works in place and would average a shared tensor with itself."""
+    actor_crop = getattr(model.actor.features_extractor, "crop", None)
+    if actor_crop is not None and getattr(model.critic.features_extractor, "crop", None) is not None:
+        model.critic.features_extractor.crop = actor_crop
 
 
 def _next_obs(next_obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.ndarray:
@@ -702,6 +713,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         if state.get("task") != args.task or state.get("preset") != preset.name:
             raise ValueError(f"checkpoint {p['last']} is for {state.get('task')}/{state.get('preset')}, not {args.task}/{preset.name}")
         model = SAC.load(p["last"], env=env, device="cpu")
+        share_frozen_decoder(model)
         arch, buf = state["net_arch"], model.buffer_size
         if p["buffer"].exists():
             model.load_replay_buffer(p["buffer"])

@@ -65,3 +65,13 @@ def test_same_seed_map_decoder_clones_give_identical_waypoints(tmp_path):
     obs = np.random.default_rng(0).uniform(0, 1, (16, a.observation_space.shape[0])).astype(np.float32)
     obs[:, :-4 - 4 * PRESET.mind.max_neighbours] = obs[:, :-4 - 4 * PRESET.mind.max_neighbours] * 2 - 1  # latents in (-1, 1)
     np.testing.assert_array_equal(a.predict(obs, deterministic=True)[0], b.predict(obs, deterministic=True)[0])
+
+
+def test_the_critic_shares_the_actors_frozen_decoder_and_the_target_critic_does_not():
+    """One decoder fewer in the policy file; the target critic keeps its own copy because
+    SB3's in-place Polyak update would average a shared tensor with itself."""
+    model, _ = _model()
+    actor, critic, target = (n.features_extractor.crop for n in (model.actor, model.critic, model.critic_target))
+    assert critic is actor and target is not actor
+    for k, v in actor.state_dict().items():
+        assert torch.equal(target.state_dict()[k], v), k
