@@ -207,7 +207,7 @@ class LearnedPlanner:
         self.blacklist_ticks = int(blacklist_ticks)
         self.blacklist_radius = float(blacklist_radius)
         fe = model.actor.features_extractor
-        self._grid = int(getattr(fe, "map_grid", 0) or 0) if hasattr(fe, "proposal_loss") else 0
+        self._grid = int(fe.map_grid) if getattr(fe, "has_proposal", False) else 0
         self._blacklist: dict[int, list[tuple[np.ndarray, int]]] = {}
         self._proposed: dict[int, np.ndarray] = {}
 

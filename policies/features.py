@@ -71,7 +71,7 @@ from torch import nn
 
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-__all__ = ["RelativeFeatures", "CropDecoder", "centre_on_robot", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
+__all__ = ["RelativeFeatures", "CropDecoder", "centre_on_robot", "robot_cell", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
 
 RAY_DIRECTIONS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
 """(drow, dcol) of the 8 free-run rays (east first, clockwise in image coordinates)."""
@@ -143,6 +143,12 @@ class CropDecoder(nn.Module):
             return self.pool @ img @ self.pool.T
 
 
+def robot_cell(pos: torch.Tensor, g: int) -> torch.Tensor:
+    """(B, 2) positions / map side (x, y) in [0, 1] -> (B, 2) integer (row, col) cells of a
+    ``g x g`` grid over the map."""
+    return (pos.clamp(0.0, 1.0) * g).long().clamp(0, g - 1).flip(1)
+
+
 def centre_on_robot(grid: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     """Global maps (B, g, g) in [0, 1] -> robot-centred canvases (B, 2, 2g - 1, 2g - 1).
 
@@ -151,10 +157,10 @@ def centre_on_robot(grid: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     the map shifted there, cells off the map set to 1 (explored: nothing to find there);
     channel 1 is 1 on the map and 0 off it.  Pure indexing: exact, no interpolation."""
     b, g = grid.shape[0], grid.shape[-1]
-    cell = (pos.clamp(0.0, 1.0) * g).long().clamp(0, g - 1)  # (B, 2) as (col, row)
+    cell = robot_cell(pos, g)
     off = torch.arange(-(g - 1), g, device=grid.device)
-    rows = cell[:, 1:2] + off  # (B, 2g - 1)
-    cols = cell[:, 0:1] + off
+    rows = cell[:, 0:1] + off  # (B, 2g - 1)
+    cols = cell[:, 1:2] + off
     inside = ((rows >= 0) & (rows < g))[:, :, None] & ((cols >= 0) & (cols < g))[:, None, :]
     r, c = rows.clamp(0, g - 1), cols.clamp(0, g - 1)
     shifted = grid[torch.arange(b, device=grid.device)[:, None, None], r[:, :, None], c[:, None, :]]
@@ -267,11 +273,10 @@ class RelativeFeatures(BaseFeaturesExtractor):
         """(B, D) latents -> (B, side^2) probe occupancy in [0, 1]."""
         return (latent @ self.probe_w[:-1] + self.probe_w[-1]).clamp(0.0, 1.0)
 
-    def _robot_cell(self, pos: torch.Tensor) -> torch.Tensor:
-        """(B, 2) positions / map side -> (B, 2) integer (row, col) cells of the decoded grid."""
-        g = self.map_grid
-        cell = (pos.clamp(0.0, 1.0) * g).long().clamp(0, g - 1)
-        return cell.flip(1)
+    @property
+    def has_proposal(self) -> bool:
+        """Whether this extractor proposes waypoints (exploration with the map read-out)."""
+        return getattr(self, "map_grid", None) is not None
 
     def _propose(self, canvas: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """Canvases (B, 2, 2g-1, 2g-1) -> the arg max cell's centre as an action (B, 2) in [-1, 1]
@@ -283,7 +288,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
         logits = logits.masked_fill(mask, -1e4).reshape(canvas.shape[0], -1)
         self.proposal_logits = logits
         best = self.canvas_offsets[logits.argmax(dim=1)]           # (B, 2) (drow, dcol) cells
-        cell = self._robot_cell(pos).to(best.dtype) + best
+        cell = robot_cell(pos, self.map_grid).to(best.dtype) + best
         self.last_proposal = (2.0 * (cell.flip(1) + 0.5) / self.map_grid - 1.0).detach()
         return self.last_proposal
 
@@ -294,7 +299,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
             raise RuntimeError("proposal_loss needs a forward pass of an exploration map read-out first")
         g = self.map_grid
         target = ((actions.clamp(-1.0, 1.0) + 1.0) / 2.0 * g).long().clamp(0, g - 1).flip(1)  # (row, col)
-        rel = target - self._robot_cell(pos) + (g - 1)
+        rel = target - robot_cell(pos, g) + (g - 1)
         return nn.functional.cross_entropy(self.proposal_logits, rel[:, 0] * (2 * g - 1) + rel[:, 1])
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

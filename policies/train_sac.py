@@ -393,7 +393,7 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     g = torch.Generator().manual_seed(int(seed))
     xt, yt = torch.as_tensor(x), torch.as_tensor(np.clip(y, -0.995, 0.995))
     losses = []
-    propose = hasattr(fe, "proposal_loss") and getattr(fe, "map_grid", None) is not None
+    propose = bool(getattr(fe, "has_proposal", False))
     actor.train()
     for ep in range(int(epochs)):
         perm = torch.randperm(len(xt), generator=g)
