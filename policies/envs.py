@@ -56,7 +56,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvWrapper
 
 from agents import bitmaps
 from agents.codec import LosslessCodec
-from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
+from agents.planning.controller import make_planner
 from agents.planning.navigation import NavParams, PathNavigator
 from agents.planning.shield import SafetyShield, ShieldParams
 from agents.team import EmbeddedTeam
@@ -172,8 +172,11 @@ class ExplEnvConfig:
     max_ticks: int | None = None
     """Tick limit of a world episode (default: the preset's 9000)."""
     teacher: bool = False
-    """Also compute the classical NearestFrontierPlanner's waypoint each macro step, as an
-    action in [-1, 1]^2 (``teacher_action``)."""
+    """Also compute a classical planner's waypoint each macro step, as an action in [-1, 1]^2
+    (``teacher_action``)."""
+    teacher_planner: str = "frontier"
+    """That planner: ``"frontier"`` (NearestFrontierPlanner) or ``"utility"`` (the coordinated
+    cost-utility UtilityPlanner), with the world's default tuning."""
     label_every: int = 0
     """With ``teacher``: also label every ``label_every``-th tick inside a macro step (the
     observation then and the teacher's action for it), collected in ``extra_labels``; 0: off.
@@ -423,7 +426,7 @@ class ExplorationVecEnv(_TeamVecEnv):
         self.navigator_name = "classical PathNavigator" if navigator is None else type(navigator).__name__
         self.navigator = navigator if navigator is not None else PathNavigator(NavParams.from_world(preset.world))
         self.max_ticks = int(cfg.max_ticks or preset.episode.max_steps)
-        self.teacher = NearestFrontierPlanner(FrontierParams.from_world(preset.world)) if cfg.teacher else None
+        self.teacher = make_planner(cfg.teacher_planner, preset.world) if cfg.teacher else None
         self.teacher_action: np.ndarray | None = None
         self.extra_labels: list[tuple[np.ndarray, np.ndarray]] = []
         """(obs (n, D), teacher action (n, 2)) pairs from inside macro steps (``label_every``)."""

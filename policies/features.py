@@ -73,6 +73,10 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 __all__ = ["RelativeFeatures", "CropDecoder", "centre_on_robot", "robot_cell", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
 
+NEIGHBOUR_LEAD = 30.0
+"""px ahead of a neighbour, along its velocity / vmax, where the proposal's neighbour term
+also measures distance (about 3 s at vmax: where it is heading within one macro step)."""
+
 RAY_DIRECTIONS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
 """(drow, dcol) of the 8 free-run rays (east first, clockwise in image coordinates)."""
 
@@ -178,7 +182,8 @@ class RelativeFeatures(BaseFeaturesExtractor):
     def __init__(self, observation_space: gym.spaces.Box, *, task: str, latent_dim: int, max_neighbours: int,
                  map_side: float, target_scale: float = 50.0, neighbour_scale: float = 30.0,
                  clip: float = 3.0, latent_features: int = 128, probe_side: int = 0,
-                 decoder_config: dict | None = None, crop_side: int = 37, map_grid: int = 32) -> None:
+                 decoder_config: dict | None = None, crop_side: int = 37, map_grid: int = 32,
+                 neighbour_knots: int = 0) -> None:
         if task not in ("navigation", "exploration"):
             raise ValueError(f"task must be 'navigation' or 'exploration', got {task!r}")
         d, m = int(latent_dim), int(max_neighbours)
@@ -238,6 +243,18 @@ class RelativeFeatures(BaseFeaturesExtractor):
             self.offset_score = nn.Parameter(-0.1 * torch.sqrt(off[:, None] ** 2 + off[None, :] ** 2))
             self.register_buffer("canvas_offsets", torch.stack(torch.meshgrid(off, off, indexing="ij"), dim=-1).reshape(-1, 2))
             self.map_grid = g
+            # Optional: a learned score of each cell's distance (px) to each neighbour and to the
+            # point it is heading for (NEIGHBOUR_LEAD px ahead along its velocity), piecewise
+            # linear over knots every map-cell (``neighbour_knots`` of them, 0 beyond), zero at
+            # the start so the proposal begins as the plain one.  It lets a clone of the
+            # coordinated cost-utility teacher (which discounts cells near the targets other
+            # robots announced) learn "leave that frontier to the robot already near it".
+            k = int(neighbour_knots)
+            if k < 0:
+                raise ValueError(f"neighbour_knots must be >= 0, got {neighbour_knots}")
+            self.neighbour_knots = k
+            if k:
+                self.neighbour_score = nn.Parameter(torch.zeros(2, k))
             self.proposal_logits: torch.Tensor | None = None
             """(B, (2g - 1)^2) scores of the last forward's batch (for :meth:`proposal_loss`)."""
             self.blocked: torch.Tensor | None = None
@@ -278,10 +295,36 @@ class RelativeFeatures(BaseFeaturesExtractor):
         """Whether this extractor proposes waypoints (exploration with the map read-out)."""
         return getattr(self, "map_grid", None) is not None
 
-    def _propose(self, canvas: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    def neighbour_term(self, pos: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
+        """Proposal scores (B, 2g-1, 2g-1) from the neighbours: ``pos`` (B, 2) and ``nb``
+        (B, M, 4) as in the observation (position / map side, velocity / vmax).  Per canvas
+        cell, the sum over neighbours of the learned piecewise-linear score of its distance to
+        the neighbour and to the neighbour's lead point; 0 beyond the last knot.  The virtual
+        neighbours of Algorithm 2 (at rest on a map corner) add nothing."""
+        g, k = self.map_grid, self.neighbour_knots
+        cell_px = self.side / g
+        centre = (robot_cell(pos, g).to(pos.dtype)[:, None, :] + self.canvas_offsets[None] + 0.5) * cell_px  # (B, C, 2) (row, col) px
+        here = nb[:, :, :2].flip(2) * self.side                                                               # (B, M, 2) (row, col) px
+        lead = here + nb[:, :, 2:4].flip(2) * NEIGHBOUR_LEAD
+        on_corner = ((nb[:, :, :2] < 1e-6) | (nb[:, :, :2] > 1.0 - 1e-6)).all(dim=2)
+        real = (~(on_corner & (nb[:, :, 2:4] == 0).all(dim=2))).to(pos.dtype)                                 # (B, M)
+        w = torch.cat([self.neighbour_score, self.neighbour_score.new_zeros(2, 1)], dim=1)                    # (2, k + 1)
+        total = centre.new_zeros(centre.shape[:2])
+        for kind, pts in enumerate((here, lead)):
+            dist = torch.linalg.vector_norm(centre[:, None, :, :] - pts[:, :, None, :], dim=3)               # (B, M, C)
+            t = (dist / cell_px).clamp(max=float(k))
+            i = t.floor().long().clamp(max=k - 1)
+            frac = t - i.to(t.dtype)
+            total = total + ((w[kind][i] * (1.0 - frac) + w[kind][i + 1] * frac) * real[:, :, None]).sum(dim=1)
+        return total.reshape(-1, 2 * g - 1, 2 * g - 1)
+
+    def _propose(self, canvas: torch.Tensor, pos: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
         """Canvases (B, 2, 2g-1, 2g-1) -> the arg max cell's centre as an action (B, 2) in [-1, 1]
-        (x, y), i.e. a waypoint in the observation's normalised map coordinates."""
+        (x, y), i.e. a waypoint in the observation's normalised map coordinates; ``nb``
+        (B, M, 4) the observation's neighbours (used with ``neighbour_knots``)."""
         logits = self.frontier(canvas)[:, 0] + self.offset_score
+        if self.neighbour_knots:
+            logits = logits + self.neighbour_term(pos, nb)
         mask = canvas[:, 1] < 0.5
         if self.blocked is not None:
             mask = mask | (centre_on_robot(self.blocked.to(canvas.dtype), pos)[:, 0] > 0.5)
@@ -311,7 +354,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
         if self.crop is not None and not self.has_target:
             grid = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
             canvas = centre_on_robot(grid, pos)
-            parts += [self.cnn(canvas), self._propose(canvas, pos)]
+            parts += [self.cnn(canvas), self._propose(canvas, pos, obs[:, k:k + 4 * m].reshape(-1, m, 4))]
         elif self.crop is not None:
             occ = self.occupancy_override if self.occupancy_override is not None else self.crop(latent)
             flat = occ.reshape(occ.shape[0], -1)

@@ -39,6 +39,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from agents.planning.controller import CONTROLLERS
+
 __all__ = ["SacArgs", "train", "evaluate_navigation", "evaluate_exploration", "register_sac_commands",
            "net_arch_for", "buffer_size_for", "make_model", "make_env", "PAPER_NETS", "SMALL_NETS"]
 
@@ -90,6 +92,12 @@ class SacArgs:
     (:func:`policies.features.centre_on_robot`)."""
     map_grid: int = 32
     """With ``map_decoder``: cells per side of the decoded map the CNN reads (block averages)."""
+    neighbour_knots: int = 0
+    """With ``map_decoder``: knots (one per map cell of distance) of the proposal's learned
+    neighbour score (:meth:`policies.features.RelativeFeatures.neighbour_term`); 0: off."""
+    expl_teacher: str = "frontier"
+    """Exploration warm start: the classical planner cloned, ``frontier`` or ``utility``
+    (:func:`agents.planning.controller.make_planner`)."""
     teacher_margin: float = 0.0
     """Navigation teacher: extra obstacle clearance, px (:class:`policies.envs.NavEnvConfig`)."""
     teacher_sight: int = 0
@@ -215,7 +223,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
 
             nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder)
         cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty), teacher=teacher,
-                            label_every=args.label_every if teacher else 0)
+                            teacher_planner=args.expl_teacher, label_every=args.label_every if teacher else 0)
         return ExplorationVecEnv(preset, encoder, cfg, seed=seed, navigator=nav)
     raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
 
@@ -251,6 +259,8 @@ def make_model(args: SacArgs, env, preset, encoder=None):
                 raise ValueError("the map decoder needs the autoencoder the observations are encoded with")
             policy_kwargs["features_extractor_kwargs"].update(decoder_config=config_to_dict(encoder.cfg),
                                                               map_grid=int(args.map_grid))
+            if args.neighbour_knots:
+                policy_kwargs["features_extractor_kwargs"].update(neighbour_knots=int(args.neighbour_knots))
     demos = args.bc_steps * env.num_envs
     buf = max(1000, min(buffer_size_for(obs_dim, args.buffer_gib), args.steps + demos + 1000))
     policy: Any = "MlpPolicy"
@@ -481,7 +491,8 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
         warm_up_critic(model, args.critic_warmup, args.batch_size)
         log(f"critic warm-up: {args.critic_warmup} updates with the actor frozen")
     teacher = ("agents.planning.navigation.PathNavigator" if args.task == "navigation"
-               else "agents.planning.frontier.NearestFrontierPlanner")
+               else {"frontier": "agents.planning.frontier.NearestFrontierPlanner",
+                     "utility": "agents.planning.utility.UtilityPlanner"}[args.expl_teacher])
     return {"teacher": teacher, "env_steps_per_round": args.bc_steps, "rounds": rounds, "dagger": rounds > 1,
             "beta": args.bc_beta, "labelled_states": int(sum(len(x) for x in xs)), "noise": args.bc_noise,
             "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats, "round_scores": scores,
@@ -896,6 +907,12 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                        help="read the latent through the autoencoder's frozen decoder: the exploration map centred on "
                             "the robot, into a CNN")
         p.add_argument("--map-grid", type=int, default=d.map_grid, help="with --map-decoder: cells per side of that map")
+        p.add_argument("--neighbour-knots", type=int, default=d.neighbour_knots,
+                       help="with --map-decoder: the waypoint proposal also scores each cell's distance to the "
+                            "neighbours, piecewise linear over this many map cells (0: off)")
+        p.add_argument("--teacher", choices=CONTROLLERS, default=d.expl_teacher,
+                       help="the classical planner the warm start clones (frontier: nearest frontier; utility: "
+                            "coordinated cost-utility)")
 
 
 def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
@@ -939,6 +956,11 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         a.map_decoder, a.map_grid = bool(ns.map_decoder), int(ns.map_grid)
         if not 4 <= a.map_grid <= 256:
             raise ValueError(f"--map-grid must be in [4, 256] cells, got {a.map_grid}")
+        a.neighbour_knots, a.expl_teacher = int(ns.neighbour_knots), str(ns.teacher)
+        if not 0 <= a.neighbour_knots <= 64:
+            raise ValueError(f"--neighbour-knots must be in [0, 64] map cells, got {a.neighbour_knots}")
+        if a.neighbour_knots and not a.map_decoder:
+            raise ValueError("--neighbour-knots is part of the waypoint proposal: it needs --map-decoder")
     return a
 
 

@@ -2,7 +2,7 @@
 navigator, nearest-frontier and coordinated cost-utility waypoint planners, and the
 hierarchical controller that combines a planner with a navigator."""
 
-from .controller import CONTROLLERS, HierarchicalController, make_controller
+from .controller import CONTROLLERS, HierarchicalController, make_controller, make_planner
 from .frontier import FrontierParams, NearestFrontierPlanner
 from .grid import GridParams
 from .navigation import NavParams, PathNavigator
@@ -12,6 +12,7 @@ __all__ = [
     "CONTROLLERS",
     "HierarchicalController",
     "make_controller",
+    "make_planner",
     "FrontierParams",
     "NearestFrontierPlanner",
     "GridParams",

@@ -37,7 +37,7 @@ from .frontier import FrontierParams, NearestFrontierPlanner
 from .navigation import NavParams, PathNavigator
 from .utility import UtilityParams, UtilityPlanner
 
-__all__ = ["HierarchicalController", "make_controller", "CONTROLLERS"]
+__all__ = ["HierarchicalController", "make_controller", "make_planner", "CONTROLLERS"]
 
 CONTROLLERS = ("frontier", "utility")
 
@@ -139,6 +139,18 @@ class HierarchicalController:
         return np.asarray(accel, dtype=np.float64).reshape(n, 2), targets
 
 
+def make_planner(name: str, world_cfg: WorldConfig, options: dict[str, Any] | None = None) -> WaypointPlanner:
+    """A classical waypoint planner by name, ``"frontier"`` or ``"utility"`` (see
+    :func:`make_controller`), tuned for ``world_cfg``; ``options`` override its fields."""
+    opts = dict(options or {})
+    if name == "frontier":
+        return NearestFrontierPlanner(FrontierParams.from_world(world_cfg, **opts))
+    if name == "utility":
+        own = {k: opts.pop(k) for k in list(opts) if k in UtilityParams.__dataclass_fields__}
+        return UtilityPlanner(UtilityParams.from_world(world_cfg, frontier=FrontierParams.from_world(world_cfg, **opts), **own))
+    raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+
+
 def make_controller(
     name: str,
     world_cfg: WorldConfig,
@@ -153,14 +165,7 @@ def make_controller(
     physics of ``world_cfg`` and the macro step of ``episode_cfg``.  ``planner_options``
     override :class:`FrontierParams` fields (and, for ``"utility"``, :class:`UtilityParams`
     ones); ``navigator_options`` override :class:`NavParams` fields."""
-    opts = dict(planner_options or {})
-    if name == "frontier":
-        planner: WaypointPlanner = NearestFrontierPlanner(FrontierParams.from_world(world_cfg, **opts))
-    elif name == "utility":
-        own = {k: opts.pop(k) for k in list(opts) if k in UtilityParams.__dataclass_fields__}
-        planner = UtilityPlanner(UtilityParams.from_world(world_cfg, frontier=FrontierParams.from_world(world_cfg, **opts), **own))
-    else:
-        raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+    planner = make_planner(name, world_cfg, planner_options)
     navigator = PathNavigator(NavParams.from_world(world_cfg, **dict(navigator_options or {})))
     return HierarchicalController(
         planner, navigator, macro_step=episode_cfg.macro_step, arrival_radius=arrival_radius,

@@ -105,24 +105,31 @@ def test_exploration_macro_step_uses_classical_navigator_by_default(ae):
     assert np.isfinite(rew).all()
 
 
-def test_exploration_teacher_action_is_the_frontier_planners_waypoint(ae):
+@pytest.mark.parametrize("teacher", ["frontier", "utility"])
+def test_exploration_teacher_action_is_the_classical_planners_waypoint(ae, teacher):
     """``teacher=True``: each macro step's ``teacher_action`` is the action that picks the
-    NearestFrontierPlanner's waypoint for the current view (a fresh planner agrees)."""
+    chosen classical planner's waypoint for the current view (a fresh planner agrees)."""
     from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
+    from agents.planning.utility import UtilityParams, UtilityPlanner
 
-    env = ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, max_ticks=400, teacher=True), seed=5)
+    cfg = ExplEnvConfig(n_agents=3, max_ticks=400, teacher=True, teacher_planner=teacher)
+    env = ExplorationVecEnv(PRESET, ae, cfg, seed=5)
     env.reset()
     for _ in range(2):
         a = env.teacher_action.copy()
-        assert a.shape == (2, 2) and a.dtype == np.float32 and (np.abs(a) <= 1).all()
-        ref = NearestFrontierPlanner(FrontierParams.from_world(PRESET.world))
+        assert a.shape == (3, 2) and a.dtype == np.float32 and (np.abs(a) <= 1).all()
+        ref = (NearestFrontierPlanner(FrontierParams.from_world(PRESET.world)) if teacher == "frontier"
+               else UtilityPlanner(UtilityParams.from_world(PRESET.world)))
+        assert type(env.teacher) is type(ref)
         ref.reset(env.team.ids, int(env.team.seed))
-        wp = ref.choose(env.view, np.ones(2, dtype=bool))
+        wp = ref.choose(env.view, np.ones(3, dtype=bool))
         np.testing.assert_allclose((a.astype(np.float64) + 1) / 2 * (PRESET.world.size - 1), wp, atol=1e-3)
         env.step(a)
     plain = ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, max_ticks=400), seed=5)
     plain.reset()
     assert plain.teacher_action is None
+    with pytest.raises(ValueError, match="unknown controller 'nearest'"):
+        ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, teacher=True, teacher_planner="nearest"), seed=5)
 
 
 def test_scaled_reward_scales_only_the_reward(ae):

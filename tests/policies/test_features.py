@@ -241,3 +241,73 @@ def test_waypoint_proposal_is_the_arg_max_cell_and_its_loss_the_cross_entropy_of
     want = -torch.log_softmax(logits, dim=0)[(g - 1 - 3) * (2 * g - 1) + (g - 1 + 4)]
     torch.testing.assert_close(f.proposal_loss(obs[:, ae.latent_dim:ae.latent_dim + 2], teacher), want)
     f.occupancy_override = None
+
+
+def _proposer(g: int, knots: int) -> RelativeFeatures:
+    from policies.autoencoder import config_to_dict
+
+    ae = _tiny_ae()
+    lo, hi = expl_bounds(ae.latent_dim, M)
+    torch.manual_seed(3)
+    f = RelativeFeatures(gym.spaces.Box(lo, hi, dtype=np.float32), task="exploration", latent_dim=ae.latent_dim,
+                         max_neighbours=M, map_side=W, decoder_config=config_to_dict(ae.cfg), map_grid=g,
+                         neighbour_knots=knots)
+    f.crop.load_from(ae)
+    return f
+
+
+def test_neighbour_term_scores_distance_to_neighbours_and_their_lead_points_piecewise_linearly():
+    from policies.features import NEIGHBOUR_LEAD
+
+    g = 8                           # 32 px cells on the 256 px map
+    f = _proposer(g, knots=3)
+    with torch.no_grad():
+        f.neighbour_score.copy_(torch.tensor([[-4.0, -2.0, -1.0], [0.0, 0.0, 0.0]]))
+    pos = torch.tensor([[0.5 / g, 0.5 / g]])                 # robot in cell (0, 0): canvas centre (7, 7)
+    # one real neighbour at rest on the centre of cell (row 0, col 2), two virtual ones on the far corner
+    nb = torch.tensor([[[2.5 / g, 0.5 / g, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0]]])
+    t = f.neighbour_term(pos, nb)[0]
+    assert t.shape == (2 * g - 1, 2 * g - 1)
+    assert t[7, 9].item() == pytest.approx(-4.0)             # on the neighbour: the first knot
+    assert t[7, 8].item() == pytest.approx(-2.0)             # one cell (32 px) away
+    assert t[8, 9].item() == pytest.approx(-2.0)
+    d = float(np.hypot(1.0, 1.0))                            # diagonal: 1.414 cells, between knots 1 and 2
+    assert t[8, 8].item() == pytest.approx(-2.0 * (2 - d) - 1.0 * (d - 1), rel=1e-5)
+    assert t[7, 12].item() == pytest.approx(0.0)             # 3 cells away: past the last knot
+    assert t[14, 14].item() == 0.0                           # the virtual neighbours' corner adds nothing
+    # the lead point: NEIGHBOUR_LEAD px ahead along velocity / vmax, scored by the second row
+    with torch.no_grad():
+        f.neighbour_score.copy_(torch.tensor([[0.0, 0.0, 0.0], [-3.0, 0.0, 0.0]]))
+    moving = nb.clone()
+    moving[0, 0, 2:] = torch.tensor([32.0 / NEIGHBOUR_LEAD, 0.0])   # heading one cell east
+    t = f.neighbour_term(pos, moving)[0]
+    assert t[7, 10].item() == pytest.approx(-3.0) and t[7, 9].item() == pytest.approx(0.0)
+
+
+def test_neighbour_term_starts_at_zero_and_steers_the_proposal_away_from_a_neighbour():
+    g = 8
+    plain, with_nb = _proposer(g, knots=0), _proposer(g, knots=4)
+    with_nb.load_state_dict({**plain.state_dict(), "neighbour_score": with_nb.neighbour_score}, strict=True)
+    lo, hi = expl_bounds(plain.d, M)
+    z = torch.as_tensor(np.random.default_rng(5).uniform(lo, hi, (6, lo.size)).astype(np.float32))
+    np.testing.assert_array_equal(with_nb(z).detach().numpy(), plain(z).detach().numpy())
+    # two equal frontiers, east and west of the robot; a neighbour next to the east one
+    obs = torch.zeros(1, lo.size)
+    d = plain.d
+    obs[0, d:d + 2] = torch.tensor([3.5 / g, 3.5 / g])                      # robot in cell (3, 3)
+    obs[0, d + 4:d + 8] = torch.tensor([5.5 / g, 3.5 / g, 0.0, 0.0])        # neighbour in cell (3, 5)
+    obs[0, d + 8:] = torch.tensor([1.0, 1.0, 0.0, 0.0] * (M - 1))           # the rest virtual
+    with torch.no_grad():
+        for mod in with_nb.frontier.modules():
+            if isinstance(mod, torch.nn.Conv2d):
+                mod.weight.zero_()
+                mod.bias.zero_()
+        with_nb.offset_score.fill_(-100.0)
+        with_nb.offset_score[g - 1, g - 1 + 2] = 1.0                        # cell (3, 5)
+        with_nb.offset_score[g - 1, g - 1 - 2] = 1.0                        # cell (3, 1)
+        with_nb.neighbour_score.copy_(torch.tensor([[-1.0, -0.5, 0.0, 0.0], [0.0] * 4]))
+    with_nb.occupancy_override = torch.zeros(1, g, g)
+    k = 128 + 4 + 256
+    np.testing.assert_allclose(with_nb(obs)[0, k:k + 2].detach().numpy(), [2 * 1.5 / g - 1, 2 * 3.5 / g - 1], atol=1e-6)
+    with pytest.raises(ValueError, match="neighbour_knots must be >= 0"):
+        _proposer(g, knots=-1)

@@ -240,12 +240,16 @@ def test_map_decoder_exploration_policy_saves_its_decoder_and_acts_the_same_afte
         T.make_model(SacArgs(**{**vars(args), "features": "flat"}), env, PRESET, enc)
 
 
-@pytest.mark.parametrize("flag,value,words", [("--map-grid", "2", "--map-grid must be in [4, 256] cells")])
-def test_bad_exploration_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
+@pytest.mark.parametrize("flags,words", [
+    (["--map-decoder", "--map-grid", "2"], "--map-grid must be in [4, 256] cells"),
+    (["--map-decoder", "--neighbour-knots", "65"], "--neighbour-knots must be in [0, 64] map cells"),
+    (["--neighbour-knots", "8"], "--neighbour-knots is part of the waypoint proposal: it needs --map-decoder"),
+])
+def test_bad_exploration_flags_are_one_line_errors(tmp_path, capsys, flags, words):
     from swarm.cli import main
 
     out = tmp_path / "expl.zip"
-    rc = main(["train", "exploration", "--preset", "small", "--map-decoder", flag, value, "--out", str(out)])
+    rc = main(["train", "exploration", "--preset", "small", *flags, "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and words in err and len(err.splitlines()) == 1
     assert not out.exists()

@@ -112,11 +112,18 @@ def test_first_choices_spread_over_ticks() -> None:
 
 
 def test_make_controller() -> None:
-    for name in ("frontier", "utility"):
+    from agents.planning import NearestFrontierPlanner, UtilityPlanner, make_planner
+
+    for name, kind in (("frontier", NearestFrontierPlanner), ("utility", UtilityPlanner)):
         ctl = make_controller(name, CFG, EpisodeConfig())
         assert ctl.macro_step == 50 and ctl.arrival_radius == 15.0
-    with pytest.raises(ValueError):
+        assert type(ctl.planner) is kind and type(make_planner(name, CFG)) is kind
+    tuned = make_planner("utility", CFG, {"beta_u": 2.0, "search_nodes": 77})
+    assert tuned.uparams.beta_u == 2.0 and tuned.params.search_nodes == 77
+    with pytest.raises(ValueError, match="unknown controller 'random'"):
         make_controller("random", CFG, EpisodeConfig())
+    with pytest.raises(ValueError, match="unknown controller 'random'"):
+        make_planner("random", CFG)
 
 
 @pytest.mark.parametrize("name", ["frontier", "utility"])
