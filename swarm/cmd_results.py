@@ -146,6 +146,8 @@ def _training_section(preset_name: str) -> list[str]:
                   + (" + frozen autoencoder decoder to the 37x37 crop + CNN" if a.get("crop_decoder") else "")
                   + (f" + frozen autoencoder decoder to the {a.get('map_grid', 32)}x{a.get('map_grid', 32)} exploration map "
                      "centred on the robot + CNN, waypoint proposal as the mean (ProposalActor)"
+                     + (f" with a learned neighbour-distance score over {a['neighbour_knots']} cells"
+                        if a.get("neighbour_knots") else "")
                      if a.get("map_decoder") else "")
                   + f", {meta.get('net_arch')} LeakyReLU | "
                   f"{meta.get('wall_s', 0) / 60:.0f} min | at {best.get('timesteps', '-')} transitions |")

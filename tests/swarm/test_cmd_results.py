@@ -13,3 +13,24 @@ def test_results_page_needs_the_learned_weights(tmp_path, monkeypatch, capsys):
     assert "learned planner cannot be loaded" in err and "swarm train navigation --preset small" in err
     assert len(err.strip().splitlines()) == 1
     assert not page.exists() and not (tmp_path / "results").exists()
+
+
+def test_training_section_describes_each_policy_from_its_metadata(tmp_path, monkeypatch):
+    import json
+
+    from swarm.cmd_results import _training_section
+
+    monkeypatch.setattr(controllers, "WEIGHTS_DIR", tmp_path)
+    bc = {"teacher": "agents.planning.utility.UtilityPlanner", "rounds": 10, "labelled_states": 123, "kept": "round 7"}
+    for task, args in (("navigation", {"probe_side": 19}),
+                       ("exploration", {"map_decoder": True, "map_grid": 32, "neighbour_knots": 8})):
+        meta = {"timesteps": 0, "net_arch": [256, 256], "wall_s": 600.0, "best": {"timesteps": 0},
+                "tricks": {"behaviour_cloning": bc}, "args": {"learning_rate": 1e-4, **args}}
+        controllers.policy_paths("small", task)[1].write_text(json.dumps(meta))
+    rows = [r for r in _training_section("small") if r.startswith("| navigation") or r.startswith("| exploration")]
+    assert len(rows) == 2
+    nav, expl = rows
+    assert "19x19 crop probe" in nav and "neighbour" not in nav
+    assert "behaviour cloning of UtilityPlanner, 10 DAgger rounds, 123 labelled states, kept round 7" in expl
+    assert "32x32 exploration map" in expl and "learned neighbour-distance score over 8 cells" in expl
+    assert "| 10 min |" in expl
