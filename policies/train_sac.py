@@ -105,7 +105,8 @@ class SacArgs:
     :class:`policies.envs.NavEnvConfig`)."""
     shield: bool = False
     """Navigation: the policy's actions pass the classical safety shield in training and in the
-    evaluations (:class:`agents.planning.shield.SafetyShield`; a change of design on top of the paper)."""
+    evaluations (:class:`agents.planning.shield.SafetyShield`; a change of design on top of the paper).
+    Exploration: the frozen ``nav_policy`` flies behind that shield, tuned as ``learned-shield``."""
     shield_goal_pull: float = 0.0
     """With ``shield``: how strongly a replaced action is steered toward the target
     (:attr:`agents.planning.shield.ShieldParams.goal_pull`)."""
@@ -221,7 +222,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
         if args.nav_policy:
             from .controllers import LearnedNavigator
 
-            nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder)
+            nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder, shield=bool(args.shield))
         cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty), teacher=teacher,
                             teacher_planner=args.expl_teacher, label_every=args.label_every if teacher else 0)
         return ExplorationVecEnv(preset, encoder, cfg, seed=seed, navigator=nav)
@@ -768,7 +769,8 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
             "autoencoder": ae_source,
             "tricks": {"behaviour_cloning": state.get("bc"), "robots_per_world": args.n_agents,
                        "batched_encoder": True, "target_max_px": args.target_max_px if args.task == "navigation" else None},
-            "navigator": (args.nav_policy or "classical PathNavigator") if args.task == "exploration" else None,
+            "navigator": ((args.nav_policy + (" behind the safety shield" if args.shield else "")) if args.nav_policy
+                          else "classical PathNavigator") if args.task == "exploration" else None,
             "best": state.get("best"), "evaluations": state["history"], "wall_s": state["wall_s"],
             "finished": final, "args": {f.name: getattr(args, f.name) if f.name != "preset" else preset.name for f in fields(args)},
             "versions": _versions(), "weights": str(p["weights"]),
@@ -901,6 +903,9 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
         p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
     else:
         p.add_argument("--nav-policy", default=None, help="frozen navigation weights (.zip); default: classical PathNavigator")
+        p.add_argument("--nav-shield", action="store_true",
+                       help="with --nav-policy: its accelerations pass the safety shield, tuned as the learned-shield "
+                            "planner's (train the waypoints over the navigator they will fly with)")
         p.add_argument("--max-ticks", type=int, default=None, help="tick limit per exploration episode")
         p.add_argument("--label-every", type=int, default=0, help="DAgger: extra teacher labels every K ticks of a macro step")
         p.add_argument("--map-decoder", action="store_true",
@@ -953,6 +958,9 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
             raise ValueError(f"--teacher-margin must be in [0, 5] px, got {a.teacher_margin}")
     else:
         a.nav_policy, a.expl_max_ticks, a.label_every = ns.nav_policy, ns.max_ticks, max(0, ns.label_every)
+        a.shield = bool(ns.nav_shield)
+        if a.shield and not a.nav_policy:
+            raise ValueError("--nav-shield shields the learned navigator: it needs --nav-policy")
         a.map_decoder, a.map_grid = bool(ns.map_decoder), int(ns.map_grid)
         if not 4 <= a.map_grid <= 256:
             raise ValueError(f"--map-grid must be in [4, 256] cells, got {a.map_grid}")

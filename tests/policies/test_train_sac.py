@@ -111,6 +111,19 @@ def test_learned_controller_runs_in_embedded_team(tmp_path):
         team.step()
     assert np.isfinite(team.state.pos).all() and team.tick == 5
     assert ctrl.choices >= 2  # the exploration policy chose a waypoint per robot
+    # --nav-shield: the exploration env's frozen learned navigator flies behind the shield
+    from agents.planning.shield import SafetyShield
+    from policies import train_sac as T
+    from policies.controllers import SHIELD_TUNING
+
+    for shield in (False, True):
+        args = _args(tmp_path / "x.zip", task="exploration", expl_max_ticks=100, shield=shield,
+                     nav_policy=str(tmp_path / "nav_small.zip"))
+        env = T.make_env(args, PRESET, enc, seed=0)
+        guard = env.navigator.shield
+        assert (guard is None) != shield
+        if shield:
+            assert isinstance(guard, SafetyShield) and guard.params.goal_pull == SHIELD_TUNING["goal_pull"]
 
 
 def test_critic_warmup_leaves_the_actor_alone(tmp_path):
@@ -244,6 +257,7 @@ def test_map_decoder_exploration_policy_saves_its_decoder_and_acts_the_same_afte
     (["--map-decoder", "--map-grid", "2"], "--map-grid must be in [4, 256] cells"),
     (["--map-decoder", "--neighbour-knots", "65"], "--neighbour-knots must be in [0, 64] map cells"),
     (["--neighbour-knots", "8"], "--neighbour-knots is part of the waypoint proposal: it needs --map-decoder"),
+    (["--nav-shield"], "--nav-shield shields the learned navigator: it needs --nav-policy"),
 ])
 def test_bad_exploration_flags_are_one_line_errors(tmp_path, capsys, flags, words):
     from swarm.cli import main
