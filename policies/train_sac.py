@@ -491,9 +491,8 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
     if args.critic_warmup > 0:
         warm_up_critic(model, args.critic_warmup, args.batch_size)
         log(f"critic warm-up: {args.critic_warmup} updates with the actor frozen")
-    teacher = ("agents.planning.navigation.PathNavigator" if args.task == "navigation"
-               else {"frontier": "agents.planning.frontier.NearestFrontierPlanner",
-                     "utility": "agents.planning.utility.UtilityPlanner"}[args.expl_teacher])
+    kind = type(env.teacher)
+    teacher = f"{kind.__module__}.{kind.__qualname__}"
     return {"teacher": teacher, "env_steps_per_round": args.bc_steps, "rounds": rounds, "dagger": rounds > 1,
             "beta": args.bc_beta, "labelled_states": int(sum(len(x) for x in xs)), "noise": args.bc_noise,
             "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats, "round_scores": scores,
