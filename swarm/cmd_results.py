@@ -183,6 +183,38 @@ def _side_by_side(title: str, key_names: tuple[str, str], keys: list[tuple], tab
     return md
 
 
+def _by_n_section(tables: dict, agents: list[int]) -> tuple[list[str], dict]:
+    """Per N, the mean over difficulties of each planner's T80 and of the other measures
+    DESIGN asks for: coverage-curve area (:func:`sim.metrics.curve_area` over the tick limit),
+    overlap ratio (cells explored per robot summed / cells explored by the team), bytes sent per
+    robot per simulated second, collisions per episode.  ``tables`` maps planner -> the
+    :func:`swarm.cmd_eval.aggregate` table keyed by (N, d)."""
+    measures = (("t80", "time_mean", ".1f"), ("curve_area", "curve_area_mean", ".3f"),
+                ("overlap", "overlap_mean", ".2f"), ("bytes_per_robot_s", "bytes_per_robot_s_mean", ".0f"),
+                ("collisions", "collisions_mean", ".1f"))
+    summary: dict[int, dict[str, dict[str, float]]] = {}
+    for n in agents:
+        summary[n] = {name: {p: float(np.mean([v[field] for (nn, _), v in tables[p].items() if nn == n])) for p in PLANNERS}
+                      for name, field, _ in measures}
+    md = ["\n## T80 by N (mean over difficulties)\n",
+          "| N | " + " | ".join(PLANNERS) + f" | collisions per episode ({' / '.join(PLANNERS)}) |",
+          "|---|" + "---|" * (len(PLANNERS) + 1)]
+    for n in agents:
+        t, c = summary[n]["t80"], summary[n]["collisions"]
+        md.append(f"| {n} | " + " | ".join(f"{t[p]:.1f}" for p in PLANNERS) + " | " + " / ".join(f"{c[p]:.1f}" for p in PLANNERS) + " |")
+    md += ["\n## Other measures by N (mean over difficulties)\n",
+           "Coverage-curve area: the mean explored fraction over the whole tick limit, an episode's final "
+           "value held after it stops (higher is faster).  Overlap: "
+           "the cells each robot explored itself, summed, over the cells the team explored (1 = no cell "
+           "explored twice).  Bytes: sent per robot per simulated second, all message kinds.\n",
+           "| N | measure | " + " | ".join(PLANNERS) + " |", "|---|---|" + "---|" * len(PLANNERS)]
+    for n in agents:
+        for name, _, fmt in measures[1:4]:
+            md.append(f"| {n} | {name.replace('_', ' ')} | " + " | ".join(f"{summary[n][name][p]:{fmt}}" for p in PLANNERS) + " |")
+    md.append("")
+    return md, summary
+
+
 def main_results(args: argparse.Namespace) -> int:
     from sim.unfamiliar import UNFAMILIAR_KINDS
 
@@ -222,16 +254,9 @@ def main_results(args: argparse.Namespace) -> int:
     md += _side_by_side("Table 3: average time (s) to 80 % exploration (episodes reaching 80 % in brackets)",
                         ("N", "d"), cells_nd, tables, "time", ".1f")
     md += _side_by_side("Table 4: average summed distance (px) to 80 %", ("N", "d"), cells_nd, tables, "distance", ".0f")
-    md.append("\n## T80 by N (mean over difficulties)\n")
-    md.append("| N | " + " | ".join(PLANNERS) + f" | collisions per episode ({' / '.join(PLANNERS)}) |")
-    md.append("|---|" + "---|" * (len(PLANNERS) + 1))
-    summary = {}
+    by_n_md, summary = _by_n_section(tables, list(args.agents))
+    md += by_n_md
     for n in args.agents:
-        t = {p: float(np.mean([v["time_mean"] for (nn, _), v in tables[p].items() if nn == n])) for p in PLANNERS}
-        c = {p: float(np.mean([v["collisions_mean"] for (nn, _), v in tables[p].items() if nn == n])) for p in PLANNERS}
-        summary[n] = {"t80": t, "collisions": c}
-        md.append(f"| {n} | " + " | ".join(f"{t[p]:.1f}" for p in PLANNERS) + " | "
-                  + " / ".join(f"{c[p]:.1f}" for p in PLANNERS) + " |")
         plot_curves({p: _mean_curve(curves[n][p]) for p in PLANNERS}, dt, art / f"coverage_N{n}.png",
                     f"mean coverage, N={n} ({args.episodes} episodes x {len(args.difficulty)} difficulties)")
     md.append("")

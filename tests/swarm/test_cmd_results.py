@@ -34,3 +34,22 @@ def test_training_section_describes_each_policy_from_its_metadata(tmp_path, monk
     assert "behaviour cloning of UtilityPlanner, 10 DAgger rounds, 123 labelled states, kept round 7" in expl
     assert "32x32 exploration map" in expl and "learned neighbour-distance score over 8 cells" in expl
     assert "| 10 min |" in expl
+
+
+def test_by_n_section_averages_each_measure_over_difficulties():
+    from swarm.cmd_results import PLANNERS, _by_n_section
+
+    def cell(t, area, overlap, rate, coll):
+        return {"time_mean": t, "curve_area_mean": area, "overlap_mean": overlap,
+                "bytes_per_robot_s_mean": rate, "collisions_mean": coll}
+
+    tables = {p: {(5, 0.1): cell(10.0 + i, 0.5, 1.5, 100.0, 0.0), (5, 0.4): cell(30.0 + i, 0.7, 2.5, 300.0, 2.0),
+                  (10, 0.1): cell(5.0, 0.9, 3.0, 50.0, 1.0)} for i, p in enumerate(PLANNERS)}
+    md, summary = _by_n_section(tables, [5, 10])
+    assert summary[5]["t80"] == {p: 20.0 + i for i, p in enumerate(PLANNERS)}
+    assert summary[5]["curve_area"]["utility"] == 0.6 and summary[5]["overlap"]["frontier"] == 2.0
+    assert summary[5]["bytes_per_robot_s"]["learned"] == 200.0 and summary[5]["collisions"]["learned"] == 1.0
+    assert summary[10]["overlap"]["learned-shield"] == 3.0
+    assert "| 5 | 20.0 | 21.0 | 22.0 | 23.0 | 1.0 / 1.0 / 1.0 / 1.0 |" in md
+    assert "| 5 | overlap | 2.00 | 2.00 | 2.00 | 2.00 |" in md
+    assert "| 10 | bytes per robot s | 50 | 50 | 50 | 50 |" in md
