@@ -550,31 +550,45 @@ def _quick_eval(model, args: SacArgs, preset, encoder) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------ evaluation
 def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args: SacArgs, preset, encoder,
-                        seeds=None, ticks: int | None = None) -> dict[str, Any]:
+                        seeds=None, ticks: int | None = None, drain: bool = False) -> dict[str, Any]:
     """Held-out worlds: deterministic actions; counts finished target episodes by outcome
     (a collision also by kind, ``collision_kinds``; the robot then restarts at a free spot,
     :class:`policies.envs.NavEnvConfig` ``respawn``).
 
     ``predict(obs (n, D)) -> actions (n, 2)``; None evaluates the classical teacher
-    (PathNavigator) on the same worlds and targets.  Target episodes cut by the end of the
-    world are left out (``unfinished``).  ``success_rate`` = arrived / finished.
+    (PathNavigator) on the same worlds and targets.  ``success_rate`` = arrived / finished.
+
+    ``drain=False``: each world runs ``ticks`` ticks and the target episodes its end cuts short
+    are left out (``unfinished``, one per robot or so).  The cut falls more often on long
+    target episodes, such as a stalled robot's, so this flatters a controller that stalls.
+    ``drain=True``: the world runs ``target_timeout`` ticks longer and only the target episodes
+    begun in the first ``ticks`` ticks are counted, each to its end (arrival, collision or the
+    time limit), so ``unfinished`` is 0 and every counted target had its full time limit.  The
+    robots keep flying later targets meanwhile, so the traffic around them stays the same.
+    ``shielded_share`` covers the first ``ticks`` ticks either way.
     """
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
     ticks = int(ticks or args.eval_ticks)
+    run = ticks + (int(args.target_timeout) if drain else 0)
     out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
     steps = shielded = 0
     kinds: dict[str, int] = {}
     for s in seeds:
-        env = make_env(args, preset, encoder, seed=s, world_ticks=ticks, teacher=predict is None)
+        env = make_env(args, preset, encoder, seed=s, world_ticks=run, teacher=predict is None)
         obs = env.reset()
         ret = np.zeros(env.num_envs)
-        for _ in range(ticks):
+        for t in range(run):
             obs, rew, dones, infos = env.step(env.teacher_action.copy() if predict is None else predict(obs))
             ret += rew
-            steps += len(infos)
-            shielded += sum(bool(info.get("shielded")) for info in infos)
+            if t < ticks:
+                steps += len(infos)
+                shielded += sum(bool(info.get("shielded")) for info in infos)
             for i in np.flatnonzero(dones):
                 info = infos[i]
+                begun_at = t + 1 - int(info.get("ticks", 0))  # world tick at which this target was set
+                if begun_at >= ticks:  # drain: a target set after the counted span
+                    ret[i] = 0.0
+                    continue
                 if info.get("arrived"):
                     out["arrived"] += 1
                     out["ticks_to_arrive"].append(info["ticks"])
@@ -590,7 +604,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
                 ret[i] = 0.0
     fin = out["arrived"] + out["collided"] + out["timeout"]
     return {
-        "seeds": list(seeds), "ticks": ticks, "finished": fin, "arrived": out["arrived"], "collided": out["collided"],
+        "seeds": list(seeds), "ticks": ticks, "drain": bool(drain), "finished": fin, "arrived": out["arrived"], "collided": out["collided"],
         "world_collided": out["world_collided"], "collision_kinds": dict(sorted(kinds.items())),
         "timeout": out["timeout"], "unfinished": out["unfinished"],
         "success_rate": out["arrived"] / fin if fin else 0.0, "collision_rate": out["collided"] / fin if fin else 0.0,
@@ -606,10 +620,11 @@ def merge_navigation_evals(evals: list[dict[str, Any]]) -> dict[str, Any]:
     length (counts summed, means weighted by what they average over)."""
     if not evals:
         raise ValueError("no navigation evaluations to merge")
-    if len({int(e["ticks"]) for e in evals}) != 1:
-        raise ValueError("navigation evaluations of different world lengths cannot be merged")
+    if len({(int(e["ticks"]), bool(e.get("drain", False))) for e in evals}) != 1:
+        raise ValueError("navigation evaluations of different world lengths (or drain settings) cannot be merged")
     counts = ("finished", "arrived", "collided", "world_collided", "timeout", "unfinished")
-    out: dict[str, Any] = {"seeds": [s for e in evals for s in e["seeds"]], "ticks": int(evals[0]["ticks"])}
+    out: dict[str, Any] = {"seeds": [s for e in evals for s in e["seeds"]], "ticks": int(evals[0]["ticks"]),
+                           "drain": bool(evals[0].get("drain", False))}
     out.update({k: int(sum(e[k] for e in evals)) for k in counts})
     kinds: dict[str, int] = {}
     for e in evals:

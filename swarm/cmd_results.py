@@ -68,7 +68,7 @@ def _nav_job(job: tuple[str, str, int, int]) -> dict:
     if row == "learned + shield":
         args = replace(args, shield=True, shield_goal_pull=SHIELD_TUNING["goal_pull"], shield_slide_ticks=SHIELD_TUNING["slide_ticks"])
     predict = None if row.startswith("teacher") else (lambda o: rowwise_actions(model, o))
-    return evaluate_navigation(predict, args, preset, load_autoencoder(preset_name), [seed], ticks)
+    return evaluate_navigation(predict, args, preset, load_autoencoder(preset_name), [seed], ticks, drain=True)
 
 
 def _nav_args(preset, meta: dict):
@@ -103,7 +103,10 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
           f"`{path.name}`: {meta.get('timesteps')} SAC transitions after the warm start "
           f"({_warm_start(meta)}); {args.n_agents} robots per world, targets "
           f"{args.target_max_px and f'20-{args.target_max_px:.0f}' or 'anywhere'} px away, {args.target_timeout} ticks per target; "
-          f"worlds {', '.join(map(str, seeds))}, {ticks} ticks each.  A target episode ends on arrival (within 15 px), "
+          f"worlds {', '.join(map(str, seeds))}; the targets set in each world's first {ticks} ticks are counted, "
+          f"each followed to its end (the world runs up to {args.target_timeout} ticks longer, so every counted "
+          "target had its full time limit and none is cut short; the robots fly later targets meanwhile).  A target "
+          "episode ends on arrival (within 15 px), "
           "on a collision or at the time limit; the paper's rule counts a collision when the current velocity leads "
           "into an obstacle's collision radius (or within 2 radii of a robot) next step, the world's rule when the "
           "world actually stopped the robot.  After a collision the robot restarts at rest at a random free spot "
@@ -112,17 +115,15 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
           "policy's accelerations pass the classical avoidance check first; a replaced action is searched "
           f"around the policy's plus {SHIELD_TUNING['goal_pull']} vmax toward the target, and a robot the check "
           f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks.  A robot "
-          "that stalls holds its target until the time limit, so *arrived of all begun* also counts the target "
-          "episodes the end of the world cut short as failures.\n",
-          "| controller | finished target episodes | arrived | arrived of all begun | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind | actions the shield replaced |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "that stalls holds its target until the time limit and counts as a timeout.\n",
+          "| controller | target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind | actions the shield replaced |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for name, ev in rows.items():
         fin = max(ev["finished"], 1)
         mt = ev["mean_ticks_to_arrive"]
         kinds = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in ev.get("collision_kinds", {}).items()) or "-"
-        begun = max(ev["finished"] + ev["unfinished"], 1)
         md.append(f"| {name} | {ev['finished']} | {ev['arrived']} ({100 * ev['arrived'] / fin:.1f} %) | "
-                  f"{100 * ev['arrived'] / begun:.1f} % | {ev['collided']} ({100 * ev['collided'] / fin:.1f} %) | {ev['world_collided']} "
+                  f"{ev['collided']} ({100 * ev['collided'] / fin:.1f} %) | {ev['world_collided']} "
                   f"({100 * ev['world_collided'] / fin:.1f} %) | {ev['timeout']} | {'-' if mt is None else f'{mt:.0f}'} | {kinds} | "
                   f"{100 * ev.get('shielded_share', 0.0):.1f} % |")
     md.append("")

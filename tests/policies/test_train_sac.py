@@ -313,3 +313,35 @@ def test_exploration_score_ranks_reaching_80_percent_above_any_coverage_short_of
     close = _score("exploration", ev([0.79], [None]))
     assert fast > slow > close
     assert _score("exploration", ev([0.80, 0.5], [40.0, None])) == pytest.approx((0.80 + 0.5) / 2 + 0.5 / (1 + 0.4))
+
+
+def test_drained_navigation_evaluation_follows_every_counted_target_to_its_end():
+    """``drain=True`` counts the same targets as a plain evaluation of the same worlds (those
+    set in the first ``ticks`` ticks), but follows the ones the world's end would cut short to
+    their outcome: nothing is left unfinished, and a robot that stalls shows up as a timeout."""
+    from policies.autoencoder import MapAutoencoder
+    from policies.train_sac import merge_navigation_evals
+
+    torch.manual_seed(0)
+    enc = MapAutoencoder(PRESET.autoencoder).eval()
+    args = _args("unused.zip", n_agents=3, eval_ticks=90, world_ticks=90, difficulty=(0.3, 0.3), target_timeout=60)
+
+    def stall(o):  # never moves: every target it gets ends at the time limit
+        return np.zeros((o.shape[0], 2), dtype=np.float32)
+
+    plain = evaluate_navigation(stall, args, PRESET, enc, (41,))
+    drained = evaluate_navigation(stall, args, PRESET, enc, (41,), drain=True)
+    assert plain["unfinished"] == 3 and plain["timeout"] == 3  # one cut target per robot
+    assert drained["unfinished"] == 0 and drained["drain"] and not plain["drain"]
+    assert drained["finished"] == plain["finished"] + plain["unfinished"] == drained["timeout"] == 6
+    assert drained["success_rate"] == 0.0 and drained["ticks"] == plain["ticks"] == 90
+
+    def drift(o):  # a moving policy: arrivals, collisions and timeouts; only the cut targets differ
+        return np.full((o.shape[0], 2), 0.3, dtype=np.float32)
+
+    p2 = evaluate_navigation(drift, args, PRESET, enc, (41, 42))
+    d2 = evaluate_navigation(drift, args, PRESET, enc, (41, 42), drain=True)
+    assert d2["unfinished"] == 0 and d2["finished"] == p2["finished"] + p2["unfinished"]
+    assert d2["arrived"] >= p2["arrived"] and d2["collided"] >= p2["collided"] and d2["timeout"] >= p2["timeout"]
+    with pytest.raises(ValueError, match="drain"):
+        merge_navigation_evals([p2, d2])
