@@ -45,9 +45,20 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
     r.add_argument("--nav-seeds", type=int_list, default=list(range(90001, 90013)),
                    help="held-out navigation worlds (difficulty drawn per world: a few worlds swing the rates by tens of points)")
     r.add_argument("--nav-ticks", type=positive_int, default=800, help="ticks per navigation world")
+    r.add_argument("--planners", type=planner_subset, default=list(PLANNERS),
+                   help=f"comma-separated columns of the exploration tables, in order (default: {','.join(PLANNERS)})")
     r.add_argument("--notes", default=None, help="a markdown file appended to the page (the reading of the numbers)")
     common(r)
     r.set_defaults(func=main_results)
+
+
+def planner_subset(text: str) -> list[str]:
+    """``"learned-shield,utility"`` -> the named planners of :data:`PLANNERS`, in that order."""
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in PLANNERS]
+    if bad or not names or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"expected distinct planners out of {', '.join(PLANNERS)}, got {text!r}")
+    return names
 
 
 NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")
@@ -175,43 +186,49 @@ def _cell(table: dict, key: tuple, field: str, fmt: str) -> str:
 
 def _side_by_side(title: str, key_names: tuple[str, str], keys: list[tuple], tables: dict, field: str, fmt: str) -> list[str]:
     """A markdown table: one row per cell key, one column per planner."""
-    md = [f"## {title}\n", f"| {key_names[0]} | {key_names[1]} | " + " | ".join(PLANNERS) + " |",
-          "|---|---|" + "---|" * len(PLANNERS)]
+    planners = list(tables)
+    md = [f"## {title}\n", f"| {key_names[0]} | {key_names[1]} | " + " | ".join(planners) + " |",
+          "|---|---|" + "---|" * len(planners)]
     for a, b in keys:
         label = f"{b:.2f}" if isinstance(b, float) else str(b)
-        md.append(f"| {a} | {label} | " + " | ".join(_cell(tables[p], (a, b), field, fmt) for p in PLANNERS) + " |")
+        md.append(f"| {a} | {label} | " + " | ".join(_cell(tables[p], (a, b), field, fmt) for p in planners) + " |")
     md.append("")
     return md
+
+
+def _limit(args: argparse.Namespace) -> int:
+    return int(args.max_steps or get_preset(args.preset).episode.max_steps)
 
 
 def _by_n_section(tables: dict, agents: list[int]) -> tuple[list[str], dict]:
     """Per N, the mean over difficulties of each planner's T80 and of the other measures
     DESIGN asks for: coverage-curve area (:func:`sim.metrics.curve_area` over the tick limit),
     overlap ratio (cells explored per robot summed / cells explored by the team), bytes sent per
-    robot per simulated second, collisions per episode.  ``tables`` maps planner -> the
+    robot per simulated second, collisions per episode.  ``tables`` maps each planner shown, in column order, to the
     :func:`swarm.cmd_eval.aggregate` table keyed by (N, d)."""
     measures = (("t80", "time_mean", ".1f"), ("curve_area", "curve_area_mean", ".3f"),
                 ("overlap", "overlap_mean", ".2f"), ("bytes_per_robot_s", "bytes_per_robot_s_mean", ".0f"),
                 ("collisions", "collisions_mean", ".1f"))
+    planners = list(tables)
     summary: dict[int, dict[str, dict[str, float]]] = {}
     for n in agents:
-        summary[n] = {name: {p: float(np.mean([v[field] for (nn, _), v in tables[p].items() if nn == n])) for p in PLANNERS}
+        summary[n] = {name: {p: float(np.mean([v[field] for (nn, _), v in tables[p].items() if nn == n])) for p in planners}
                       for name, field, _ in measures}
     md = ["\n## T80 by N (mean over difficulties)\n",
-          "| N | " + " | ".join(PLANNERS) + f" | collisions per episode ({' / '.join(PLANNERS)}) |",
-          "|---|" + "---|" * (len(PLANNERS) + 1)]
+          "| N | " + " | ".join(planners) + f" | collisions per episode ({' / '.join(planners)}) |",
+          "|---|" + "---|" * (len(planners) + 1)]
     for n in agents:
         t, c = summary[n]["t80"], summary[n]["collisions"]
-        md.append(f"| {n} | " + " | ".join(f"{t[p]:.1f}" for p in PLANNERS) + " | " + " / ".join(f"{c[p]:.1f}" for p in PLANNERS) + " |")
+        md.append(f"| {n} | " + " | ".join(f"{t[p]:.1f}" for p in planners) + " | " + " / ".join(f"{c[p]:.1f}" for p in planners) + " |")
     md += ["\n## Other measures by N (mean over difficulties)\n",
            "Coverage-curve area: the mean explored fraction over the whole tick limit, an episode's final "
            "value held after it stops (higher is faster).  Overlap: "
            "the cells each robot explored itself, summed, over the cells the team explored (1 = no cell "
            "explored twice).  Bytes: sent per robot per simulated second, all message kinds.\n",
-           "| N | measure | " + " | ".join(PLANNERS) + " |", "|---|---|" + "---|" * len(PLANNERS)]
+           "| N | measure | " + " | ".join(planners) + " |", "|---|---|" + "---|" * len(planners)]
     for n in agents:
         for name, _, fmt in measures[1:4]:
-            md.append(f"| {n} | {name.replace('_', ' ')} | " + " | ".join(f"{summary[n][name][p]:{fmt}}" for p in PLANNERS) + " |")
+            md.append(f"| {n} | {name.replace('_', ' ')} | " + " | ".join(f"{summary[n][name][p]:{fmt}}" for p in planners) + " |")
     md.append("")
     return md, summary
 
@@ -235,7 +252,10 @@ def main_results(args: argparse.Namespace) -> int:
     md = [f"# Results: learned hierarchical policy vs. classical planners (preset `{args.preset}`)", "",
           f"Written by `swarm eval results --preset {args.preset} --agents {','.join(map(str, args.agents))} "
           f"--difficulty {','.join(map(str, args.difficulty))} --episodes {args.episodes} --seed {args.seed}"
-          + (f" --max-steps {args.max_steps}" if args.max_steps else "") + f" --out {args.out}`.  "
+          + (f" --max-steps {args.max_steps}" if args.max_steps else "")
+          + (f" --planners {','.join(args.planners)}" if list(args.planners) != list(PLANNERS) else "")
+          + (f" --unfamiliar-episodes {args.unfamiliar_episodes}" if args.unfamiliar_episodes != 1 else "")
+          + f" --out {args.out}`.  Tick limit {_limit(args)} ticks ({_limit(args) * get_preset(args.preset).world.dt:.0f} s).  "
           "Simulated times; the same seeds (maps, spawns, radio draws) for every planner; lossless codec "
           f"unless `--codec` says otherwise (here: {args.codec}).", ""]
     if args.notes and not Path(args.notes).is_file():
@@ -245,7 +265,7 @@ def main_results(args: argparse.Namespace) -> int:
     md += nav_md
     cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
     tables, curves = {}, {}
-    for planner in PLANNERS:
+    for planner in args.planners:
         res = _run_all(_scenarios(args, planner, cells), args.workers, art / "grid" / planner, f"grid {planner}")
         tables[planner] = aggregate(res, ("n_agents", "difficulty"))
         for r in res:
@@ -258,7 +278,7 @@ def main_results(args: argparse.Namespace) -> int:
     by_n_md, summary = _by_n_section(tables, list(args.agents))
     md += by_n_md
     for n in args.agents:
-        plot_curves({p: _mean_curve(curves[n][p]) for p in PLANNERS}, dt, art / f"coverage_N{n}.png",
+        plot_curves({p: _mean_curve(curves[n][p]) for p in args.planners}, dt, art / f"coverage_N{n}.png",
                     f"mean coverage, N={n} ({args.episodes} episodes x {len(args.difficulty)} difficulties)")
     md.append("")
     md += [f"![coverage N={n}]({art.name}/coverage_N{n}.png)" for n in args.agents]
@@ -266,7 +286,7 @@ def main_results(args: argparse.Namespace) -> int:
     ucells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS]
     uargs = argparse.Namespace(**{**vars(args), "episodes": args.unfamiliar_episodes})
     utables = {}
-    for planner in PLANNERS:
+    for planner in args.planners:
         res = _run_all(_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")
         utables[planner] = aggregate(res, ("n_agents", "unfamiliar"))
     md += _side_by_side(f"Unfamiliar maps (Sec. 7.2): time (s) to 80 %, {args.unfamiliar_episodes} episode(s) per kind",

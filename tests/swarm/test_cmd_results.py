@@ -1,5 +1,7 @@
 """``swarm eval results``: refuses to run without loadable learned weights, before any episode."""
 
+import pytest
+
 import policies.controllers as controllers
 from swarm.cli import main
 
@@ -53,3 +55,25 @@ def test_by_n_section_averages_each_measure_over_difficulties():
     assert "| 5 | 20.0 | 21.0 | 22.0 | 23.0 | 1.0 / 1.0 / 1.0 / 1.0 |" in md
     assert "| 5 | overlap | 2.00 | 2.00 | 2.00 | 2.00 |" in md
     assert "| 10 | bytes per robot s | 50 | 50 | 50 | 50 |" in md
+
+
+def test_planners_flag_picks_the_columns_and_rejects_unknown_names(tmp_path, capsys):
+    from swarm.cmd_results import _by_n_section, _side_by_side, planner_subset
+
+    assert planner_subset("utility, learned-shield") == ["utility", "learned-shield"]
+    page = tmp_path / "results.md"
+    for bad in ("learned,greedy", "utility,utility", ","):
+        with pytest.raises(SystemExit) as exc:
+            main(["eval", "results", "--planners", bad, "--out", str(page)])
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and "--planners" in err and "expected distinct planners" in err, bad
+        assert len(err.splitlines()) == 1
+    assert not page.exists()
+    cell = {"time_mean": 1.0, "time_std": 0.0, "distance_mean": 2.0, "distance_std": 0.0, "reached": 1, "episodes": 1,
+            "curve_area_mean": 0.5, "overlap_mean": 1.0, "bytes_per_robot_s_mean": 9.0, "collisions_mean": 0.0}
+    tables = {"utility": {(5, 0.1): cell}, "learned-shield": {(5, 0.1): {**cell, "time_mean": 3.0}}}
+    md = _side_by_side("T", ("N", "d"), [(5, 0.1)], tables, "time", ".1f")
+    assert md[1] == "| N | d | utility | learned-shield |"
+    assert md[3] == "| 5 | 0.10 | 1.0 ± 0.0 (1/1) | 3.0 ± 0.0 (1/1) |"
+    by_n, _ = _by_n_section(tables, [5])
+    assert "| 5 | 1.0 | 3.0 | 0.0 / 0.0 |" in by_n
