@@ -129,12 +129,26 @@ class LearnedNavigator:
 
     ``shield``: an :class:`agents.planning.shield.SafetyShield` the accelerations pass before
     they leave (planner ``learned-shield``); None: the policy acts alone, as in the paper.
+
+    ``guide_ahead`` > 0 (px; the weights file's training setting, :meth:`from_file`): the
+    policy observes the point that far ahead on the robot's grid path to its target instead
+    of the target (:meth:`agents.planning.navigation.PathNavigator.points_ahead`), and the
+    shield pulls toward it, as in training (:class:`policies.envs.NavEnvConfig`).
     """
 
     def __init__(self, model, builder: ObservationBuilder, amax: float, max_ticks_per_target: int = 600,
-                 stuck_ticks: int = 100, progress_eps: float = 2.0, shield=None, retarget_px: float = 8.0) -> None:
+                 stuck_ticks: int = 100, progress_eps: float = 2.0, shield=None, retarget_px: float = 8.0,
+                 guide_ahead: float = 0.0, world=None) -> None:
         self.model = model
         self.shield = shield
+        self.guide_ahead = float(guide_ahead)
+        self.guide = None
+        if self.guide_ahead > 0:
+            if world is None:
+                raise ValueError("route guidance (guide_ahead > 0) needs the world's physics (world=WorldConfig)")
+            from agents.planning.navigation import NavParams, PathNavigator
+
+            self.guide = PathNavigator(NavParams.from_world(world, paper_rule=True))
         self.builder = builder
         self.amax = float(amax)
         self.max_ticks = int(max_ticks_per_target)
@@ -147,13 +161,15 @@ class LearnedNavigator:
 
     @classmethod
     def from_file(cls, path: str | Path, preset: Preset, encoder, shield: bool = False) -> "LearnedNavigator":
-        model, _ = load_policy(path, "navigation", preset, int(encoder.latent_dim))
+        model, meta = load_policy(path, "navigation", preset, int(encoder.latent_dim))
         guard = None
         if shield:
             from agents.planning.shield import SafetyShield, ShieldParams
 
             guard = SafetyShield(ShieldParams.from_world(preset.world, **SHIELD_TUNING))
-        return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration, shield=guard)
+        ahead = float(meta.get("args", {}).get("guide_ahead", 0.0) or 0.0)
+        return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration, shield=guard,
+                   guide_ahead=ahead, world=preset.world)
 
     def reset(self, ids: np.ndarray, rng=None) -> None:
         self._since = {}
@@ -161,9 +177,12 @@ class LearnedNavigator:
         self._target = {}
         if self.shield is not None:
             self.shield.reset()
+        if self.guide is not None:
+            self.guide.reset(ids, 0)
 
     def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        obs = self.builder.navigation(view, targets)
+        goals = targets if self.guide is None else self.guide.points_ahead(view, targets, self.guide_ahead)
+        obs = self.builder.navigation(view, goals)
         action = rowwise_actions(self.model, obs)
         stuck = np.zeros(view.n, dtype=bool)
         dist = np.hypot(*(np.asarray(targets, dtype=np.float64).reshape(-1, 2) - view.pos).T)
@@ -184,7 +203,7 @@ class LearnedNavigator:
             stuck[i] = tick - self._since[rid] >= self.max_ticks or tick - at >= self.stuck_ticks
         accel = scale_action(action, self.amax)
         if self.shield is not None:
-            accel, _ = self.shield.filter(view, accel, goals=targets)
+            accel, _ = self.shield.filter(view, accel, goals=goals)
         return accel, stuck
 
 

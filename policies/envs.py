@@ -31,7 +31,10 @@ then taken at the new spot; SAC does not bootstrap from terminated transitions.)
 Collision for reward and termination = the world stopped the robot this tick, or the paper's
 prediction (next-step position within the collision radius of an obstacle / within twice the
 radius of another robot), see :mod:`policies.rewards`; rewards use the ground truth, the
-observation never does.
+observation never does.  With ``guide_ahead`` (route guidance, a change of design on top of
+the paper) the observation's target is the point that far ahead on the robot's grid path to
+its target over its own fused map, so the policy steers locally toward a point it can reach
+in a straight line while a planner keeps the route; arrival and rewards keep the real target.
 
 **Exploration** (:class:`ExplorationVecEnv`): one step = one macro step of ``macro_step``
 ticks (50) of a frozen low-level navigator: the learned navigation policy when one is given
@@ -163,6 +166,12 @@ class NavEnvConfig:
     are its goals)."""
     shield_slide_ticks: int = 0
     """The shield's :attr:`agents.planning.shield.ShieldParams.slide_ticks`."""
+    guide_ahead: float = 0.0
+    """Route guidance (a change of design on top of the paper): the observation's target is
+    the point this far (px) ahead on the robot's grid path to its target
+    (:meth:`agents.planning.navigation.PathNavigator.points_ahead`, on the robot's fused map),
+    and the shield pulls toward that point; arrival and the rewards still use the target
+    itself.  0: the observation holds the target, as in the paper."""
 
 
 @dataclass(frozen=True)
@@ -284,6 +293,14 @@ class NavigationVecEnv(_TeamVecEnv):
         self.teacher_action: np.ndarray | None = None
         self.shield = SafetyShield(ShieldParams.from_world(preset.world, goal_pull=cfg.shield_goal_pull,
                                                              slide_ticks=cfg.shield_slide_ticks)) if cfg.shield else None
+        self.guide = PathNavigator(NavParams.from_world(preset.world, paper_rule=True)) if cfg.guide_ahead > 0 else None
+        self.goals: np.ndarray | None = None
+        """(n, 2) px: what the observation holds as each robot's target (``guide_ahead``)."""
+
+    def _guided(self, latents: np.ndarray) -> np.ndarray:
+        """Observations for the current targets, through the route guide if there is one."""
+        self.goals = self.targets if self.guide is None else self.guide.points_ahead(self.view, self.targets, self.cfg.guide_ahead)
+        return self.builder.navigation(self.view, self.goals, latents)
 
     # --- targets
     def _draw_targets(self, which: np.ndarray) -> None:
@@ -330,7 +347,7 @@ class NavigationVecEnv(_TeamVecEnv):
         """Begin the next tick; returns (latents, obs) for the current targets."""
         self.view = self.ticker.begin()
         latents = self.builder.encoder.encode(self.builder.crop_images(self.view))
-        return latents, self.builder.navigation(self.view, self.targets, latents)
+        return latents, self._guided(latents)
 
     def _teach(self) -> None:
         if self.teacher is not None:
@@ -351,6 +368,8 @@ class NavigationVecEnv(_TeamVecEnv):
             self.teacher.reset(self.team.ids, 0)
         if self.shield is not None:
             self.shield.reset()
+        if self.guide is not None:
+            self.guide.reset(self.team.ids, 0)
         _, obs = self._observe()
         self._teach()
         return obs
@@ -366,7 +385,7 @@ class NavigationVecEnv(_TeamVecEnv):
         accel = scale_action(self._actions, w.max_acceleration)
         shielded = np.zeros(n, dtype=bool)
         if self.shield is not None:
-            accel, shielded = self.shield.filter(self.view, accel, goals=self.targets)
+            accel, shielded = self.shield.filter(self.view, accel, goals=self.goals)
         prev = self.team.state.pos.copy()
         res = self.ticker.end(accel, self.targets)
         pos, vel = res.state.pos, res.state.vel
@@ -403,7 +422,7 @@ class NavigationVecEnv(_TeamVecEnv):
                 obs = self._start_world()
             else:
                 self._draw_targets(dones)
-                obs = self.builder.navigation(self.view, self.targets, latents)
+                obs = self._guided(latents)
                 self._teach()
         else:
             self._teach()

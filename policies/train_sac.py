@@ -113,6 +113,11 @@ class SacArgs:
     shield_slide_ticks: int = 0
     """With ``shield_goal_pull``: ticks a robot held at rest slides along the wall
     (:attr:`agents.planning.shield.ShieldParams.slide_ticks`)."""
+    guide_ahead: float = 0.0
+    """Navigation: route guidance, the observation's target is the point this far (px) ahead on
+    the robot's grid path to its target (:class:`policies.envs.NavEnvConfig`; a change of design
+    on top of the paper).  Stored with the weights: the robots' navigator observes the same way.
+    0: the target itself, as in the paper."""
     reward_scale: float = 1.0
     """Factor on the rewards the learner sees (replay buffer); evaluations report the paper's
     unscaled returns.  The +1500 arrival term puts Q-values in the thousands otherwise."""
@@ -215,7 +220,7 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
                            target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
                            difficulty=tuple(args.difficulty), shield=bool(args.shield),
                            teacher_sight=int(args.teacher_sight), shield_goal_pull=float(args.shield_goal_pull),
-                           shield_slide_ticks=int(args.shield_slide_ticks))
+                           shield_slide_ticks=int(args.shield_slide_ticks), guide_ahead=float(args.guide_ahead))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
         nav = None
@@ -895,6 +900,9 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                        help="the policy acts through the classical safety shield (training and evaluations)")
         p.add_argument("--shield-goal-pull", type=float, default=d.shield_goal_pull,
                        help="with --shield: a replaced action is steered this much (share of vmax) toward the target")
+        p.add_argument("--guide-ahead", type=float, default=d.guide_ahead,
+                       help="route guidance: observe the point this far (px) ahead on the grid path to the target "
+                            "instead of the target itself (0: off, the paper's observation)")
         p.add_argument("--shield-slide-ticks", type=int, default=d.shield_slide_ticks,
                        help="with --shield-goal-pull: ticks a robot the shield holds at rest slides along the wall (0: off)")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
@@ -959,7 +967,10 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         a.target_max_px = None if ns.target_max_px is None or ns.target_max_px <= 0 else ns.target_max_px
         a.crop_decoder, a.teacher_margin, a.shield = bool(ns.crop_decoder), float(ns.teacher_margin), bool(ns.shield)
         a.teacher_sight, a.shield_goal_pull = int(ns.teacher_sight), float(ns.shield_goal_pull)
-        a.shield_slide_ticks = int(ns.shield_slide_ticks)
+        a.shield_slide_ticks, a.guide_ahead = int(ns.shield_slide_ticks), float(ns.guide_ahead)
+        if not (a.guide_ahead == 0.0 or 16.0 <= a.guide_ahead <= 200.0):
+            raise ValueError(f"--guide-ahead must be 0 (off) or in [16, 200] px (beyond the 15 px arrival radius), "
+                             f"got {ns.guide_ahead}")
         if a.shield_slide_ticks < 0:
             raise ValueError(f"--shield-slide-ticks must be >= 0 ticks, got {a.shield_slide_ticks}")
         if not (0.0 <= a.shield_goal_pull <= 2.0):

@@ -88,7 +88,8 @@ def _nav_args(preset, meta: dict):
     tr = meta.get("args", {})
     return SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
                    target_max_px=tr.get("target_max_px", 100.0), target_timeout=int(tr.get("target_timeout", 600)),
-                   difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), progress=False)
+                   difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), guide_ahead=float(tr.get("guide_ahead", 0.0) or 0.0),
+                   progress=False)
 
 
 def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 1) -> tuple[list[str], dict]:
@@ -125,8 +126,14 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
           "rule too (`NavParams.paper_rule`).  With the shield (`agents.planning.shield.SafetyShield`) the "
           "policy's accelerations pass the classical avoidance check first; a replaced action is searched "
           f"around the policy's plus {SHIELD_TUNING['goal_pull']} vmax toward the target, and a robot the check "
-          f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks.  A robot "
-          "that stalls holds its target until the time limit and counts as a timeout.\n",
+          f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks (or takes the "
+          "most goal-ward free heading when it can slide neither way).  A robot "
+          "that stalls holds its target until the time limit and counts as a timeout."
+          + (f"  Route guidance (`--guide-ahead {args.guide_ahead:g}`, the policy's training setting): every controller "
+             f"row's policy observes, in place of its target, the point {args.guide_ahead:g} px ahead on its grid path to "
+             "the target over its own fused map (`PathNavigator.points_ahead`), and the shield pulls toward that point; "
+             "arrival and rewards keep the real target.  The teacher follows the same paths." if args.guide_ahead else "")
+          + "\n",
           "| controller | target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind | actions the shield replaced |",
           "|---|---|---|---|---|---|---|---|---|"]
     for name, ev in rows.items():
@@ -155,6 +162,7 @@ def _training_section(preset_name: str) -> list[str]:
         md.append(f"| {task} | {meta.get('timesteps')} | {_warm_start(meta)} | {a.get('reward_scale', 1.0)} | "
                   f"{a.get('learning_rate')} | {a.get('features') or 'default'} features"
                   + (f" + {a['probe_side']}x{a['probe_side']} crop probe" if a.get("probe_side") else "")
+                  + (f", route guidance {a['guide_ahead']:g} px ahead" if a.get("guide_ahead") else "")
                   + (" + frozen autoencoder decoder to the 37x37 crop + CNN" if a.get("crop_decoder") else "")
                   + (f" + frozen autoencoder decoder to the {a.get('map_grid', 32)}x{a.get('map_grid', 32)} exploration map "
                      "centred on the robot + CNN, waypoint proposal as the mean (ProposalActor)"

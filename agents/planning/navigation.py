@@ -146,6 +146,22 @@ class PathNavigator:
         v_cmd = select_velocities(view.pos, view.vel, v_des, clear, self._others(view), self._avoid)
         return (v_cmd - view.vel) / p.dt, stuck
 
+    def points_ahead(self, view: MindView, targets: np.ndarray, distance: float) -> np.ndarray:
+        """Route guidance (n, 2) px: per batch row, the point ``distance`` px further along
+        the robot's path to its target than the robot (the target itself near the path's end,
+        and where no path is known).  Keeps the same path bookkeeping as :meth:`accelerate`
+        (replanning on a new target, on newly known obstacles ahead, on drifting off), so it
+        can guide another controller (:class:`policies.controllers.LearnedNavigator`)
+        without this navigator's commands."""
+        targets = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
+        out = targets.copy()
+        for i in range(view.n):
+            self._prepare(view, i, targets[i], False)
+            line = self._tracks[int(view.ids[i])].line
+            if line is not None:
+                out[i] = line.points_at(np.array([line.s + float(distance)]))[0]
+        return out
+
     def path_of(self, robot_id: int) -> np.ndarray | None:
         """The current path (K, 2) ``(x, y)`` px of robot ``robot_id`` (None if none)."""
         tr = self._tracks.get(int(robot_id))

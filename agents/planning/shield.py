@@ -13,7 +13,9 @@ a pull toward the goal: a policy pushing into a wall at a slant is then slid alo
 rather than held at rest in front of it (the nearest safe command to "into the wall" is
 "stay", and a memoryless policy proposes the same again next tick).  With ``slide_ticks``,
 a robot held at rest even so (the wall square across its way) slides along the wall for a
-while, and turns back if it is held again at a corner.
+while, and turns back if it is held again at a corner; one that can slide neither way (it
+came so close to an obstacle that it may only move away) takes the most goal-ward free
+heading instead.  A pulled search never turns a command that moves into a standstill.
 
 This is a change of design on top of the paper (whose policy acts alone): the policy still
 decides where to go, the shield only vetoes what would collide.  Per robot (keyed by id)
@@ -62,7 +64,9 @@ class ShieldParams:
     """With ``goal_pull``: a robot the check would hold at rest even so (a wall square across
     its way to the goal) slides along the wall instead: for this many ticks, or until its goal
     changes, the pull of its replaced proposals points along the wall rather than at the goal
-    (the other way round if it is held at rest again while sliding).  0: off."""
+    (the other way round if it is held at rest again while sliding; if neither side is free,
+    the first free heading of a fan around the goal's direction, the most goal-ward first).
+    0: off."""
     slide_speed: float = 3.0
     """Speed (px/s) of the first command of a slide."""
 
@@ -140,9 +144,16 @@ class SafetyShield:
             if slide is not None and tick - slide[1] < p.slide_ticks and np.array_equal(slide[2], goals[i]):
                 way[i], sliding[i] = slide[0], True
         v_alt = kinematics.clip_norm(v_des + p.goal_pull * a_p.max_velocity * way, a_p.max_velocity)
+        plain = v_cmd
         v_cmd = v_cmd.copy()
         rows = np.flatnonzero(replaced)
         v_cmd[rows] = _select_rows(rows, view, v_alt, clear, others, a_p)
+        # The pull must not turn a command that moves into a standstill: a robot at rest whose
+        # pulled command is "stay" sees the same state next tick, and a memoryless policy
+        # proposes the same again, so it would wait there for good (seen in open space, with
+        # the goal behind an obstacle and the proposal pointing elsewhere).
+        frozen = (np.hypot(v_cmd[:, 0], v_cmd[:, 1]) < _AT_REST) & (np.hypot(plain[:, 0], plain[:, 1]) >= _AT_REST)
+        v_cmd[frozen] = plain[frozen]
         if p.slide_ticks <= 0:
             return v_cmd
         held = replaced & (np.hypot(v_cmd[:, 0], v_cmd[:, 1]) < _AT_REST) & (np.hypot(view.vel[:, 0], view.vel[:, 1]) < _AT_REST)
@@ -151,9 +162,12 @@ class SafetyShield:
         unit = kinematics.clip_norm((goals - view.pos) * 1e9, 1.0)
         left = np.stack([-unit[:, 1], unit[:, 0]], axis=1)  # the side the avoidance rule's bias turns to
         # A fresh hold slides left of the goal first; one held again mid-slide turns back.
+        # Where neither side is free (a robot that came within the collision rule's reach of
+        # an obstacle may only move away from it), the fan tries the other headings, the most
+        # goal-ward first: any move changes what the robot sees, and so what its policy says.
         first = np.where(sliding[:, None], -way, left)
         todo = held & np.any(first != 0.0, axis=1)
-        for cand in (first, -first):
+        for cand in (first, -first, *(_turned(unit, a) for a in _FAN)):
             rows = np.flatnonzero(todo)
             if rows.size == 0:
                 break
@@ -165,6 +179,16 @@ class SafetyShield:
                     self._slides[int(ids[i])] = (cand[i].copy(), tick, goals[i].copy())
                     todo[i] = False
         return v_cmd
+
+
+_FAN = np.radians([22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 112.5, -112.5, 135.0, -135.0, 157.5, -157.5, 180.0])
+"""Headings (rad, from the goal's direction) a held robot tries after the two slides."""
+
+
+def _turned(unit: np.ndarray, angle: float) -> np.ndarray:
+    """Unit vectors (n, 2) turned by ``angle`` rad (toward +y, the way ``left`` turns)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.stack([c * unit[:, 0] - s * unit[:, 1], s * unit[:, 0] + c * unit[:, 1]], axis=1)
 
 
 def _select_rows(rows: np.ndarray, view: MindView, v_des: np.ndarray, clear: BatchClearance, others: Others,

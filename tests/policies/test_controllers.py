@@ -232,3 +232,58 @@ def test_frontier_waypoints_over_the_learned_navigator_need_no_exploration_polic
         load_learned_controller("small")
     with pytest.raises(ValueError, match="waypoints must be 'learned' or 'frontier'"):
         load_learned_controller("small", waypoints="nearest")
+
+
+def test_a_route_guided_navigator_observes_and_pulls_toward_the_point_ahead(tmp_path):
+    """``guide_ahead`` (read from the weights file's training args): the policy and the shield
+    get the point that far along each robot's path, not the target; without it, the target."""
+    import shutil
+
+    from agents.planning.navigation import NavParams, PathNavigator
+    from agents.types import PeerMemory
+    from policies.controllers import LearnedNavigator
+    from tests.agents.planning.sim_loop import make_view
+    from tests.agents.planning.test_navigation import box
+
+    seen = {}
+
+    class Builder:
+        def navigation(self, view, targets):
+            seen["observed"] = np.array(targets)
+            return np.zeros((view.n, 4), dtype=np.float32)
+
+    class Shield:
+        def reset(self):
+            pass
+
+        def filter(self, view, accel, goals=None):
+            seen["pulled"] = np.array(goals)
+            return accel, np.zeros(view.n, bool)
+
+    g = box()
+    g[1:70, 46:50] = True
+    obs = g[None].repeat(2, axis=0)
+    view = make_view(0, np.array([[30.5, 30.5], [20.5, 80.5]]), np.zeros((2, 2)), obs, obs, obs, obs, PeerMemory.empty(2, 2))
+    targets = np.array([[70.5, 30.5], [30.5, 84.5]])
+    world = SMALL.world
+    model = type("M", (), {"actor": staticmethod(lambda o, deterministic=True: torch.zeros((1, 2)))})()
+    nav = LearnedNavigator(model, Builder(), 5.0, shield=Shield(), guide_ahead=24.0, world=world)
+    nav.reset(np.arange(2))
+    nav.accelerate(view, targets, np.array([True, True]))
+    ref = PathNavigator(NavParams.from_world(world, paper_rule=True))
+    expect = ref.points_ahead(view, targets, 24.0)
+    assert np.array_equal(seen["observed"], expect) and np.array_equal(seen["pulled"], expect)
+    assert expect[0, 1] > 40.0 and np.array_equal(expect[1], targets[1])  # round the wall; near: the target
+    with pytest.raises(ValueError, match="needs the world"):
+        LearnedNavigator(model, Builder(), 5.0, guide_ahead=24.0)
+    path, meta_path = policy_paths("small", "navigation")
+    from policies.latent_codec import load_autoencoder
+
+    enc = load_autoencoder("small")
+    shipped = LearnedNavigator.from_file(path, SMALL, enc)
+    assert shipped.guide_ahead == float(json.loads(meta_path.read_text())["args"].get("guide_ahead", 0.0) or 0.0)
+    meta = json.loads(meta_path.read_text())
+    meta["args"]["guide_ahead"] = 32.0
+    shutil.copy(path, tmp_path / "nav.zip")
+    (tmp_path / "nav.json").write_text(json.dumps(meta))
+    assert LearnedNavigator.from_file(tmp_path / "nav.zip", SMALL, enc).guide_ahead == 32.0

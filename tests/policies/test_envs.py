@@ -85,12 +85,18 @@ def _expl1(ae):
     return lambda s: ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=1, max_ticks=150), seed=s)
 
 
-@pytest.mark.parametrize("which", ["nav", "expl"])
+def _nav1_guided(ae):
+    cfg = NavEnvConfig(n_agents=1, world_ticks=60, target_max_px=30, guide_ahead=16.0)
+    return lambda s: NavigationVecEnv(PRESET, ae, cfg, seed=s)
+
+
+@pytest.mark.parametrize("which", ["nav", "nav-guided", "expl"])
 def test_gymnasium_and_sb3_checkers(ae, which):
     from gymnasium.utils.env_checker import check_env as gym_check
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    env = SingleRobotEnv(_nav1(ae) if which == "nav" else _expl1(ae), seed=1)
+    make = {"nav": _nav1, "nav-guided": _nav1_guided, "expl": _expl1}[which]
+    env = SingleRobotEnv(make(ae), seed=1)
     gym_check(env, skip_render_check=True)
     sb3_check(env, warn=True)
 
@@ -265,3 +271,33 @@ def test_navigation_shield_goal_pull_uses_the_targets_and_keeps_every_rule(ae):
         assert collided == 0
         runs[pull] = np.array(track)
     assert not np.array_equal(runs[0.0], runs[0.5])
+
+
+def test_route_guidance_changes_only_the_observed_target(ae):
+    """With ``guide_ahead`` the observation's target slots hold the point that far along each
+    robot's path; the world, the rewards and the episode ends (the real targets) are those of
+    the unguided env under the same actions."""
+    envs = {a: NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=3, world_ticks=200, guide_ahead=a), seed=4) for a in (0.0, 16.0)}
+    obs = {a: e.reset() for a, e in envs.items()}
+    d = int(ae.latent_dim)
+    rng = np.random.default_rng(1)
+    h, w = envs[16.0].team.grid.shape
+    steered = 0
+    for _ in range(120):
+        act = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+        out = {a: e.step(act) for a, e in envs.items()}
+        (o0, r0, d0, _), (o1, r1, d1, _) = out[0.0], out[16.0]
+        np.testing.assert_array_equal(r0, r1)
+        np.testing.assert_array_equal(d0, d1)
+        np.testing.assert_array_equal(envs[0.0].team.state.pos, envs[16.0].team.state.pos)
+        rest = np.r_[0:d + 4, d + 6:o0.shape[1]]
+        np.testing.assert_array_equal(o0[:, rest], o1[:, rest])
+        g = envs[16.0].goals
+        np.testing.assert_allclose(o1[:, d + 4:d + 6], g / [w, h], atol=1e-6)
+        for i in np.flatnonzero(np.any(g != envs[16.0].targets, axis=1)):  # guided: a point on its path
+            path = envs[16.0].guide.path_of(i)
+            a, b = path[:-1], path[1:]
+            t = np.clip(np.einsum("kj,kj->k", g[i] - a, b - a) / np.maximum(np.einsum("kj,kj->k", b - a, b - a), 1e-12), 0, 1)
+            assert np.hypot(*(a + t[:, None] * (b - a) - g[i]).T).min() < 1e-6
+            steered += 1
+    assert steered > 0

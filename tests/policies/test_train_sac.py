@@ -177,7 +177,9 @@ def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
                                               ("--reward-scale", "0", "--reward-scale must be a finite number > 0"),
                                               ("--teacher-sight", "-1", "--teacher-sight must be >= 0 cells"),
                                               ("--shield-goal-pull", "-0.5", "--shield-goal-pull must be in [0, 2]"),
-                                              ("--shield-slide-ticks", "-3", "--shield-slide-ticks must be >= 0 ticks")])
+                                              ("--shield-slide-ticks", "-3", "--shield-slide-ticks must be >= 0 ticks"),
+                                              ("--guide-ahead", "10", "--guide-ahead must be 0 (off) or in [16, 200] px"),
+                                              ("--guide-ahead", "nan", "--guide-ahead must be 0 (off) or in [16, 200] px")])
 def test_bad_training_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
     from swarm.cli import main
 

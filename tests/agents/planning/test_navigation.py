@@ -181,3 +181,37 @@ def test_paper_rule_keeps_the_predicted_position_clear_too() -> None:
     assert _paper_rule_hits(plain, g, cfg) > 0
     assert _paper_rule_hits(strict, g, cfg) == 0
     assert np.all(np.hypot(*(strict.positions[-1] - goals).T) <= 2.0)
+
+
+def _still_view(grid: np.ndarray, pos) -> "object":
+    from agents.types import PeerMemory
+
+    obs = grid[None].copy()
+    return make_view(0, np.asarray(pos, dtype=float).reshape(1, 2), np.zeros((1, 2)), obs, np.ones_like(obs), obs,
+                     np.ones_like(obs), PeerMemory.empty(1, 1))
+
+
+def test_points_ahead_lie_on_the_path_round_a_wall_and_end_at_the_target() -> None:
+    """Route guidance: the point 20 px along the path, not the straight line through the wall;
+    the target itself once the path is shorter than that, and where no path exists."""
+    g = box()
+    g[1:70, 46:50] = True  # a wall across the straight way, open below only
+    nav = PathNavigator(NavParams.from_world(CFG))
+    nav.reset(np.arange(1), 0)
+    start, target = np.array([30.5, 30.5]), np.array([[70.5, 30.5]])
+    ahead = nav.points_ahead(_still_view(g, start), target, 20.0)[0]
+    path = nav.path_of(0)
+    seg = np.diff(path, axis=0)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    expect = np.array([np.interp(20.0, arc, path[:, 0]), np.interp(20.0, arc, path[:, 1])])
+    assert np.allclose(ahead, expect)
+    assert ahead[1] > 35.0  # it heads down toward the opening, not right into the wall
+    assert abs(np.hypot(*(ahead - start)) - 20.0) < 1.0  # the path's first leg is straight
+    near = nav.points_ahead(_still_view(g, [66.5, 78.5]), target, 200.0)[0]
+    assert np.array_equal(near, target[0])
+    shut = box()
+    shut[60:80, 60:80] = True
+    shut[64:76, 64:76] = False  # an enclosed pocket
+    nav.reset(np.arange(1), 0)
+    inside = np.array([[70.5, 70.5]])
+    assert np.array_equal(nav.points_ahead(_still_view(shut, [20.5, 20.5]), inside, 20.0), inside)

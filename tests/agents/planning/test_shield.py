@@ -208,3 +208,57 @@ def test_a_slide_that_runs_into_a_corner_turns_back() -> None:
     assert ys.max() > 60.0 and ys.min() < 10.0  # first down into the pocket, then up round the end
     assert np.hypot(*(res.positions[:, 0] - goal[0]).T).min() < 6.0
     assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
+
+
+_SEEN = """\
+.........................
+........................#
+.......................##
+..................######.
+.................######..
+...............#######...
+..............#######....
+...............#####.....
+................###......
+####.....................
+###......................
+#........................"""
+"""Fused obstacles around a robot (the centre of row 12 of the 25 x 25 window, here row 9)
+that a held-out navigation world left at rest for good: its goal lies beyond the obstacle to
+the upper right, its policy pushes down and to the right."""
+
+
+def test_the_goal_pull_never_turns_a_moving_command_into_a_standstill() -> None:
+    g = box()
+    for k, line in enumerate(_SEEN.splitlines()):
+        g[39 + k, 36:61] = np.array([ch == "#" for ch in line])
+    pos = np.array([[48.96, 48.04]])
+    obs = g[None]
+    view = make_view(0, pos, np.zeros((1, 2)), obs, obs, obs, obs, PeerMemory.empty(1, 1))
+    proposal = CFG.max_acceleration * np.array([[0.514, 0.459]])
+    plain, replaced = _shield().filter(view, proposal)
+    assert replaced[0] and np.hypot(*plain[0]) > 1.0  # slowed, but it moves
+    pulled = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, slide_ticks=100))
+    out, _ = pulled.filter(view, proposal, goals=pos + [21.5, -37.5])
+    assert np.array_equal(out, plain)  # the pulled search found only "stay": the plain command stands
+
+
+def test_a_robot_too_close_to_slide_either_way_takes_a_free_heading() -> None:
+    """A state from a held-out world: a robot 2 px from an obstacle corner on its way may only
+    move away from it, so neither slide is free; it takes the first free heading of the fan
+    instead of waiting there for good, and that command passes the check unchanged."""
+    g = box()
+    g[46:48, 44:46] = True
+    pos, goal = np.array([[48.017, 48.013]]), np.array([[37.46, 42.51]])
+    obs = g[None]
+    view = make_view(0, pos, np.zeros((1, 2)), obs, obs, obs, obs, PeerMemory.empty(1, 1))
+    proposal = CFG.max_acceleration * np.array([[-0.405, -0.287]])
+    sliding = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, slide_ticks=100))
+    out, replaced = sliding.filter(view, proposal, goals=goal)
+    v = out[0] * CFG.dt
+    assert replaced[0] and np.hypot(*v) > 0.1
+    again, changed = _shield().filter(view, out)
+    assert not changed[0] and np.array_equal(again, out)
+    res = drive(g, pos, goal, GoalShielded(Reckless(CFG.max_acceleration), sliding), 300, CFG)
+    assert np.hypot(*(res.positions[:, 0] - goal[0]).T).min() < 6.0
+    assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
