@@ -146,9 +146,9 @@ class LearnedNavigator:
         if self.guide_ahead > 0:
             if world is None:
                 raise ValueError("route guidance (guide_ahead > 0) needs the world's physics (world=WorldConfig)")
-            from agents.planning.navigation import NavParams, PathNavigator
+            from agents.planning.navigation import route_guide
 
-            self.guide = PathNavigator(NavParams.from_world(world, paper_rule=True))
+            self.guide = route_guide(world)
         self.builder = builder
         self.amax = float(amax)
         self.max_ticks = int(max_ticks_per_target)

@@ -60,7 +60,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvWrapper
 from agents import bitmaps
 from agents.codec import LosslessCodec
 from agents.planning.controller import make_planner
-from agents.planning.navigation import NavParams, PathNavigator
+from agents.planning.navigation import NavParams, PathNavigator, route_guide
 from agents.planning.shield import SafetyShield, ShieldParams
 from agents.team import EmbeddedTeam
 from agents.types import MapCodec, MindView
@@ -293,7 +293,7 @@ class NavigationVecEnv(_TeamVecEnv):
         self.teacher_action: np.ndarray | None = None
         self.shield = SafetyShield(ShieldParams.from_world(preset.world, goal_pull=cfg.shield_goal_pull,
                                                              slide_ticks=cfg.shield_slide_ticks)) if cfg.shield else None
-        self.guide = PathNavigator(NavParams.from_world(preset.world, paper_rule=True)) if cfg.guide_ahead > 0 else None
+        self.guide = route_guide(preset.world) if cfg.guide_ahead > 0 else None
         self.goals: np.ndarray | None = None
         """(n, 2) px: what the observation holds as each robot's target (``guide_ahead``)."""
 

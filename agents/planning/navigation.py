@@ -36,7 +36,7 @@ from .avoidance import AvoidParams, Others, known_others, select_velocities
 from .local import BatchClearance, ClearanceCache, LocalClearance
 from .path import Polyline, shortcut_path
 
-__all__ = ["NavParams", "PathNavigator"]
+__all__ = ["NavParams", "PathNavigator", "route_guide"]
 
 _LOOK_FRACTIONS = np.array([1.0, 0.5, 0.25, 0.0])
 
@@ -271,3 +271,11 @@ class PathNavigator:
     def _others(self, view: MindView) -> Others:
         """Other robots each row knows of (:func:`agents.planning.avoidance.known_others`)."""
         return known_others(view, self.params.peer_window, self.params.dt)
+
+
+def route_guide(world: WorldConfig) -> PathNavigator:
+    """The path keeper of route guidance (:meth:`PathNavigator.points_ahead`), tuned the same
+    in training (:class:`policies.envs.NavigationVecEnv`) and on the robots
+    (:class:`policies.controllers.LearnedNavigator`): a policy observes exactly the points it
+    was trained on."""
+    return PathNavigator(NavParams.from_world(world, paper_rule=True))
