@@ -31,11 +31,12 @@ from .observations import ObservationBuilder
 __all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
            "WEIGHTS_DIR", "SHIELD_TUNING"]
 
-SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100}
+SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100, "stall_ticks": 30}
 """How the shield of planner ``learned-shield`` steers a replaced action
-(:class:`agents.planning.shield.ShieldParams`): half of vmax toward the waypoint, and a
-100-tick slide along a wall that would otherwise hold the robot at rest.  The pull was chosen
-on navigation worlds 90001-90003 and checked on 90004-90024 (``docs/results_notes.md``)."""
+(:class:`agents.planning.shield.ShieldParams`): half of vmax toward the waypoint, a 100-tick
+slide along a wall that would otherwise hold the robot at rest, and 30 ticks of that pull alone
+for a robot that barely moved in the 30 before.  The pull was chosen on navigation worlds
+90001-90003 and checked on 90004-90024 (``docs/results_notes.md``)."""
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 _TASK_FILE = {"navigation": "nav", "exploration": "expl"}

@@ -166,6 +166,8 @@ class NavEnvConfig:
     are its goals)."""
     shield_slide_ticks: int = 0
     """The shield's :attr:`agents.planning.shield.ShieldParams.slide_ticks`."""
+    shield_stall_ticks: int = 0
+    """The shield's :attr:`agents.planning.shield.ShieldParams.stall_ticks`."""
     guide_ahead: float = 0.0
     """Route guidance (a change of design on top of the paper): the observation's target is
     the point this far (px) ahead on the robot's grid path to its target
@@ -292,7 +294,8 @@ class NavigationVecEnv(_TeamVecEnv):
         self.teacher = PathNavigator(NavParams.from_world(preset.world, **tune)) if cfg.teacher else None
         self.teacher_action: np.ndarray | None = None
         self.shield = SafetyShield(ShieldParams.from_world(preset.world, goal_pull=cfg.shield_goal_pull,
-                                                             slide_ticks=cfg.shield_slide_ticks)) if cfg.shield else None
+                                                             slide_ticks=cfg.shield_slide_ticks,
+                                                             stall_ticks=cfg.shield_stall_ticks)) if cfg.shield else None
         self.guide = route_guide(preset.world) if cfg.guide_ahead > 0 else None
         self.goals: np.ndarray | None = None
         """(n, 2) px: what the observation holds as each robot's target (``guide_ahead``)."""

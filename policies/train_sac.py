@@ -113,6 +113,10 @@ class SacArgs:
     shield_slide_ticks: int = 0
     """With ``shield_goal_pull``: ticks a robot held at rest slides along the wall
     (:attr:`agents.planning.shield.ShieldParams.slide_ticks`)."""
+    shield_stall_ticks: int = 0
+    """With ``shield_goal_pull``: ticks a robot may barely move, its target still away, before
+    the shield steers it toward the target for as long
+    (:attr:`agents.planning.shield.ShieldParams.stall_ticks`)."""
     guide_ahead: float = 0.0
     """Navigation: route guidance, the observation's target is the point this far (px) ahead on
     the robot's grid path to its target (:class:`policies.envs.NavEnvConfig`; a change of design
@@ -220,7 +224,8 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
                            target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
                            difficulty=tuple(args.difficulty), shield=bool(args.shield),
                            teacher_sight=int(args.teacher_sight), shield_goal_pull=float(args.shield_goal_pull),
-                           shield_slide_ticks=int(args.shield_slide_ticks), guide_ahead=float(args.guide_ahead))
+                           shield_slide_ticks=int(args.shield_slide_ticks), shield_stall_ticks=int(args.shield_stall_ticks),
+                           guide_ahead=float(args.guide_ahead))
         return NavigationVecEnv(preset, encoder, cfg, seed=seed)
     if args.task == "exploration":
         nav = None
@@ -905,6 +910,9 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                             "instead of the target itself (0: off, the paper's observation)")
         p.add_argument("--shield-slide-ticks", type=int, default=d.shield_slide_ticks,
                        help="with --shield-goal-pull: ticks a robot the shield holds at rest slides along the wall (0: off)")
+        p.add_argument("--shield-stall-ticks", type=int, default=d.shield_stall_ticks,
+                       help="with --shield-goal-pull: ticks a robot may barely move before the shield steers it "
+                            "toward its target for as long (0: off)")
     p.add_argument("--reward-scale", type=float, default=d.reward_scale, help="factor on the rewards the learner sees")
     p.add_argument("--bc-std", type=float, default=d.bc_std, help="std the cloned Gaussian policy is pulled toward")
     p.add_argument("--features", choices=("flat", "relative"), default=None,
@@ -971,8 +979,10 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
         if not (a.guide_ahead == 0.0 or 16.0 <= a.guide_ahead <= 200.0):
             raise ValueError(f"--guide-ahead must be 0 (off) or in [16, 200] px (beyond the 15 px arrival radius), "
                              f"got {ns.guide_ahead}")
-        if a.shield_slide_ticks < 0:
-            raise ValueError(f"--shield-slide-ticks must be >= 0 ticks, got {a.shield_slide_ticks}")
+        a.shield_stall_ticks = int(ns.shield_stall_ticks)
+        for flag, value in (("--shield-slide-ticks", a.shield_slide_ticks), ("--shield-stall-ticks", a.shield_stall_ticks)):
+            if value < 0:
+                raise ValueError(f"{flag} must be >= 0 ticks, got {value}")
         if not (0.0 <= a.shield_goal_pull <= 2.0):
             raise ValueError(f"--shield-goal-pull must be in [0, 2] (share of vmax), got {a.shield_goal_pull}")
         if a.teacher_sight < 0:

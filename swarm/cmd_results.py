@@ -77,7 +77,7 @@ def _nav_job(job: tuple[str, str, int, int]) -> dict:
     model, meta = load_policy(path, "navigation", preset)
     args = _nav_args(preset, meta)
     if row == "learned + shield":
-        args = replace(args, shield=True, shield_goal_pull=SHIELD_TUNING["goal_pull"], shield_slide_ticks=SHIELD_TUNING["slide_ticks"])
+        args = replace(args, shield=True, **{f"shield_{k}": v for k, v in SHIELD_TUNING.items()})
     predict = None if row.startswith("teacher") else (lambda o: rowwise_actions(model, o))
     return evaluate_navigation(predict, args, preset, load_autoencoder(preset_name), [seed], ticks, drain=True)
 
@@ -127,7 +127,8 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
           "policy's accelerations pass the classical avoidance check first; a replaced action is searched "
           f"around the policy's plus {SHIELD_TUNING['goal_pull']} vmax toward the target, and a robot the check "
           f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks (or takes the "
-          "most goal-ward free heading when it can slide neither way).  A robot "
+          "most goal-ward free heading when it can slide neither way); a robot that moved less than "
+          f"2 px in {SHIELD_TUNING['stall_ticks']} ticks, its target still away, follows that pull alone for as many ticks.  A robot "
           "that stalls holds its target until the time limit and counts as a timeout."
           + (f"  Route guidance (`--guide-ahead {args.guide_ahead:g}`, the policy's training setting): every controller "
              f"row's policy observes, in place of its target, the point {args.guide_ahead:g} px ahead on its grid path to "

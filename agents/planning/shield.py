@@ -15,7 +15,10 @@ rather than held at rest in front of it (the nearest safe command to "into the w
 a robot held at rest even so (the wall square across its way) slides along the wall for a
 while, and turns back if it is held again at a corner; one that can slide neither way (it
 came so close to an obstacle that it may only move away) takes the most goal-ward free
-heading instead.  A pulled search never turns a command that moves into a standstill.
+heading instead.  A pulled search never turns a command that moves into a standstill.  With
+``stall_ticks``, a robot that has barely moved for that long while its goal is still away
+(a policy dithering at rest beside a wall, which no veto would ever correct) is steered by the
+pull alone, through the same check, for as many ticks.
 
 This is a change of design on top of the paper (whose policy acts alone): the policy still
 decides where to go, the shield only vetoes what would collide.  Per robot (keyed by id)
@@ -69,15 +72,25 @@ class ShieldParams:
     0: off."""
     slide_speed: float = 3.0
     """Speed (px/s) of the first command of a slide."""
+    stall_ticks: int = 0
+    """With ``goal_pull`` and goals: a robot that moved less than ``stall_px`` in this many
+    ticks while its goal is more than two collision radii away is *rescued*: for the next
+    ``stall_ticks`` ticks its proposal is replaced by ``goal_pull * vmax`` toward the goal,
+    which passes the check (and the slides) like any replaced proposal.  The veto alone never
+    corrects a policy that dithers at rest beside a wall: "hardly move" is always safe (seen on
+    the results grid: robots of a held-out world at rest for 7000 ticks). 0: off."""
+    stall_px: float = 2.0
+    """Distance (px) a robot must move within ``stall_ticks`` not to count as stalled."""
 
     @classmethod
-    def from_world(cls, world: WorldConfig, goal_pull: float = 0.0, slide_ticks: int = 0, **avoid: Any) -> "ShieldParams":
-        """Physics from a :class:`sim.config.WorldConfig`; ``goal_pull``/``slide_ticks`` as the
-        fields; ``avoid`` overrides the check's tuning."""
+    def from_world(cls, world: WorldConfig, goal_pull: float = 0.0, slide_ticks: int = 0, stall_ticks: int = 0,
+                   **avoid: Any) -> "ShieldParams":
+        """Physics from a :class:`sim.config.WorldConfig`; ``goal_pull``/``slide_ticks``/
+        ``stall_ticks`` as the fields; ``avoid`` overrides the check's tuning."""
         check = AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
                             dt=float(world.dt), collision_radius=float(world.collision_radius),
                             **{"paper_rule": True, **avoid})
-        return cls(avoid=check, goal_pull=float(goal_pull), slide_ticks=int(slide_ticks))
+        return cls(avoid=check, goal_pull=float(goal_pull), slide_ticks=int(slide_ticks), stall_ticks=int(stall_ticks))
 
 
 class SafetyShield:
@@ -95,12 +108,21 @@ class SafetyShield:
         self._slides: dict[int, tuple[np.ndarray, int, np.ndarray]] = {}
         """Robot id -> (unit direction (2,) of its slide along a wall, tick it began, the goal
         (2,) it slides for: a new goal ends the slide)."""
+        self._anchors: dict[int, tuple[np.ndarray, int]] = {}
+        """Robot id -> (position (2,) px, tick) it last moved ``stall_px`` away from."""
+        self._rescues: dict[int, int] = {}
+        """Robot id -> tick its rescue ends (``stall_ticks``)."""
+        self.rescued = 0
+        """Robot-ticks of :attr:`checked` spent rescued."""
 
     def reset(self) -> None:
         self._windows.clear()
         self._slides = {}
+        self._anchors = {}
+        self._rescues = {}
         self.checked = 0
         self.changed = 0
+        self.rescued = 0
 
     def filter(self, view: MindView, accel: np.ndarray, goals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(safe accelerations (n, 2) px/s^2, replaced (n,) bool) for the proposals ``accel``
@@ -118,17 +140,44 @@ class SafetyShield:
         windows = [self._windows.get(int(view.ids[i]), view.fused_obs[i], view.shape, view.pos[i]) for i in range(n)]
         a = kinematics.clip_norm(accel, a_p.max_acceleration)
         v_des = kinematics.clip_norm(view.vel + a * a_p.dt, a_p.max_velocity)
+        rescue = self._stalled(view, goals)
+        if rescue.any():
+            pull = p.goal_pull * a_p.max_velocity * kinematics.clip_norm((goals - view.pos) * 1e9, 1.0)
+            v_des[rescue] = pull[rescue]
         clear = BatchClearance(windows)
         others = known_others(view, p.peer_window, a_p.dt)
         v_cmd = select_velocities(view.pos, view.vel, v_des, clear, others, a_p)
-        replaced = np.any(v_cmd != v_des, axis=1)
+        replaced = np.any(v_cmd != v_des, axis=1) | rescue
         if goals is not None and p.goal_pull > 0.0 and replaced.any():
             v_cmd = self._pull(view, goals, v_des, v_cmd, replaced, clear, others)
         out = accel.copy()
         out[replaced] = (v_cmd[replaced] - view.vel[replaced]) / a_p.dt
         self.checked += n
         self.changed += int(replaced.sum())
+        self.rescued += int(rescue.sum())
         return out, replaced
+
+    def _stalled(self, view: MindView, goals: np.ndarray | None) -> np.ndarray:
+        """(n,) bool: rows rescued this tick (``stall_ticks``); updates the anchors."""
+        p = self.params
+        out = np.zeros(view.n, dtype=bool)
+        if goals is None or p.stall_ticks <= 0 or p.goal_pull <= 0.0:
+            return out
+        tick = int(view.tick)
+        away = np.hypot(*(goals - view.pos).T) > 2.0 * p.avoid.collision_radius
+        for i, rid in enumerate(view.ids.tolist()):
+            until = self._rescues.get(rid)
+            if until is not None and tick < until and away[i]:
+                out[i] = True
+                continue
+            anchor = self._anchors.get(rid)
+            if anchor is None or tick < anchor[1] or np.hypot(*(view.pos[i] - anchor[0])) > p.stall_px:
+                self._anchors[rid] = (view.pos[i].copy(), tick)
+            elif tick - anchor[1] >= p.stall_ticks and away[i]:
+                self._rescues[rid] = tick + p.stall_ticks
+                self._anchors[rid] = (view.pos[i].copy(), tick + p.stall_ticks)
+                out[i] = True
+        return out
 
     def _pull(self, view: MindView, goals: np.ndarray, v_des: np.ndarray, v_cmd: np.ndarray, replaced: np.ndarray,
               clear: BatchClearance, others) -> np.ndarray:

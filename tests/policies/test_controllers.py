@@ -172,7 +172,7 @@ def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not()
     from policies.controllers import SHIELD_TUNING
 
     p = shielded.navigator.shield.params
-    assert (p.goal_pull, p.slide_ticks) == (SHIELD_TUNING["goal_pull"], SHIELD_TUNING["slide_ticks"]) and p.goal_pull > 0
+    assert {k: getattr(p, k) for k in SHIELD_TUNING} == SHIELD_TUNING and p.goal_pull > 0 and p.stall_ticks > 0
 
 
 def test_the_learned_navigator_tells_its_shield_the_waypoints():

@@ -178,6 +178,7 @@ def test_exploration_dagger_records_the_frontier_teacher(tmp_path):
                                               ("--teacher-sight", "-1", "--teacher-sight must be >= 0 cells"),
                                               ("--shield-goal-pull", "-0.5", "--shield-goal-pull must be in [0, 2]"),
                                               ("--shield-slide-ticks", "-3", "--shield-slide-ticks must be >= 0 ticks"),
+                                              ("--shield-stall-ticks", "-1", "--shield-stall-ticks must be >= 0 ticks"),
                                               ("--guide-ahead", "10", "--guide-ahead must be 0 (off) or in [16, 200] px"),
                                               ("--guide-ahead", "nan", "--guide-ahead must be 0 (off) or in [16, 200] px")])
 def test_bad_training_flags_are_one_line_errors(tmp_path, capsys, flag, value, words):
@@ -282,7 +283,8 @@ def test_navigation_evaluations_merged_over_worlds_equal_one_evaluation_of_them_
     torch.manual_seed(0)
     enc = MapAutoencoder(PRESET.autoencoder).eval()
     args = _args("unused.zip", n_agents=3, eval_ticks=120, world_ticks=120, difficulty=(0.3, 0.3), shield=shield,
-                 shield_goal_pull=0.5 if shield else 0.0, shield_slide_ticks=50 if shield else 0)
+                 shield_goal_pull=0.5 if shield else 0.0, shield_slide_ticks=50 if shield else 0,
+                 shield_stall_ticks=30 if shield else 0)
     w = np.random.default_rng(1).normal(size=(4096, 2)) * 0.05
 
     def predict(o):  # a fixed, deterministic reckless policy

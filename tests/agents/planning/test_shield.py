@@ -61,6 +61,22 @@ class Pusher:
         return np.tile([self.amax / np.sqrt(2.0)] * 2, (view.n, 1)), np.zeros(view.n, bool)
 
 
+class Dawdler:
+    """Brakes to rest and stays there, whatever the target (a policy that dithers beside a
+    wall: every command it gives is safe, so no veto ever moves it)."""
+
+    def __init__(self, amax: float) -> None:
+        self.amax = amax
+
+    def reset(self, ids, seed=0) -> None:
+        pass
+
+    def accelerate(self, view, targets, new_target):
+        brake = -view.vel / CFG.dt
+        norm = np.maximum(np.hypot(*brake.T) / self.amax, 1.0)
+        return brake / norm[:, None], np.zeros(view.n, bool)
+
+
 class GoalShielded(Shielded):
     """A shielded navigator that also tells the shield where each robot is heading."""
 
@@ -118,16 +134,17 @@ def test_a_safe_proposal_passes_bit_for_bit() -> None:
     assert not replaced[0] and np.array_equal(out, accel)
 
 
-@pytest.mark.parametrize("tuning", [{}, {"goal_pull": 0.5, "slide_ticks": 50}])
-def test_one_robot_alone_equals_the_same_robot_in_a_batch(tuning) -> None:
+@pytest.mark.parametrize("tuning,make", [({}, Reckless), ({"goal_pull": 0.5, "slide_ticks": 50}, Reckless),
+                                         ({"goal_pull": 0.5, "slide_ticks": 50, "stall_ticks": 20}, Dawdler)])
+def test_one_robot_alone_equals_the_same_robot_in_a_batch(tuning, make) -> None:
     g = box()
     g[40:56, 40:56] = True
     starts = np.array([[15.5, 15.5], [80.5, 20.5], [20.5, 80.5]])
     goals = np.array([[80.5, 80.5], [15.5, 75.5], [78.5, 18.5]])
     params = ShieldParams.from_world(CFG, **tuning)
-    res = drive(g, starts, goals, GoalShielded(Reckless(CFG.max_acceleration), SafetyShield(params)), 120, CFG, record=True)
+    res = drive(g, starts, goals, GoalShielded(make(CFG.max_acceleration), SafetyShield(params)), 120, CFG, record=True)
     for i in range(3):
-        alone, nav = SafetyShield(params), Reckless(CFG.max_acceleration)
+        alone, nav = SafetyShield(params), make(CFG.max_acceleration)
         for tick, view in enumerate(res.views):
             one = row_view(view, i)
             raw, _ = nav.accelerate(one, goals[i:i + 1], np.array([False]))
@@ -262,3 +279,34 @@ def test_a_robot_too_close_to_slide_either_way_takes_a_free_heading() -> None:
     res = drive(g, pos, goal, GoalShielded(Reckless(CFG.max_acceleration), sliding), 300, CFG)
     assert np.hypot(*(res.positions[:, 0] - goal[0]).T).min() < 6.0
     assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
+
+
+def test_a_robot_dithering_at_rest_is_steered_to_its_goal_after_stall_ticks() -> None:
+    """A policy that keeps a robot at rest beside a wall gives only safe commands, so the veto
+    never moves it; the stall rule pulls it toward its goal, round the wall's end, colliding by
+    neither rule, and leaves it to the policy once at the goal."""
+    g = box()
+    g[30:70, 50:54] = True
+    starts, goal = np.array([[46.0, 50.0]]), np.array([[70.5, 20.5]])
+    veto = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, slide_ticks=100))
+    held = drive(g, starts, goal, GoalShielded(Dawdler(CFG.max_acceleration), veto), 400, CFG)
+    assert np.abs(held.positions - starts).max() < 1e-9
+    guard = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, slide_ticks=100, stall_ticks=30))
+    res = drive(g, starts, goal, GoalShielded(Dawdler(CFG.max_acceleration), guard), 1200, CFG)
+    dist = np.hypot(*(res.positions[:, 0] - goal[0]).T)
+    assert dist.min() < 6.0 and dist[:29].max() - dist[:29].min() < 1e-9  # the first 30 ticks are the policy's
+    assert res.obstacle_collisions == 0 and _paper_rule_hits(res, g, CFG) == 0
+    assert 0 < guard.rescued < guard.checked
+    assert np.hypot(*(res.positions[-1, 0] - res.positions[-100, 0])) < 1e-6  # at the goal, no more pulls
+
+
+def test_the_stall_rule_needs_goals_and_a_pull() -> None:
+    """Without goals (or with no pull) there is nothing to steer toward: no rescue."""
+    g = box()
+    starts, goal = np.array([[46.0, 50.0]]), np.array([[70.5, 20.5]])
+    guard = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.0, stall_ticks=10))
+    res = drive(g, starts, goal, GoalShielded(Dawdler(CFG.max_acceleration), guard), 100, CFG)
+    assert np.abs(res.positions - starts).max() < 1e-9 and guard.rescued == 0
+    guard = SafetyShield(ShieldParams.from_world(CFG, goal_pull=0.5, stall_ticks=10))
+    res = drive(g, starts, goal, Shielded(Dawdler(CFG.max_acceleration), guard), 100, CFG)
+    assert np.abs(res.positions - starts).max() < 1e-9 and guard.rescued == 0
