@@ -95,6 +95,7 @@ def _nav_args(preset, meta: dict):
 def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 1) -> tuple[list[str], dict]:
     """Held-out navigation check of the shipped policy and of its teacher, one job per
     (row, world) in ``workers`` processes."""
+    from agents.planning.shield import ShieldParams
     from policies.controllers import SHIELD_TUNING, load_policy, policy_paths
     from policies.train_sac import merge_navigation_evals
 
@@ -128,7 +129,7 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
           f"around the policy's plus {SHIELD_TUNING['goal_pull']} vmax toward the target, and a robot the check "
           f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks (or takes the "
           "most goal-ward free heading when it can slide neither way); a robot that moved less than "
-          f"2 px in {SHIELD_TUNING['stall_ticks']} ticks, its target still away, follows that pull alone for as many ticks.  A robot "
+          f"{ShieldParams().stall_px:g} px in {SHIELD_TUNING['stall_ticks']} ticks, its target still away, follows that pull alone for as many ticks.  A robot "
           "that stalls holds its target until the time limit and counts as a timeout."
           + (f"  Route guidance (`--guide-ahead {args.guide_ahead:g}`, the policy's training setting): every controller "
              f"row's policy observes, in place of its target, the point {args.guide_ahead:g} px ahead on its grid path to "

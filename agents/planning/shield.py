@@ -142,7 +142,7 @@ class SafetyShield:
         v_des = kinematics.clip_norm(view.vel + a * a_p.dt, a_p.max_velocity)
         rescue = self._stalled(view, goals)
         if rescue.any():
-            pull = p.goal_pull * a_p.max_velocity * kinematics.clip_norm((goals - view.pos) * 1e9, 1.0)
+            pull = p.goal_pull * a_p.max_velocity * _toward(goals, view.pos)
             v_des[rescue] = pull[rescue]
         clear = BatchClearance(windows)
         others = known_others(view, p.peer_window, a_p.dt)
@@ -208,7 +208,7 @@ class SafetyShield:
         held = replaced & (np.hypot(v_cmd[:, 0], v_cmd[:, 1]) < _AT_REST) & (np.hypot(view.vel[:, 0], view.vel[:, 1]) < _AT_REST)
         if not held.any():
             return v_cmd
-        unit = kinematics.clip_norm((goals - view.pos) * 1e9, 1.0)
+        unit = _toward(goals, view.pos)
         left = np.stack([-unit[:, 1], unit[:, 0]], axis=1)  # the side the avoidance rule's bias turns to
         # A fresh hold slides left of the goal first; one held again mid-slide turns back.
         # Where neither side is free (a robot that came within the collision rule's reach of
@@ -232,6 +232,11 @@ class SafetyShield:
 
 _FAN = np.radians([22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 112.5, -112.5, 135.0, -135.0, 157.5, -157.5, 180.0])
 """Headings (rad, from the goal's direction) a held robot tries after the two slides."""
+
+
+def _toward(goals: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Unit vectors (n, 2) from ``pos`` to ``goals`` (n, 2) px; zero where they coincide."""
+    return kinematics.clip_norm((goals - pos) * 1e9, 1.0)
 
 
 def _turned(unit: np.ndarray, angle: float) -> np.ndarray:
