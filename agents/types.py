@@ -182,6 +182,17 @@ class MindView:
     def n(self) -> int:
         return int(self.ids.shape[0])
 
+    def subset(self, rows: np.ndarray) -> "MindView":
+        """The view of batch rows ``rows`` (k,) int only, in that order (copies of the arrays)."""
+        r = np.asarray(rows, dtype=np.int64).reshape(-1)
+        nb, pm = self.neighbours, self.peers
+        return MindView(
+            tick=self.tick, ids=self.ids[r], pos=self.pos[r], vel=self.vel[r], shape=self.shape,
+            fused_obs=self.fused_obs[r], fused_exp=self.fused_exp[r], self_obs=self.self_obs[r], self_exp=self.self_exp[r],
+            neighbours=NeighbourSet(ids=nb.ids[r], position=nb.position[r], velocity=nb.velocity[r], target=nb.target[r]),
+            peers=PeerMemory(last_tick=pm.last_tick[r], position=pm.position[r], velocity=pm.velocity[r], target=pm.target[r]),
+        )
+
 
 @runtime_checkable
 class WaypointPlanner(Protocol):

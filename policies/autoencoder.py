@@ -40,8 +40,8 @@ The block (the paper does not state it; ours):
 Performance: the model converts itself to ``channels_last`` (measured ~1.7x faster on this
 kind of CPU); :meth:`MapAutoencoder.encode` / :meth:`MapAutoencoder.decode` run under
 ``torch.inference_mode`` on a fused graph: each eval-mode BatchNorm is folded into the
-preceding conv's weights and bias on the fly (a few small tensor ops per call, so it can
-never go stale after training) and activations run in place.
+preceding conv's weights and bias, kept until a parameter or buffer changes (torch's tensor
+versions tell), and activations run in place.
 """
 
 from __future__ import annotations
@@ -134,6 +134,7 @@ class MapAutoencoder(nn.Module):
         self.decoder = nn.Sequential(*dec)
         self._init_weights()
         self.to(memory_format=torch.channels_last)
+        self._fused_cache: dict[str, tuple[tuple, list]] = {}
 
     def _init_weights(self) -> None:
         for m in self.modules():
@@ -180,10 +181,24 @@ class MapAutoencoder(nn.Module):
             b = b * scale + shift
         return w, b, len(blk) > 2
 
+    def _fused_layers(self, part: str) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
+        """The folded (weight, bias, activation) of each block of ``part`` ("encoder" or
+        "decoder"), recomputed whenever a parameter or buffer changed since the last call
+        (torch bumps a tensor's version on every in-place write: optimiser steps, BN running
+        statistics, ``load_state_dict``), so the fused graph can never go stale."""
+        seq = getattr(self, part)
+        stamp = tuple((id(t), t._version) for t in list(seq.parameters()) + list(seq.buffers()))
+        cached = self._fused_cache.get(part)
+        if cached is None or cached[0] != stamp:
+            with torch.no_grad():
+                layers = [self._folded(blk, transposed=part == "decoder") for blk in seq]
+            cached = (stamp, layers)
+            self._fused_cache[part] = cached
+        return cached[1]
+
     def _encode_fused(self, x: torch.Tensor) -> torch.Tensor:
         h = x.contiguous(memory_format=torch.channels_last)
-        for blk in self.encoder:
-            w, b, act = self._folded(blk, transposed=False)
+        for w, b, act in self._fused_layers("encoder"):
             h = F.conv2d(h, w, b, stride=2, padding=1)
             if act:
                 F.leaky_relu_(h, LEAK)
@@ -192,8 +207,7 @@ class MapAutoencoder(nn.Module):
     def _decode_fused(self, z: torch.Tensor) -> torch.Tensor:
         s = self.bottleneck_side
         h = z.reshape(z.shape[0], self.channels[-1], s, s).contiguous(memory_format=torch.channels_last)
-        for blk in self.decoder:
-            w, b, act = self._folded(blk, transposed=True)
+        for w, b, act in self._fused_layers("decoder"):
             h = F.conv_transpose2d(h, w, b, stride=2, padding=1)
             if act:
                 F.leaky_relu_(h, LEAK)

@@ -26,6 +26,7 @@ from agents.types import MindView
 from sim.config import Preset, get_preset
 
 from .envs import scale_action
+from .inference import batched_actions
 from .observations import ObservationBuilder
 
 __all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
@@ -86,38 +87,11 @@ def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2
     return model, meta
 
 
-def rowwise_actions(model, obs: np.ndarray, prepare_row: Callable[[int], None] | None = None,
-                    after_row: Callable[[int], None] | None = None) -> np.ndarray:
-    """Deterministic actions (n, 2) of an SB3 SAC ``model``, one robot (row) at a time.
-
-    A matrix product of n rows does not round like n products of one row (the BLAS kernels
-    differ with the batch size, in the last bit), so a robot's action would depend on how
-    many robots share its process.  Row by row it does not, which keeps the embedded runtime
-    (all robots in one batch) bit-for-bit equal to the distributed one (one robot per
-    process).  The same holds for torch's thread count (the embedded process uses the cores,
-    a robot process one thread), so the rows run on one thread.  The encoder before it is
-    batch- and thread-invariant as it is (tested).  ``prepare_row(i)`` / ``after_row(i)`` run
-    before / after row ``i`` (the learned planner sets that robot's blacklist and reads its
-    proposal there)."""
-    import torch
-
-    obs = np.asarray(obs, dtype=np.float32)
-    out = np.empty((len(obs), 2), dtype=np.float32)
-    threads = torch.get_num_threads()
-    try:
-        if threads != 1:
-            torch.set_num_threads(1)
-        with torch.no_grad():
-            for i in range(len(obs)):
-                if prepare_row is not None:
-                    prepare_row(i)
-                out[i] = model.actor(torch.as_tensor(obs[i:i + 1]), deterministic=True)[0].numpy()
-                if after_row is not None:
-                    after_row(i)
-    finally:
-        if threads != 1:
-            torch.set_num_threads(threads)
-    return np.clip(out, -1.0, 1.0)
+def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
+    """Deterministic actions (n, 2) in [-1, 1] of an SB3 SAC ``model``, batch-invariant: a
+    robot's action is the same alone (a robot process) or in a batch (the embedded runtime),
+    bit for bit (:func:`policies.inference.batched_actions`)."""
+    return batched_actions(model, obs)[0]
 
 
 class LearnedNavigator:
@@ -184,7 +158,7 @@ class LearnedNavigator:
     def accelerate(self, view: MindView, targets: np.ndarray, new_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         goals = targets if self.guide is None else self.guide.points_ahead(view, targets, self.guide_ahead)
         obs = self.builder.navigation(view, goals)
-        action = rowwise_actions(self.model, obs)
+        action, _ = batched_actions(self.model, obs)
         stuck = np.zeros(view.n, dtype=bool)
         dist = np.hypot(*(np.asarray(targets, dtype=np.float64).reshape(-1, 2) - view.pos).T)
         tick = int(view.tick)
@@ -268,31 +242,34 @@ class LearnedPlanner:
         return out
 
     def choose(self, view: MindView, which: np.ndarray) -> np.ndarray:
+        """Waypoints (n, 2) px; only the rows in ``which`` are computed (the others are NaN),
+        so the encoder and decoder run for the robots that choose this tick and no others."""
         h, w = view.shape
-        obs = self.builder.exploration(view)
-        prepare = after = None
+        which = np.asarray(which, dtype=bool).reshape(view.n)
+        out = np.full((view.n, 2), np.nan)
+        rows = np.flatnonzero(which)
+        if rows.size == 0:
+            return out
+        sub = view.subset(rows)
         scale = np.array([w - 1.0, h - 1.0])
-        if self._grid:
-            fe = self.model.actor.features_extractor
-            ids = view.ids.tolist()
+        obs = self.builder.exploration(sub)
+        if not self._grid:
+            a, _ = batched_actions(self.model, obs)
+            out[rows] = (a + 1.0) / 2.0 * scale
+            return out
+        import torch
 
-            def after(i: int) -> None:
-                self._proposed[int(ids[i])] = (fe.last_proposal[0].numpy().astype(np.float64) + 1.0) / 2.0 * scale
-        if self._grid and self._blacklist:
-            import torch
-
-            fe = self.model.actor.features_extractor
-            tick = int(view.tick)
-            blocked = [self.blocked_cells(int(r), tick, (h, w)) for r in view.ids]
-
-            def prepare(i: int) -> None:
-                fe.blocked = torch.as_tensor(blocked[i][None]) if blocked[i].any() else None
-        try:
-            a = rowwise_actions(self.model, obs, prepare, after)
-        finally:
-            if prepare is not None:
-                self.model.actor.features_extractor.blocked = None
-        return (a + 1.0) / 2.0 * scale
+        fe = self.model.actor.features_extractor
+        tick = int(view.tick)
+        with torch.no_grad():
+            grids = fe.crop(torch.as_tensor(obs[:, :self.builder.latent_dim]))
+        blocked = np.stack([self.blocked_cells(int(r), tick, (h, w)) for r in sub.ids])
+        a, proposals = batched_actions(self.model, obs, blocked=blocked if blocked.any() else None, occupancy=grids)
+        assert proposals is not None
+        for rid, p in zip(sub.ids.tolist(), proposals):
+            self._proposed[int(rid)] = (p.astype(np.float64) + 1.0) / 2.0 * scale
+        out[rows] = (a + 1.0) / 2.0 * scale
+        return out
 
 
 def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None,

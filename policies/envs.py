@@ -349,7 +349,7 @@ class NavigationVecEnv(_TeamVecEnv):
     def _observe(self) -> tuple[np.ndarray, np.ndarray]:
         """Begin the next tick; returns (latents, obs) for the current targets."""
         self.view = self.ticker.begin()
-        latents = self.builder.encoder.encode(self.builder.crop_images(self.view))
+        latents = self.builder.crop_latents(self.view)
         return latents, self._guided(latents)
 
     def _teach(self) -> None:

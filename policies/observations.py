@@ -31,6 +31,8 @@ import numpy as np
 
 from agents import bitmaps
 from agents.types import MindView
+
+from .inference import LatentCache
 from sim.config import Preset
 
 __all__ = ["ObservationBuilder", "nav_layout", "expl_layout", "nav_bounds", "expl_bounds", "disk_offsets"]
@@ -86,10 +88,14 @@ class ObservationBuilder:
 
     ``encoder``: anything with ``input_size``, ``latent_dim`` and ``encode(maps (n, S, S)) ->
     (n, D) float32`` (a :class:`policies.autoencoder.MapAutoencoder`).  ``crop_factor``: the
-    paper's 0.6; ``dilate_px``: obstacle dilation of the crop (default: collision radius).
+    paper's 0.6; ``dilate_px``: obstacle dilation of the crop (default: collision radius);
+    ``cache_size``: crop latents kept by :meth:`crop_latents` (0: none kept).  The encoder's
+    weights are taken as fixed: assigning another encoder empties the cache.
     """
 
-    def __init__(self, encoder, preset: Preset, crop_factor: float = 0.6, dilate_px: float | None = None) -> None:
+    def __init__(self, encoder, preset: Preset, crop_factor: float = 0.6, dilate_px: float | None = None,
+                 cache_size: int = 2048) -> None:
+        self.cache = LatentCache(cache_size)
         self.encoder = encoder
         self.preset = preset
         self.size_in = int(encoder.input_size)
@@ -105,32 +111,47 @@ class ObservationBuilder:
         self.nav_dim = self.latent_dim + 6 + 4 * self.m
         self.expl_dim = self.latent_dim + 4 + 4 * self.m
 
+    @property
+    def encoder(self):
+        return self._encoder
+
+    @encoder.setter
+    def encoder(self, encoder) -> None:
+        self._encoder = encoder
+        self.cache.clear()
+
     # ------------------------------------------------------------------ pieces
     def crops(self, view: MindView) -> np.ndarray:
         """(n, 2h+1, 2h+1) bool dilated crops of each robot's fused obstacle map."""
         h, w = view.shape
         half, pad = self.half, self.half + int(math.ceil(self.dilate_px))
         side, big = 2 * half + 1, 2 * pad + 1
-        out = np.empty((view.n, side, side), dtype=bool)
+        win = np.ones((view.n, big, big), dtype=bool)
         for i in range(view.n):
             row, col = int(np.floor(view.pos[i, 1])), int(np.floor(view.pos[i, 0]))
-            win = np.ones((big, big), dtype=bool)
             r0, r1 = max(row - pad, 0), min(row + pad + 1, h)
             c0, c1 = max(col - pad, 0), min(col + pad + 1, w)
             if r0 < r1 and c0 < c1:
-                win[r0 - (row - pad): r1 - (row - pad), c0 - (col - pad): c1 - (col - pad)] = (
+                win[i, r0 - (row - pad): r1 - (row - pad), c0 - (col - pad): c1 - (col - pad)] = (
                     bitmaps.unpack_region(view.fused_obs[i], slice(r0, r1), c0, c1))
-            dil = np.zeros((side, side), dtype=bool)
-            e = pad - half
-            for dr, dc in self._disk:
-                dil |= win[e + dr: e + dr + side, e + dc: e + dc + side]
-            out[i] = dil
+        out = np.zeros((view.n, side, side), dtype=bool)
+        e = pad - half
+        for dr, dc in self._disk:
+            out |= win[:, e + dr: e + dr + side, e + dc: e + dc + side]
         return out
+
+    def upsample(self, crops: np.ndarray) -> np.ndarray:
+        """(n, 2h+1, 2h+1) bool crops -> (n, S, S) float32 encoder inputs (nearest neighbour)."""
+        return crops[:, self._up][:, :, self._up].astype(np.float32)
+
+    def crop_latents(self, view: MindView) -> np.ndarray:
+        """(n, D) float32 latents of the robots' crops, through the exact crop cache
+        (:class:`policies.inference.LatentCache`): a crop seen before is not encoded again."""
+        return self.cache.encode(self.crops(view), lambda c: self.encoder.encode(self.upsample(c)))
 
     def crop_images(self, view: MindView) -> np.ndarray:
         """(n, S, S) float32 encoder inputs: the crops upsampled to the encoder side."""
-        c = self.crops(view)
-        return c[:, self._up][:, :, self._up].astype(np.float32)
+        return self.upsample(self.crops(view))
 
     def exploration_images(self, view: MindView) -> np.ndarray:
         """(n, S, S) float32: each robot's fused exploration map at the encoder side.
@@ -178,7 +199,7 @@ class ObservationBuilder:
         """(n, D + 6 + 4M) float32 navigation observations; ``targets`` (n, 2) px."""
         h, w = view.shape
         if latents is None:
-            latents = self.encoder.encode(self.crop_images(view))
+            latents = self.crop_latents(view)
         tgt = np.asarray(targets, dtype=np.float64) / np.array([w, h], dtype=np.float64)
         lo, hi = nav_bounds(self.latent_dim, self.m)
         return self._finish([latents, self.own_state(view), tgt, self.neighbour_state(view)], lo, hi)

@@ -104,6 +104,15 @@ class TrainArgs:
     stop_after: int = 0
     """Stop after this epoch (0: run to ``epochs``), as an interruption would: the lr schedule
     still spans ``epochs``, so ``--resume`` continues the same run."""
+    dice: float = 0.0
+    """Weight of a soft-Dice term (per image, on the "1" class) added to the BCE: it scores the
+    overlap itself, so a thin obstacle edge the BCE averages away still costs."""
+    edge_weight: float = 0.0
+    """Extra BCE weight on cells within one cell of a 0/1 boundary (0: plain BCE): the
+    reconstruction errors sit on obstacle edges."""
+    augment: bool = False
+    """Apply a random one of the 8 square symmetries to each batch (maps have no preferred
+    orientation), drawn from ``(data_seed, epoch, step)`` so a resumed run draws the same."""
     config: AutoencoderConfig | None = field(default=None, repr=False)
     """Override of the preset's autoencoder config (tests use a tiny one)."""
 
@@ -157,6 +166,53 @@ def evaluate_weights(
     )
     gm = GeneratedMaps.load_or_generate(spec)
     return evaluate(model, evaluation_sets(gm, gm.test_idx, partials, seed=spec.seed))
+
+
+# --------------------------------------------------------------------------- loss
+def dihedral(x: Any, k: int) -> Any:
+    """Symmetry ``k`` in 0..7 of square images ``(n, 1, S, S)``: ``k % 4`` quarter turns, then a
+    left-right flip when ``k >= 4``."""
+    import torch
+
+    y = torch.rot90(x, k % 4, dims=(2, 3))
+    return torch.flip(y, dims=(3,)) if k >= 4 else y
+
+
+def edge_mask(x: Any) -> Any:
+    """``(n, 1, S, S)`` float: 1 on cells whose 3x3 neighbourhood holds both 0 and 1."""
+    import torch.nn.functional as F
+
+    hi = F.max_pool2d(x, 3, stride=1, padding=1)
+    lo = -F.max_pool2d(-x, 3, stride=1, padding=1)
+    return (hi - lo).clamp_(0.0, 1.0)
+
+
+def reconstruction_loss(logits: Any, target: Any, dice: float = 0.0, edge_weight: float = 0.0) -> Any:
+    """BCE on the logits ``(n, 1, S, S)`` (cells on a 0/1 boundary weighted ``1 + edge_weight``),
+    plus ``dice`` x the mean per-image soft-Dice loss ``1 - (2 sum(p t) + 1) / (sum p + sum t + 1)``."""
+    import torch.nn.functional as F
+
+    weight = 1.0 + edge_weight * edge_mask(target) if edge_weight > 0 else None
+    loss = F.binary_cross_entropy_with_logits(logits, target, weight=weight)
+    if dice > 0:
+        p = torch_sigmoid(logits).flatten(1)
+        t = target.flatten(1)
+        d = 1.0 - (2.0 * (p * t).sum(1) + 1.0) / (p.sum(1) + t.sum(1) + 1.0)
+        loss = loss + dice * d.mean()
+    return loss
+
+
+def torch_sigmoid(x: Any) -> Any:
+    import torch
+
+    return torch.sigmoid(x)
+
+
+def loss_name(args: TrainArgs) -> str:
+    parts = ["binary cross-entropy (logits)" + (f", edge cells x{1 + args.edge_weight:g}" if args.edge_weight > 0 else "")]
+    if args.dice > 0:
+        parts.append(f"{args.dice:g} x soft Dice")
+    return " + ".join(parts) + (", dihedral augmentation" if args.augment else "")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -278,8 +334,11 @@ def train(
         for s, xb in enumerate(bar):
             for g in opt.param_groups:
                 g["lr"] = _lr_at(args, epoch * steps + s, total)
-            x = torch.from_numpy(xb).contiguous(memory_format=torch.channels_last)
-            loss = F.binary_cross_entropy_with_logits(model(x), x)
+            x = torch.from_numpy(xb)
+            if args.augment:
+                x = dihedral(x, int(np.random.default_rng([spec.seed, epoch, s, 8]).integers(8)))
+            x = x.contiguous(memory_format=torch.channels_last)
+            loss = reconstruction_loss(model(x), x, args.dice, args.edge_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -349,7 +408,10 @@ def train(
         "lr": args.lr,
         "seed": args.seed,
         "threads": args.threads,
-        "loss": "binary cross-entropy (logits)",
+        "loss": loss_name(args),
+        "dice": args.dice,
+        "edge_weight": args.edge_weight,
+        "augment": args.augment,
         "optimizer": "Adam, cosine lr",
         "metrics_threshold": 0.5,
         "metrics": m16 if half else metrics,
@@ -380,6 +442,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maps", type=int, default=d.maps, help="number of generated maps (default 2000)")
     p.add_argument("--base-channels", type=int, default=0, help="first-block channels (default: the preset's)")
     p.add_argument("--max-channels", type=int, default=0, help="cap on inner block channels (default: the preset's)")
+    p.add_argument("--blocks", type=int, default=0, help="stride-2 conv blocks (default: the preset's; fewer keeps a wider bottleneck)")
+    p.add_argument("--dice", type=float, default=d.dice, help="weight of the soft-Dice term added to BCE (default 0)")
+    p.add_argument("--edge-weight", type=float, default=d.edge_weight, help="extra BCE weight on 0/1 boundary cells (default 0)")
+    p.add_argument("--augment", action="store_true", help="random square symmetry per batch")
     p.add_argument("--full-share", type=float, default=d.full_share, help="share of full maps among training images")
     p.add_argument("--partial-pool", default="", help="npz of recorded partial self maps (obstacles/explored, packed) to train on")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads (default 1)")
@@ -407,15 +473,19 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         raise ValueError(f"--partial-pool: no file {ns.partial_pool}")
     if not str(ns.out).endswith(".pt"):
         raise ValueError(f"--out must name a .pt file, got {ns.out!r}")
+    if ns.dice < 0 or ns.edge_weight < 0:
+        raise ValueError(f"--dice and --edge-weight must be >= 0, got {ns.dice}, {ns.edge_weight}")
+    if ns.blocks < 0:
+        raise ValueError(f"--blocks must be >= 1, got {ns.blocks}")
     config = None
-    if ns.base_channels or ns.max_channels:
+    if ns.base_channels or ns.max_channels or ns.blocks:
         base = get_preset(ns.preset).autoencoder
         config = dataclasses.replace(base, base_channels=ns.base_channels or base.base_channels,
-                                     max_channels=ns.max_channels or base.max_channels)
+                                     max_channels=ns.max_channels or base.max_channels, blocks=ns.blocks or base.blocks)
         from .autoencoder import channel_plan
 
         channel_plan(config)  # ValueError naming the bad widths
-    return TrainArgs(config=config, 
+    return TrainArgs(config=config, dice=ns.dice, edge_weight=ns.edge_weight, augment=ns.augment,
         out=ns.out, preset=ns.preset, epochs=ns.epochs, batch=ns.batch, lr=ns.lr, seed=ns.seed,
         data_seed=ns.data_seed, maps=ns.maps, full_share=ns.full_share, threads=ns.threads, partial_pool=ns.partial_pool,
         resume=ns.resume, checkpoint_dir=ns.checkpoint_dir, cache_dir=ns.cache_dir,
