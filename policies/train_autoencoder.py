@@ -54,8 +54,9 @@ WEIGHTS_FORMAT = "swarm-ae/1"
 class TrainArgs:
     """Arguments of an autoencoder training run."""
 
-    out: str = "policies/weights/ae_small.pt"
-    """Where the final weights go; metadata is written to ``<out>.json``."""
+    out: str = "runs/train/ae_small.pt"
+    """Where the final weights go; metadata is written to ``<out>.json`` (never the shipped
+    files by default)."""
     preset: str = "small"
     """Preset whose ``autoencoder`` config (input size, blocks, latent) is trained."""
     epochs: int = 40

@@ -58,8 +58,9 @@ class SacArgs:
     """``navigation`` or ``exploration``."""
     preset: str = "small"
     """Config preset (``small`` / ``paper``) or a :class:`sim.config.Preset` passed to :func:`train`."""
-    out: str = "policies/weights/nav_small.zip"
-    """Weights file; metadata, curve and checkpoint directory go beside it."""
+    out: str = "runs/train/nav_small.zip"
+    """Weights file; metadata, curve and checkpoint directory go beside it (never the shipped
+    files by default: ship a run by copying it into ``policies/weights/``)."""
     steps: int = 200_000
     """Total transitions (robot-steps: one tick of N robots counts N), demonstrations excluded."""
     seed: int = 0
@@ -1028,13 +1029,17 @@ def _run(task: str) -> Callable[[argparse.Namespace], int]:
     return run
 
 
-def register_sac_commands(train_sub: argparse._SubParsersAction) -> None:
-    """Add ``swarm train navigation`` and ``swarm train exploration`` (argparse only, no torch)."""
+def register_sac_commands(train_sub: argparse._SubParsersAction) -> dict[str, argparse.ArgumentParser]:
+    """Add ``swarm train navigation`` and ``swarm train exploration`` (argparse only, no torch);
+    returns their parsers by name."""
+    parsers = {}
     for task, help_ in (("navigation", "train the navigation SAC policy (paper Sec. 6.2)"),
                         ("exploration", "train the exploration SAC policy over a frozen navigator (paper Sec. 6.3)")):
         p = train_sub.add_parser(task, help=help_, description=help_ + "; writes PATH, PATH stem .json/.curve.png/.ckpt")
         _add_arguments(p, task)
         p.set_defaults(func=_run(task))
+        parsers[task] = p
+    return parsers
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -54,9 +54,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _expand(argv: list[str]) -> list[str]:
+    """Let each command module rewrite its own command line first (``expand_argv``: e.g. a
+    ``--config FILE`` standing for flags)."""
+    for name in COMMAND_MODULES:
+        module = sys.modules.get(name)
+        hook = getattr(module, "expand_argv", None)
+        if callable(hook):
+            argv = hook(argv)
+    return argv
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    try:
+        words = _expand(words)
+    except ValueError as exc:
+        print(f"swarm {words[0] if words else ''}: error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(words)
     try:
         return int(args.func(args) or 0)
     except UsageError as exc:

@@ -2,6 +2,9 @@
 
 ``swarm train autoencoder --preset small|paper [--epochs E] [--batch B] [--resume] --out PATH``
 
+Every trainer also reads ``--config FILE.toml`` (:mod:`policies.train_config`): the file's keys
+are its flags, and flags typed beside it override them.
+
 Each trainer is one ``register_<what>(train_subparsers)`` function listed in
 :data:`TRAINERS`; add another (``navigation``, ``exploration``) by writing its function and
 appending it there.  Torch is imported only when a command runs, so ``swarm --help`` stays fast.
@@ -14,7 +17,12 @@ from typing import Callable
 
 from .cli import UsageError
 
-__all__ = ["register", "register_autoencoder", "TRAINERS"]
+__all__ = ["register", "register_autoencoder", "TRAINERS", "expand_argv"]
+
+_PARSERS: dict[str, argparse.ArgumentParser] = {}
+"""``swarm train <what>`` parsers by name, for :func:`expand_argv`."""
+
+CONFIG_HELP = "TOML file of this command's flags (keys = flag names); flags given here override its keys"
 
 
 def _run_autoencoder(args: argparse.Namespace) -> int:
@@ -45,13 +53,15 @@ def register_autoencoder(train_sub: argparse._SubParsersAction) -> None:
     )
     add_arguments(p)
     p.set_defaults(func=_run_autoencoder)
+    _PARSERS["autoencoder"] = p
 
 
 def register_sac(sub: argparse._SubParsersAction) -> None:
     """``swarm train navigation|exploration`` (policies.train_sac; torch loads when run)."""
     from policies.train_sac import register_sac_commands
 
-    register_sac_commands(sub)
+    for name, p in register_sac_commands(sub).items():
+        _PARSERS[name] = p
 
 
 TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder, register_sac]
@@ -63,3 +73,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train_sub = parser.add_subparsers(dest="train_target", required=True, metavar="WHAT")
     for fn in TRAINERS:
         fn(train_sub)
+    for p in _PARSERS.values():
+        p.add_argument("--config", metavar="FILE.toml", default=None, help=CONFIG_HELP)
+
+
+def expand_argv(argv: list[str]) -> list[str]:
+    """``swarm train WHAT --config FILE ...``: the file's flags put in before the typed ones.
+    Other command lines come back as they are.  ValueError (one line) on a bad file."""
+    if len(argv) < 2 or argv[0] != "train" or argv[1] not in _PARSERS:
+        return argv
+    from policies.train_config import expand_config
+
+    return argv[:2] + expand_config(argv[2:], _PARSERS[argv[1]])
