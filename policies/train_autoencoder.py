@@ -119,15 +119,34 @@ class TrainArgs:
 
 
 # --------------------------------------------------------------------------- metrics
+def boundary_cells(maps: np.ndarray) -> np.ndarray:
+    """(k, S, S) bool: cells whose 3 x 3 neighbourhood (clipped at the map edge) holds both
+    values of the bool maps ``maps`` (k, S, S)."""
+    m = np.asarray(maps, dtype=bool)
+    pad = np.pad(m, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    s = m.shape[1]
+    hi, lo = m.copy(), m.copy()
+    for dr in range(3):
+        for dc in range(3):
+            win = pad[:, dr:dr + s, dc:dc + s]
+            hi |= win
+            lo &= win
+    return hi & ~lo
+
+
 def metrics_of(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
-    """Pixel accuracy and IoU of the "1" class between bool maps ``(k, S, S)``."""
+    """Pixel accuracy and IoU of the "1" class between bool maps ``(k, S, S)``, and the share
+    of the wrong cells that lie on a 0/1 boundary of the target (:func:`boundary_cells`)."""
     pred, target = pred.astype(bool), target.astype(bool)
     inter = np.logical_and(pred, target).sum()
     union = np.logical_or(pred, target).sum()
+    wrong = pred != target
+    n_wrong = int(wrong.sum())
     return {
-        "pixel_accuracy": float((pred == target).mean()),
+        "pixel_accuracy": float(1.0 - wrong.mean()),
         "iou": float(inter / union) if union else 1.0,
         "ones_fraction": float(target.mean()),
+        "edge_error_share": float((wrong & boundary_cells(target)).sum() / n_wrong) if n_wrong else 0.0,
         "count": int(target.shape[0]),
     }
 

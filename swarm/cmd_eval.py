@@ -4,6 +4,8 @@
   seeded episodes) for N x d, per planner, with Fig. 10-12 style plots.
 - ``swarm eval noise``: Fig. 16 (final map accuracy over trust beta x noise sigma).
 - ``swarm eval unfamiliar``: Sec. 7.2 (handcrafted maps), per planner.
+- ``swarm eval autoencoder``: held-out reconstruction metrics of weights files
+  (:mod:`swarm.cmd_eval_ae`).
 - ``swarm eval results``: the learned policy's page (``docs/results.md``), see
   :mod:`swarm.cmd_results`.
 
@@ -82,9 +84,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     common(u)
     u.set_defaults(func=main_unfamiliar)
 
+    from .cmd_eval_ae import register_autoencoder_eval
     from .cmd_results import register_results
 
     register_results(esub, common)
+    register_autoencoder_eval(esub)
 
 
 def run_episode(sc_dict: dict) -> dict:
