@@ -47,6 +47,24 @@ def test_same_seed_runs_give_identical_actions(tmp_path):
     assert (tmp_path / "a" / "nav.curve.png").exists()
 
 
+def test_same_seed_fine_tune_from_a_clone_gives_identical_weights(tmp_path):
+    """Behaviour cloning then SAC updates from it, twice with one seed: every weight equal."""
+    from stable_baselines3 import SAC
+
+    metas = [train(_args(tmp_path / k / "nav.zip", bc_steps=40, bc_rounds=1, bc_epochs=2, steps=120), log=lambda s: None)
+             for k in ("a", "b")]
+    assert [m["timesteps"] for m in metas] == [120, 120]
+    p1 = SAC.load(tmp_path / "a" / "nav.ckpt" / "last.zip", device="cpu").policy.state_dict()
+    p2 = SAC.load(tmp_path / "b" / "nav.ckpt" / "last.zip", device="cpu").policy.state_dict()
+    assert p1.keys() == p2.keys()
+    for k in p1:
+        assert torch.equal(p1[k], p2[k]), k
+    clone = train(_args(tmp_path / "c" / "nav.zip", bc_steps=40, bc_rounds=1, bc_epochs=2, steps=0), log=lambda s: None)
+    p0 = SAC.load(tmp_path / "c" / "nav.zip", device="cpu").policy.state_dict()
+    assert clone["timesteps"] == 0
+    assert any(not torch.equal(p0[k], p1[k]) for k in p1 if "actor" in k)  # the SAC steps moved the actor
+
+
 def test_resume_continues_the_step_count(tmp_path):
     out = tmp_path / "nav.zip"
     train(_args(out, steps=80), log=lambda s: None)
