@@ -17,7 +17,6 @@ preset / observation layout is a ValueError.  There is never a fallback to anoth
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np

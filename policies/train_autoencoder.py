@@ -210,22 +210,17 @@ def edge_mask(x: Any) -> Any:
 def reconstruction_loss(logits: Any, target: Any, dice: float = 0.0, edge_weight: float = 0.0) -> Any:
     """BCE on the logits ``(n, 1, S, S)`` (cells on a 0/1 boundary weighted ``1 + edge_weight``),
     plus ``dice`` x the mean per-image soft-Dice loss ``1 - (2 sum(p t) + 1) / (sum p + sum t + 1)``."""
+    import torch
     import torch.nn.functional as F
 
     weight = 1.0 + edge_weight * edge_mask(target) if edge_weight > 0 else None
     loss = F.binary_cross_entropy_with_logits(logits, target, weight=weight)
     if dice > 0:
-        p = torch_sigmoid(logits).flatten(1)
+        p = torch.sigmoid(logits).flatten(1)
         t = target.flatten(1)
         d = 1.0 - (2.0 * (p * t).sum(1) + 1.0) / (p.sum(1) + t.sum(1) + 1.0)
         loss = loss + dice * d.mean()
     return loss
-
-
-def torch_sigmoid(x: Any) -> Any:
-    import torch
-
-    return torch.sigmoid(x)
 
 
 def loss_name(args: TrainArgs) -> str:
@@ -292,7 +287,6 @@ def train(
 ) -> dict[str, Any]:
     """Train per ``args``; returns the metadata dict also written to ``<out>.json``."""
     import torch
-    import torch.nn.functional as F
 
     from .autoencoder import MapAutoencoder, config_from_dict, config_to_dict
 

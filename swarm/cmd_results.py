@@ -66,10 +66,10 @@ NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")
 
 def _nav_job(job: tuple[str, str, int, int]) -> dict:
     """One row of the navigation table on one world: (preset, row, seed, ticks) -> the
-    :func:`policies.train_sac.evaluate_navigation` record (a picklable worker function)."""
+    :func:`policies.sac.evaluation.evaluate_navigation` record (a picklable worker function)."""
     from policies.controllers import SHIELD_TUNING, load_policy, policy_paths, rowwise_actions
     from policies.latent_codec import load_autoencoder
-    from policies.train_sac import evaluate_navigation
+    from policies.sac.evaluation import evaluate_navigation
 
     preset_name, row, seed, ticks = job
     preset = get_preset(preset_name)
@@ -83,7 +83,7 @@ def _nav_job(job: tuple[str, str, int, int]) -> dict:
 
 
 def _nav_args(preset, meta: dict):
-    from policies.train_sac import SacArgs
+    from policies.sac.args import SacArgs
 
     tr = meta.get("args", {})
     return SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
@@ -97,7 +97,7 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
     (row, world) in ``workers`` processes."""
     from agents.planning.shield import ShieldParams
     from policies.controllers import SHIELD_TUNING, load_policy, policy_paths
-    from policies.train_sac import merge_navigation_evals
+    from policies.sac.evaluation import merge_navigation_evals
 
     from .cmd_eval import map_in_workers
 

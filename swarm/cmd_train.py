@@ -57,8 +57,8 @@ def register_autoencoder(train_sub: argparse._SubParsersAction) -> None:
 
 
 def register_sac(sub: argparse._SubParsersAction) -> None:
-    """``swarm train navigation|exploration`` (policies.train_sac; torch loads when run)."""
-    from policies.train_sac import register_sac_commands
+    """``swarm train navigation|exploration`` (policies.sac.cli; torch loads when run)."""
+    from policies.sac.cli import register_sac_commands
 
     for name, p in register_sac_commands(sub).items():
         _PARSERS[name] = p

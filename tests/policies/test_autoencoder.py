@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +10,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from policies.ae_data import AEDataset, DataSpec, GeneratedMaps, Mix, PackedPairPool, RandomWalkPartials, evaluation_sets
+from policies.ae_data import (
+    AEDataset,
+    DataSpec,
+    GeneratedMaps,
+    Mix,
+    PackedPairPool,
+    RandomWalkPartials,
+    evaluation_sets,
+)
 from policies.autoencoder import MapAutoencoder, channel_plan
 from policies.train_autoencoder import TrainArgs, train
 from sim.config import AutoencoderConfig, get_preset

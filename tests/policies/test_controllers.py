@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from policies.controllers import WEIGHTS_DIR, load_learned_controller, load_policy, policy_paths, rowwise_actions
+from policies.controllers import (
+    WEIGHTS_DIR,
+    load_learned_controller,
+    load_policy,
+    policy_paths,
+    rowwise_actions,
+)
+from policies.sac.args import SacArgs
+from policies.sac.factories import encoder_of, make_env, make_model
 from sim.config import get_preset
 
 torch.set_num_threads(1)
@@ -128,17 +136,16 @@ def test_a_waypoint_re_chosen_nearly_in_place_does_not_restart_the_stuck_count()
 def test_learned_planner_blacklists_given_up_waypoints_for_its_proposal(tmp_path):
     """notify_stuck -> the proposal skips cells near that waypoint for that robot, for
     ``blacklist_ticks``; other robots and later ticks are not affected."""
-    from policies import train_sac as T
     from policies.controllers import LearnedPlanner
 
     preset = SMALL.with_overrides(world={"size": 64, "clearing_radius": 12}, autoencoder={"input_size": 64, "blocks": 4})
-    args = T.SacArgs(task="exploration", preset=preset, out=str(tmp_path / "e.zip"), steps=0, n_agents=2,
+    args = SacArgs(task="exploration", preset=preset, out=str(tmp_path / "e.zip"), steps=0, n_agents=2,
                      autoencoder="random", net_arch=[16], map_decoder=True, map_grid=16, expl_max_ticks=100,
                      progress=False, seed=1)
-    enc, _ = T._encoder(args, preset)
-    env = T.make_env(args, preset, enc, seed=4)
+    enc, _ = encoder_of(args, preset)
+    env = make_env(args, preset, enc, seed=4)
     env.reset()
-    model, _, _ = T.make_model(args, env, preset, enc)
+    model, _, _ = make_model(args, env, preset, enc)
     planner = LearnedPlanner(model, env.builder, blacklist_ticks=300, blacklist_radius=12.0)
     view = env.view
     everyone = np.ones(view.n, dtype=bool)
@@ -162,8 +169,8 @@ def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not()
     """``learned-shield`` loads the same policy with a SafetyShield on its navigator (the
     embedded/distributed equivalence test drives it); ``learned`` has none: no hidden filter."""
     from agents.planning.shield import SafetyShield
-    from swarm.scenario import make_controller
     from swarm.nodes.testing import small_scenario
+    from swarm.scenario import make_controller
 
     plain = make_controller(small_scenario(n=1, steps=1, planner="learned"))
     shielded = make_controller(small_scenario(n=1, steps=1, planner="learned-shield"))

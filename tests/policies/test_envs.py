@@ -10,8 +10,15 @@ from agents.codec import LosslessCodec
 from agents.simple import RandomWaypointController
 from agents.team import EmbeddedTeam
 from policies.autoencoder import MapAutoencoder
-from policies.envs import (ExplEnvConfig, ExplorationVecEnv, NavEnvConfig, NavigationVecEnv, SingleRobotEnv,
-                           TeamTicker, scale_action)
+from policies.envs import (
+    ExplEnvConfig,
+    ExplorationVecEnv,
+    NavEnvConfig,
+    NavigationVecEnv,
+    SingleRobotEnv,
+    TeamTicker,
+    scale_action,
+)
 from sim import mapgen
 from sim.config import get_preset
 
@@ -238,7 +245,7 @@ def test_sight_limited_clears_the_obstacles_outside_the_window_only():
     """The local teacher's map: fused obstacles within ``half`` cells (Chebyshev) of the robot's
     cell stay, all others are gone; the original view is untouched."""
     from agents import bitmaps
-    from agents.types import NeighbourSet, PeerMemory, MindView
+    from agents.types import MindView, NeighbourSet, PeerMemory
     from policies.envs import sight_limited
 
     obs = np.zeros((2, 12, 70), dtype=bool)

@@ -7,7 +7,11 @@ import torch
 
 from agents.codec import LosslessCodec
 from agents.team import EmbeddedTeam
-from policies.controllers import LearnedNavigator, LearnedPlanner, load_learned_controller
+from policies.controllers import (
+    LearnedNavigator,
+    LearnedPlanner,
+    load_learned_controller,
+)
 from policies.inference import FIXED_ROWS, LatentCache, batched_actions
 from policies.latent_codec import load_autoencoder
 from sim.config import get_preset

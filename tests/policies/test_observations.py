@@ -7,7 +7,12 @@ import torch
 from agents import bitmaps
 from agents.types import MindView, NeighbourSet, PeerMemory
 from policies.autoencoder import MapAutoencoder
-from policies.observations import ObservationBuilder, expl_layout, nav_bounds, nav_layout
+from policies.observations import (
+    ObservationBuilder,
+    expl_layout,
+    nav_bounds,
+    nav_layout,
+)
 from sim.config import get_preset
 
 torch.set_num_threads(1)

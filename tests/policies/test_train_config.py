@@ -19,7 +19,7 @@ def _namespace(argv):
 
 @pytest.mark.parametrize("task,name", [("navigation", "nav"), ("exploration", "expl")])
 def test_config_reproduces_the_shipped_policy_arguments(task, name):
-    from policies.train_sac import args_from_namespace
+    from policies.sac.cli import args_from_namespace
 
     ns = _namespace(["train", task, "--config", str(CONFIGS / f"{name}_small.toml")])
     args = dataclasses.asdict(args_from_namespace(ns, task))

@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from policies.train_sac import SacArgs, buffer_size_for, evaluate_navigation, net_arch_for, train
+from policies.sac.args import SacArgs, buffer_size_for, net_arch_for
+from policies.sac.evaluation import evaluate_navigation
+from policies.sac.factories import encoder_of, make_env, make_model
+from policies.sac.imitation import collect_demonstrations, warm_up_critic
+from policies.sac.training import train
 from sim.config import get_preset
 
 torch.set_num_threads(1)
@@ -77,6 +81,7 @@ def test_tiny_trained_policy_beats_random(tmp_path):
     worlds; behaviour cloning of the classical navigator with two DAgger rounds plus a few SAC
     updates reaches clearly more targets than uniform random actions."""
     from stable_baselines3 import SAC
+
     from policies.autoencoder import MapAutoencoder
 
     args = _args(tmp_path / "nav.zip", difficulty=(0.0, 0.0), bc_steps=150, bc_rounds=3, bc_epochs=30, bc_noise=0.1,
@@ -131,13 +136,12 @@ def test_learned_controller_runs_in_embedded_team(tmp_path):
     assert ctrl.choices >= 2  # the exploration policy chose a waypoint per robot
     # --nav-shield: the exploration env's frozen learned navigator flies behind the shield
     from agents.planning.shield import SafetyShield
-    from policies import train_sac as T
     from policies.controllers import SHIELD_TUNING
 
     for shield in (False, True):
         args = _args(tmp_path / "x.zip", task="exploration", expl_max_ticks=100, shield=shield,
                      nav_policy=str(tmp_path / "nav_small.zip"))
-        env = T.make_env(args, PRESET, enc, seed=0)
+        env = make_env(args, PRESET, enc, seed=0)
         guard = env.navigator.shield
         assert (guard is None) != shield
         if shield:
@@ -145,16 +149,15 @@ def test_learned_controller_runs_in_embedded_team(tmp_path):
 
 
 def test_critic_warmup_leaves_the_actor_alone(tmp_path):
-    from policies import train_sac as T
 
     args = _args(tmp_path / "nav.zip", bc_steps=30)
-    enc, _ = T._encoder(args, PRESET)
-    env = T.make_env(args, PRESET, enc, seed=0, teacher=True)
-    model, _, _ = T.make_model(args, env, PRESET)
-    T.collect_demonstrations(model, env, 30, 0.1, np.random.default_rng(0), lambda s: None)
+    enc, _ = encoder_of(args, PRESET)
+    env = make_env(args, PRESET, enc, seed=0, teacher=True)
+    model, _, _ = make_model(args, env, PRESET)
+    collect_demonstrations(model, env, 30, 0.1, np.random.default_rng(0), lambda s: None)
     actor0 = {k: v.clone() for k, v in model.actor.state_dict().items()}
     critic0 = {k: v.clone() for k, v in model.critic.state_dict().items()}
-    T.warm_up_critic(model, 5, 16)
+    warm_up_critic(model, 5, 16)
     assert all(torch.equal(actor0[k], v) for k, v in model.actor.state_dict().items())
     assert any(not torch.equal(critic0[k], v) for k, v in model.critic.state_dict().items())
 
@@ -163,14 +166,13 @@ def test_critic_warmup_leaves_the_actor_alone(tmp_path):
 def test_dagger_round_executes_teacher_share_beta(tmp_path, beta):
     """A DAgger round labels every state with the teacher and executes the teacher on a share
     beta of robot-steps (noise 0 here): beta 0 -> the actor's actions, beta 1 -> the labels."""
-    from policies import train_sac as T
 
     args = _args(tmp_path / "nav.zip", bc_steps=12)
-    enc, _ = T._encoder(args, PRESET)
-    env = T.make_env(args, PRESET, enc, seed=0, teacher=True)
-    model, _, _ = T.make_model(args, env, PRESET)
+    enc, _ = encoder_of(args, PRESET)
+    env = make_env(args, PRESET, enc, seed=0, teacher=True)
+    model, _, _ = make_model(args, env, PRESET)
     fixed = np.array([0.25, -0.5], np.float32)
-    x, y, st = T.collect_demonstrations(model, env, 12, 0.0, np.random.default_rng(0), lambda s: None,
+    x, y, st = collect_demonstrations(model, env, 12, 0.0, np.random.default_rng(0), lambda s: None,
                                         actor=lambda o: np.tile(fixed, (len(o), 1)), beta=beta)
     executed = model.replay_buffer.actions[:12].reshape(-1, 2)
     assert x.shape == (24, 2066) and y.shape == (24, 2) and st["beta"] == beta
@@ -216,7 +218,7 @@ def test_final_fit_on_the_aggregate_is_scored_and_kept_only_if_best(tmp_path):
     bc = meta["tricks"]["behaviour_cloning"]
     assert bc["final_epochs"] == 2 and bc["final_eval"]["seeds"] == [11]
     assert len(bc["mse"]) == 2 * 1 + 2  # one epoch per round, then the two final epochs
-    from policies.train_sac import _score
+    from policies.sac.evaluation import score_of as _score
 
     final = _score("navigation", bc["final_eval"])
     assert (bc["kept"] == "final fit") == (final > max(bc["round_scores"]))
@@ -228,11 +230,10 @@ def test_crop_decoder_policy_saves_its_decoder_and_loads_back(tmp_path):
     the loaded policy acts exactly as the trained one did."""
     from stable_baselines3 import SAC
 
-    from policies import train_sac as T
 
     args = _args(tmp_path / "nav.zip", steps=0, bc_steps=6, bc_rounds=1, bc_epochs=1, crop_decoder=True)
     train(args, log=lambda s: None)
-    enc, _ = T._encoder(args, PRESET)
+    enc, _ = encoder_of(args, PRESET)
     loaded = SAC.load(tmp_path / "nav.zip", device="cpu")
     fe = loaded.actor.features_extractor
     for k, v in enc.decoder.state_dict().items():
@@ -250,19 +251,18 @@ def test_map_decoder_exploration_policy_saves_its_decoder_and_acts_the_same_afte
     decoder travels in the policy file, and the robots' planner loads it."""
     from stable_baselines3 import SAC
 
-    from policies import train_sac as T
 
     args = _args(tmp_path / "expl.zip", task="exploration", steps=0, bc_steps=3, bc_rounds=1, bc_epochs=1,
                  expl_max_ticks=100, eval_seeds=(5,), map_decoder=True, map_grid=16)
     meta = train(args, log=lambda s: None)
     assert meta["args"]["map_decoder"] is True and meta["args"]["map_grid"] == 16
-    enc, _ = T._encoder(args, PRESET)
+    enc, _ = encoder_of(args, PRESET)
     loaded = SAC.load(tmp_path / "expl.zip", device="cpu")
     fe = loaded.actor.features_extractor
     assert fe.crop is not None and fe.features_dim == 128 + 4 + 5 * PRESET.mind.max_neighbours + 256 + 2
     for k, v in enc.decoder.state_dict().items():
         assert torch.equal(fe.crop.decoder.state_dict()[k], v), k
-    env = T.make_env(args, PRESET, enc, seed=5)
+    env = make_env(args, PRESET, enc, seed=5)
     env.reset()
     from policies.controllers import LearnedPlanner
 
@@ -271,7 +271,7 @@ def test_map_decoder_exploration_policy_saves_its_decoder_and_acts_the_same_afte
     assert wp.shape == (env.num_envs, 2) and np.all((wp >= 0) & (wp <= PRESET.world.size - 1))
     np.testing.assert_array_equal(wp, planner.choose(env.view, np.ones(env.num_envs, dtype=bool)))
     with pytest.raises(ValueError, match="drop --features flat"):
-        T.make_model(SacArgs(**{**vars(args), "features": "flat"}), env, PRESET, enc)
+        make_model(SacArgs(**{**vars(args), "features": "flat"}), env, PRESET, enc)
 
 
 @pytest.mark.parametrize("flags,words", [
@@ -296,7 +296,7 @@ def test_navigation_evaluations_merged_over_worlds_equal_one_evaluation_of_them_
     same worlds: counts exactly, the means up to rounding (what ``swarm eval results`` relies on
     when it spreads the worlds over processes)."""
     from policies.autoencoder import MapAutoencoder
-    from policies.train_sac import merge_navigation_evals
+    from policies.sac.evaluation import merge_navigation_evals
 
     torch.manual_seed(0)
     enc = MapAutoencoder(PRESET.autoencoder).eval()
@@ -325,7 +325,7 @@ def test_navigation_evaluations_merged_over_worlds_equal_one_evaluation_of_them_
 
 
 def test_exploration_score_ranks_reaching_80_percent_above_any_coverage_short_of_it():
-    from policies.train_sac import _score
+    from policies.sac.evaluation import score_of as _score
 
     def ev(cov, t80):
         return {"coverage": cov, "t80_s": t80}
@@ -342,7 +342,7 @@ def test_drained_navigation_evaluation_follows_every_counted_target_to_its_end()
     set in the first ``ticks`` ticks), but follows the ones the world's end would cut short to
     their outcome: nothing is left unfinished, and a robot that stalls shows up as a timeout."""
     from policies.autoencoder import MapAutoencoder
-    from policies.train_sac import merge_navigation_evals
+    from policies.sac.evaluation import merge_navigation_evals
 
     torch.manual_seed(0)
     enc = MapAutoencoder(PRESET.autoencoder).eval()

@@ -3,7 +3,9 @@
 import numpy as np
 import torch
 
-from policies import train_sac as T
+from policies.sac.args import SacArgs
+from policies.sac.factories import encoder_of, make_env, make_model
+from policies.sac.training import train
 from policies.waypoint_policy import RESIDUAL, ProposalActor, ProposalSACPolicy
 from sim.config import get_preset
 
@@ -13,11 +15,11 @@ PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius"
 
 
 def _model():
-    args = T.SacArgs(task="exploration", preset=PRESET, out="unused.zip", steps=0, n_agents=3, autoencoder="random",
+    args = SacArgs(task="exploration", preset=PRESET, out="unused.zip", steps=0, n_agents=3, autoencoder="random",
                      net_arch=[32, 32], map_decoder=True, map_grid=16, expl_max_ticks=100, progress=False, seed=3)
-    enc, _ = T._encoder(args, PRESET)
-    env = T.make_env(args, PRESET, enc, seed=7)
-    model, _, _ = T.make_model(args, env, PRESET, enc)
+    enc, _ = encoder_of(args, PRESET)
+    env = make_env(args, PRESET, enc, seed=7)
+    model, _, _ = make_model(args, env, PRESET, enc)
     return model, env
 
 
@@ -54,11 +56,11 @@ def test_same_seed_map_decoder_clones_give_identical_waypoints(tmp_path):
     from stable_baselines3 import SAC
 
     def run(sub):
-        args = T.SacArgs(task="exploration", preset=PRESET, out=str(tmp_path / sub / "expl.zip"), steps=0, n_agents=2,
+        args = SacArgs(task="exploration", preset=PRESET, out=str(tmp_path / sub / "expl.zip"), steps=0, n_agents=2,
                          autoencoder="random", net_arch=[32, 32], batch_size=8, map_decoder=True, map_grid=16,
                          bc_steps=3, bc_rounds=2, bc_epochs=2, label_every=10, expl_max_ticks=100, eval_seeds=(5,),
                          progress=False, seed=3)
-        T.train(args, log=lambda s: None)
+        train(args, log=lambda s: None)
         return SAC.load(tmp_path / sub / "expl.zip", device="cpu")
 
     a, b = run("a"), run("b")
