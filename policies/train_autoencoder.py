@@ -111,6 +111,9 @@ class TrainArgs:
     edge_weight: float = 0.0
     """Extra BCE weight on cells within one cell of a 0/1 boundary (0: plain BCE): the
     reconstruction errors sit on obstacle edges."""
+    bn_batches: int = 0
+    """After the last epoch, re-estimate the batch-norm statistics over this many training
+    batches (:func:`recalibrate_batchnorm`; 0: keep the running averages of training)."""
     augment: bool = False
     """Apply a random one of the 8 square symmetries to each batch (maps have no preferred
     orientation), drawn from ``(data_seed, epoch, step)`` so a resumed run draws the same."""
@@ -228,6 +231,31 @@ def loss_name(args: TrainArgs) -> str:
     if args.dice > 0:
         parts.append(f"{args.dice:g} x soft Dice")
     return " + ".join(parts) + (", dihedral augmentation" if args.augment else "")
+
+
+def recalibrate_batchnorm(model: MapAutoencoder, data: AEDataset, batches: int, batch: int) -> None:
+    """Re-estimate every BatchNorm's running mean and variance as the plain average over
+    ``batches`` training batches of the final weights (no gradient step).  The running
+    statistics kept during training are an exponential average over weights that kept moving,
+    on batches that mix full and nearly empty partial maps; at inference they are all the net
+    has.  The batches are the first epoch's item stream, so the result is reproducible."""
+    import torch
+
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    try:
+        with torch.no_grad():
+            for s, xb in enumerate(data.batches(0, batch)):
+                if s >= batches:
+                    break
+                model(torch.from_numpy(xb).contiguous(memory_format=torch.channels_last))
+    finally:
+        for m in norms:
+            m.momentum = 0.1
+        model.eval()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -392,15 +420,26 @@ def train(
     else:
         epoch = args.epochs if args.epochs > start_epoch else start_epoch
 
+    bn_before = None
+    if args.bn_batches > 0 and epoch >= args.epochs:
+        bn_before = metrics or evaluate(model, sets)
+        recalibrate_batchnorm(model, data, args.bn_batches, args.batch)
+        metrics = evaluate(model, sets)
+        full0, full1 = bn_before.get("full", {}), metrics.get("full", {})
+        if full0 and full1:
+            log(f"batch-norm statistics re-estimated over {args.bn_batches} batches: full maps IoU "
+                f"{full0['iou']:.4f} -> {full1['iou']:.4f}, accuracy {full0['pixel_accuracy']:.4f} -> {full1['pixel_accuracy']:.4f}")
     if not metrics:
         metrics = evaluate(model, sets)
     model.eval()
     m16 = evaluate(_fp16_copy(model), sets)
     half = all(abs(m16[k]["pixel_accuracy"] - metrics[k]["pixel_accuracy"]) <= 1e-4 for k in metrics)
-    sha = save_weights(model, out, args.preset if args.config is None else "custom", half)
+    # A config given explicitly that equals the preset's is that preset's autoencoder.
+    label = args.preset if config_to_dict(cfg) == config_to_dict(get_preset(args.preset).autoencoder) else "custom"
+    sha = save_weights(model, out, label, half)
     meta = {
         "format": WEIGHTS_FORMAT,
-        "preset": args.preset if args.config is None else "custom",
+        "preset": label,
         "config": config_to_dict(cfg),
         "channels": model.channels,
         "parameters": model.num_parameters(),
@@ -423,6 +462,8 @@ def train(
         "seed": args.seed,
         "threads": args.threads,
         "loss": loss_name(args),
+        "bn_batches": args.bn_batches,
+        "metrics_before_bn_recalibration": bn_before,
         "dice": args.dice,
         "edge_weight": args.edge_weight,
         "augment": args.augment,
@@ -460,6 +501,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dice", type=float, default=d.dice, help="weight of the soft-Dice term added to BCE (default 0)")
     p.add_argument("--edge-weight", type=float, default=d.edge_weight, help="extra BCE weight on 0/1 boundary cells (default 0)")
     p.add_argument("--augment", action="store_true", help="random square symmetry per batch")
+    p.add_argument("--bn-batches", type=int, default=d.bn_batches,
+                   help="after the last epoch, re-estimate batch-norm statistics over this many batches (default 0: off)")
     p.add_argument("--full-share", type=float, default=d.full_share, help="share of full maps among training images")
     p.add_argument("--partial-pool", default="", help="npz of recorded partial self maps (obstacles/explored, packed) to train on")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads (default 1)")
@@ -489,6 +532,8 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         raise ValueError(f"--out must name a .pt file, got {ns.out!r}")
     if ns.dice < 0 or ns.edge_weight < 0:
         raise ValueError(f"--dice and --edge-weight must be >= 0, got {ns.dice}, {ns.edge_weight}")
+    if ns.bn_batches < 0:
+        raise ValueError(f"--bn-batches must be >= 0, got {ns.bn_batches}")
     if ns.blocks < 0:
         raise ValueError(f"--blocks must be >= 1, got {ns.blocks}")
     config = None
@@ -499,7 +544,7 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         from .autoencoder import channel_plan
 
         channel_plan(config)  # ValueError naming the bad widths
-    return TrainArgs(config=config, dice=ns.dice, edge_weight=ns.edge_weight, augment=ns.augment,
+    return TrainArgs(config=config, dice=ns.dice, edge_weight=ns.edge_weight, augment=ns.augment, bn_batches=ns.bn_batches,
         out=ns.out, preset=ns.preset, epochs=ns.epochs, batch=ns.batch, lr=ns.lr, seed=ns.seed,
         data_seed=ns.data_seed, maps=ns.maps, full_share=ns.full_share, threads=ns.threads, partial_pool=ns.partial_pool,
         resume=ns.resume, checkpoint_dir=ns.checkpoint_dir, cache_dir=ns.cache_dir,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -252,3 +253,34 @@ def test_partial_pool_plugs_into_training_and_evaluation(tmp_path, monkeypatch):
     m = evaluate_weights(tmp_path / "ae.pt", partials=pool)
     assert set(m) == {"full", "partial_obstacles", "partial_explored"}
     assert m["full"]["count"] == 4  # the split recorded in ae.pt.json
+
+
+def test_dice_edge_weight_augment_and_batchnorm_recalibration_are_recorded_and_deterministic(tmp_path):
+    quiet = lambda s: None  # noqa: E731
+    kw = dict(dice=1.0, edge_weight=2.0, augment=True, bn_batches=3)
+    a = train(_tiny_args(tmp_path / "a", **kw), log=quiet)
+    b = train(_tiny_args(tmp_path / "b", **kw), log=quiet)
+    assert a["metrics"] == b["metrics"]          # the augmentation draws are seeded
+    assert a["bn_batches"] == 3 and a["metrics_before_bn_recalibration"] is not None
+    assert "soft Dice" in a["loss"] and "edge cells x3" in a["loss"] and "dihedral" in a["loss"]
+    plain = train(_tiny_args(tmp_path / "c", dice=1.0, edge_weight=2.0, augment=True), log=quiet)
+    assert plain["metrics_before_bn_recalibration"] is None
+    assert plain["metrics_fp32"] == a["metrics_before_bn_recalibration"]  # same weights before the re-estimate
+
+
+def test_reconstruction_loss_terms():
+    from policies.train_autoencoder import dihedral, edge_mask, reconstruction_loss
+
+    t = torch.zeros(1, 1, 4, 4)
+    t[0, 0, :, :2] = 1.0
+    logits = torch.zeros(1, 1, 4, 4)             # p = 0.5 everywhere
+    bce = reconstruction_loss(logits, t)
+    assert bce.item() == pytest.approx(math.log(2.0))
+    # Dice with p = 0.5: 1 - (2 * 4 + 1) / (8 + 8 + 1)
+    assert reconstruction_loss(logits, t, dice=1.0).item() == pytest.approx(math.log(2.0) + 1 - 9 / 17)
+    np.testing.assert_array_equal(edge_mask(t)[0, 0].numpy(), np.tile([0, 1, 1, 0], (4, 1)))
+    # edge cells (half of them) weigh 1 + 2: mean weight 2
+    assert reconstruction_loss(logits, t, edge_weight=2.0).item() == pytest.approx(2 * math.log(2.0))
+    x = torch.arange(16.0).reshape(1, 1, 4, 4)
+    seen = {tuple(dihedral(x, k).flatten().tolist()) for k in range(8)}
+    assert len(seen) == 8                          # the 8 symmetries of the square, all distinct
