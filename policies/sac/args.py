@@ -111,6 +111,15 @@ class SacArgs:
     critic_warmup: int = 0
     """SAC updates of the critics alone (actor frozen) after behaviour cloning, so that the first
     actor updates follow a critic of the cloned policy instead of a random one."""
+    init_from: str | None = None
+    """Start SAC from the policy weights of this SB3 file (e.g. a shipped clone) instead of
+    random ones or a fresh clone (:mod:`policies.sac.finetune`)."""
+    actor_delay: int = 0
+    """SAC gradient updates at the start during which only the critics (and the entropy
+    coefficient) learn; the actor stays as it started."""
+    anchor: float = 0.0
+    """Weight of the pull of the actor's deterministic action toward the starting policy's,
+    on a replay batch, in every actor update (0: off)."""
     target_max_px: float | None = 100.0
     """Navigation targets at most this far (None: anywhere reachable). Ours, for the small budget."""
     target_timeout: int = 600

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from pathlib import Path
 from typing import Callable
 
 from agents.planning.controller import CONTROLLERS
@@ -74,6 +75,12 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
     p.add_argument("--bc-rounds", type=int, default=d.bc_rounds, help="demonstration rounds; > 1 adds DAgger rounds")
     p.add_argument("--bc-beta", type=float, default=d.bc_beta, help="DAgger: teacher share bc_beta**(round-1)")
     p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only SAC updates after cloning")
+    p.add_argument("--init-from", default=None, metavar="PATH.zip",
+                   help="start SAC from this policy's weights (e.g. the shipped clone) instead of cloning again")
+    p.add_argument("--actor-delay", type=int, default=d.actor_delay,
+                   help="first SAC updates that train the critics only (the actor keeps its start)")
+    p.add_argument("--anchor", type=float, default=d.anchor,
+                   help="weight of the pull toward the starting policy's actions in every actor update (0: off)")
     if task == "navigation":
         p.add_argument("--target-max-px", type=float, default=d.target_max_px, help="max target distance (<= 0: anywhere)")
     else:
@@ -108,6 +115,15 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
     a.bc_beta, a.critic_warmup, a.features, a.threads = ns.bc_beta, ns.critic_warmup, ns.features, max(1, ns.threads)
     a.learning_rate, a.ent_coef, a.reward_scale, a.bc_std = ns.learning_rate, ns.ent_coef, ns.reward_scale, ns.bc_std
     a.probe_side, a.bc_final_epochs = ns.probe_side, max(0, ns.bc_final_epochs)
+    a.init_from, a.actor_delay, a.anchor = ns.init_from, int(ns.actor_delay), float(ns.anchor)
+    if a.actor_delay < 0:
+        raise ValueError(f"--actor-delay must be >= 0 updates, got {a.actor_delay}")
+    if not (a.anchor >= 0 and math.isfinite(a.anchor)):
+        raise ValueError(f"--anchor must be a finite number >= 0, got {ns.anchor}")
+    if a.init_from and not Path(a.init_from).is_file():
+        raise ValueError(f"--init-from: no file {a.init_from}")
+    if a.init_from and a.bc_steps:
+        raise ValueError("--init-from starts from a trained policy: drop --bc-steps (or clone from scratch without it)")
     if a.probe_side and (a.probe_side < 3 or a.probe_side % 2 == 0):
         raise ValueError(f"--probe-side must be 0 or an odd number >= 3, got {a.probe_side}")
     if not (a.reward_scale > 0 and math.isfinite(a.reward_scale)):

@@ -38,8 +38,16 @@ import numpy as np
 from .args import SacArgs
 from .evaluation import evaluate_exploration, evaluate_navigation, score_of
 from .factories import encoder_of, make_env, make_model, preset_of, share_frozen_decoder
+from .finetune import install_anchor, load_start
 from .imitation import dagger
 from .outputs import paths_for, plot_curve, versions
+
+
+def _start_actor(path: str) -> dict[str, Any]:
+    """The actor state dict of the SB3 file ``path``."""
+    from stable_baselines3 import SAC
+
+    return SAC.load(path, device="cpu").actor.state_dict()
 
 
 def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -78,9 +86,19 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
     else:
         model, arch, buf = make_model(args, env, preset, encoder)
         state.update(task=args.task, preset=preset.name, net_arch=arch, buffer_size=buf)
+        if args.init_from:
+            state["init_from"] = load_start(model, args.init_from)
+            model.learning_starts = 0  # the buffer fills with the starting policy's own actions
+            log(f"starting from {args.init_from} ({state['init_from']['its_timesteps']} SAC transitions in it)")
         if use_teacher:
             state["bc"] = dagger(model, env, args, preset, encoder, log)
             env.reset()  # the learner starts on fresh worlds after the demonstrations
+        state["sac_start_updates"] = int(model._n_updates)
+    anchor = install_anchor(model, args.anchor, args.actor_delay, args.batch_size)
+    if anchor is not None and args.resume:
+        if args.init_from:  # the anchor is the run's starting point, not the resumed actor
+            anchor.start.load_state_dict(_start_actor(args.init_from))
+        anchor.updates = int(model._n_updates) - int(state.get("sac_start_updates", 0))
     model.set_random_seed(args.seed)
 
     def predict(obs: np.ndarray) -> np.ndarray:
@@ -112,6 +130,10 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
             "timesteps": int(model.num_timesteps), "n_agents": args.n_agents, "seed": args.seed,
             "autoencoder": ae_source,
             "tricks": {"behaviour_cloning": state.get("bc"), "robots_per_world": args.n_agents,
+                       "fine_tune": {"init_from": state.get("init_from"), "actor_delay": args.actor_delay,
+                                     "anchor": args.anchor,
+                                     "actor_updates": max(0, (anchor.updates - anchor.delay) if anchor is not None
+                                                          else int(model._n_updates) - int(state.get("sac_start_updates", 0)))},
                        "batched_encoder": True, "target_max_px": args.target_max_px if args.task == "navigation" else None},
             "navigator": ((args.nav_policy + (" behind the safety shield" if args.shield else "")) if args.nav_policy
                           else "classical PathNavigator") if args.task == "exploration" else None,

@@ -367,3 +367,57 @@ def test_drained_navigation_evaluation_follows_every_counted_target_to_its_end()
     assert d2["arrived"] >= p2["arrived"] and d2["collided"] >= p2["collided"] and d2["timeout"] >= p2["timeout"]
     with pytest.raises(ValueError, match="drain"):
         merge_navigation_evals([p2, d2])
+
+
+def _actor_params(path):
+    from stable_baselines3 import SAC
+
+    return {k: v.clone() for k, v in SAC.load(path, device="cpu").actor.state_dict().items()}
+
+
+def test_fine_tune_starts_from_the_file_and_the_delay_holds_the_actor(tmp_path):
+    clone = tmp_path / "clone" / "nav.zip"
+    train(_args(clone, bc_steps=40, bc_rounds=1, bc_epochs=2, steps=0), log=lambda s: None)
+    start = _actor_params(clone)
+    # a delay longer than the run: critics learn, the actor is the clone's, bit for bit
+    held = train(_args(tmp_path / "held" / "nav.zip", init_from=str(clone), actor_delay=10**6, steps=120), log=lambda s: None)
+    assert held["timesteps"] == 120
+    after = _actor_params(tmp_path / "held" / "nav.ckpt" / "last.zip")
+    assert all(torch.equal(start[k], after[k]) for k in start)
+    ft = held["tricks"]["fine_tune"]
+    assert ft["init_from"]["path"] == str(clone) and ft["actor_updates"] == 0 and ft["actor_delay"] == 10**6
+    assert held["evaluations"][0]["timesteps"] == 0  # the clone itself is the first candidate kept
+    # no delay: the actor moves
+    free = train(_args(tmp_path / "free" / "nav.zip", init_from=str(clone), steps=120), log=lambda s: None)
+    moved = _actor_params(tmp_path / "free" / "nav.ckpt" / "last.zip")
+    assert any(not torch.equal(start[k], moved[k]) for k in start)
+    assert free["tricks"]["fine_tune"]["actor_updates"] > 0
+
+
+def test_anchor_keeps_the_fine_tune_near_its_start(tmp_path):
+    from stable_baselines3 import SAC
+
+    clone = tmp_path / "clone" / "nav.zip"
+    train(_args(clone, bc_steps=40, bc_rounds=1, bc_epochs=2, steps=0), log=lambda s: None)
+    args = _args(clone)
+    enc, _ = encoder_of(args, PRESET)
+    env = make_env(args, PRESET, enc, seed=7)
+    obs = [env.reset()]                       # states of the task, where the anchor acts
+    for _ in range(30):
+        obs.append(env.step(np.random.default_rng(len(obs)).uniform(-1, 1, (env.num_envs, 2)).astype(np.float32))[0])
+    obs = np.concatenate(obs).astype(np.float32)
+    base = SAC.load(clone, device="cpu").predict(obs, deterministic=True)[0]
+    drift = {}
+    for w in (0.0, 50.0):
+        out = tmp_path / f"w{w}" / "nav.zip"
+        train(_args(out, init_from=str(clone), anchor=w, steps=200, learning_rate=3e-3), log=lambda s: None)
+        acts = SAC.load(out.parent / "nav.ckpt" / "last.zip", device="cpu").predict(obs, deterministic=True)[0]
+        drift[w] = float(np.abs(acts - base).mean())
+    assert drift[50.0] < 0.5 * drift[0.0]
+
+
+def test_init_from_another_network_is_a_clear_error(tmp_path):
+    clone = tmp_path / "clone" / "nav.zip"
+    train(_args(clone, steps=40), log=lambda s: None)
+    with pytest.raises(ValueError, match="another network"):
+        train(_args(tmp_path / "x" / "nav.zip", init_from=str(clone), net_arch=[16, 16], steps=40), log=lambda s: None)
