@@ -6,6 +6,8 @@
 - ``swarm eval unfamiliar``: Sec. 7.2 (handcrafted maps), per planner.
 - ``swarm eval autoencoder``: held-out reconstruction metrics of weights files
   (:mod:`swarm.cmd_eval_ae`).
+- ``swarm eval navigation``: navigation policy files side by side on held-out worlds
+  (:mod:`swarm.cmd_eval_nav`).
 - ``swarm eval results``: the learned policy's page (``docs/results.md``), see
   :mod:`swarm.cmd_results`.
 
@@ -85,10 +87,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.set_defaults(func=main_unfamiliar)
 
     from .cmd_eval_ae import register_autoencoder_eval
+    from .cmd_eval_nav import register_navigation_eval
     from .cmd_results import register_results
 
     register_results(esub, common)
     register_autoencoder_eval(esub)
+    register_navigation_eval(esub)
 
 
 def run_episode(sc_dict: dict) -> dict:

@@ -64,25 +64,27 @@ def planner_subset(text: str) -> list[str]:
 NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")
 
 
-def _nav_job(job: tuple[str, str, int, int]) -> dict:
-    """One row of the navigation table on one world: (preset, row, seed, ticks) -> the
-    :func:`policies.sac.evaluation.evaluate_navigation` record (a picklable worker function)."""
+def nav_job(job: tuple) -> dict:
+    """One row of the navigation table on one world: (preset, row, seed, ticks[, weights]) ->
+    the :func:`policies.sac.evaluation.evaluate_navigation` record (a picklable worker
+    function); ``weights`` defaults to the preset's shipped navigation policy."""
     from policies.controllers import SHIELD_TUNING, load_policy, policy_paths, rowwise_actions
     from policies.latent_codec import load_autoencoder
     from policies.sac.evaluation import evaluate_navigation
 
-    preset_name, row, seed, ticks = job
+    preset_name, row, seed, ticks = job[:4]
     preset = get_preset(preset_name)
-    path, _ = policy_paths(preset_name, "navigation")
+    path = job[4] if len(job) > 4 and job[4] else policy_paths(preset_name, "navigation")[0]
     model, meta = load_policy(path, "navigation", preset)
-    args = _nav_args(preset, meta)
+    args = nav_args(preset, meta)
     if row == "learned + shield":
         args = replace(args, shield=True, **{f"shield_{k}": v for k, v in SHIELD_TUNING.items()})
     predict = None if row.startswith("teacher") else (lambda o: rowwise_actions(model, o))
     return evaluate_navigation(predict, args, preset, load_autoencoder(preset_name), [seed], ticks, drain=True)
 
 
-def _nav_args(preset, meta: dict):
+def nav_args(preset, meta: dict):
+    """The evaluation arguments of a navigation policy: its training world settings (metadata ``args``)."""
     from policies.sac.args import SacArgs
 
     tr = meta.get("args", {})
@@ -104,11 +106,11 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
     preset = get_preset(preset_name)
     path, _ = policy_paths(preset_name, "navigation")
     _, meta = load_policy(path, "navigation", preset)
-    args = _nav_args(preset, meta)
+    args = nav_args(preset, meta)
     jobs = [(preset_name, row, int(s), int(ticks)) for row in NAV_ROWS for s in seeds]
     done = []
     with tqdm(total=len(jobs), desc="navigation worlds", unit="world") as bar:
-        for ev in map_in_workers(_nav_job, jobs, workers):
+        for ev in map_in_workers(nav_job, jobs, workers):
             done.append(ev)
             bar.update(1)
     rows = {row: merge_navigation_evals([ev for (_, r, _, _), ev in zip(jobs, done) if r == row]) for row in NAV_ROWS}
