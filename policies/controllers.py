@@ -28,7 +28,7 @@ from .envs import scale_action
 from .inference import batched_actions
 from .observations import ObservationBuilder
 
-__all__ = ["rowwise_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
+__all__ = ["deterministic_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
            "WEIGHTS_DIR", "SHIELD_TUNING"]
 
 SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100, "stall_ticks": 30}
@@ -86,7 +86,7 @@ def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2
     return model, meta
 
 
-def rowwise_actions(model, obs: np.ndarray) -> np.ndarray:
+def deterministic_actions(model, obs: np.ndarray) -> np.ndarray:
     """Deterministic actions (n, 2) in [-1, 1] of an SB3 SAC ``model``, batch-invariant: a
     robot's action is the same alone (a robot process) or in a batch (the embedded runtime),
     bit for bit (:func:`policies.inference.batched_actions`)."""

@@ -19,8 +19,9 @@ to help the encoder"): the square window of half-side ``round(0.6 Rs)`` cells (1
 both presets -> 37 x 37) around the robot's cell, cells outside the map counted as obstacles
 (the world forbids them too); obstacles dilated by a disk of ``dilate_px`` (ours: the
 collision radius, 3 px, so the image shows where the robot may not stand); then resized to
-the encoder's input side with nearest-neighbour (block) upsampling.  One encoder call per
-tick for all robots (:meth:`ObservationBuilder.navigation`).
+the encoder's input side with nearest-neighbour (block) upsampling.  At most one encoder call per
+tick for all robots, on the crops not seen before (:meth:`ObservationBuilder.crop_latents`, an
+exact cache: :mod:`policies.inference`).
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ from policies.controllers import (
     load_learned_controller,
     load_policy,
     policy_paths,
-    rowwise_actions,
+    deterministic_actions,
 )
 from policies.sac.args import SacArgs
 from policies.sac.factories import encoder_of, make_env, make_model
@@ -32,8 +32,8 @@ def test_actions_do_not_depend_on_the_batch(nav_model):
     (embedded: all robots at once); SB3's batched predict is not (last-bit BLAS differences)."""
     model, _ = nav_model
     obs = np.random.default_rng(0).uniform(-1, 1, (7, 2066)).astype(np.float32)
-    batch = rowwise_actions(model, obs)
-    alone = np.concatenate([rowwise_actions(model, obs[i:i + 1]) for i in range(7)])
+    batch = deterministic_actions(model, obs)
+    alone = np.concatenate([deterministic_actions(model, obs[i:i + 1]) for i in range(7)])
     np.testing.assert_array_equal(batch, alone)
     np.testing.assert_allclose(batch, model.predict(obs, deterministic=True)[0], atol=1e-5)
     assert batch.dtype == np.float32 and (np.abs(batch) <= 1).all()
@@ -70,9 +70,9 @@ def test_actions_and_latents_do_not_depend_on_torch_threads(nav_model):
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        a1, z1 = rowwise_actions(model, obs), enc.encode(maps)
+        a1, z1 = deterministic_actions(model, obs), enc.encode(maps)
         torch.set_num_threads(2)
-        a2, z2 = rowwise_actions(model, obs), enc.encode(maps)
+        a2, z2 = deterministic_actions(model, obs), enc.encode(maps)
         assert torch.get_num_threads() == 2  # restored after the one-thread rows
     finally:
         torch.set_num_threads(before)
