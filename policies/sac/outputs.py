@@ -24,28 +24,50 @@ def paths_for(out: str | Path) -> dict[str, Path]:
             "ckpt": ck, "last": ck / "last.zip", "state": ck / "state.json", "buffer": ck / "buffer.pkl"}
 
 
-def plot_curve(path: Path, history: list[dict], train_log: list[dict], task: str) -> None:
+def plot_curve(path: Path, history: list[dict], train_log: list[dict], task: str,
+               actor_from: int | None = None, kept: int | None = None) -> None:
+    """The learning curve against transitions: held-out rates (navigation: arrived and
+    collided shares; exploration: final coverage and the share of worlds at 80 %), the
+    held-out mean return (exploration: also T80), and the training outcomes.  ``actor_from``:
+    the transition at which SAC began to move the actor (a dashed line); ``kept``: the
+    evaluation whose weights were kept (a ring)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.6))
     if history:
         x = [h["timesteps"] for h in history]
+        ev = [h["eval"] for h in history]
         if task == "navigation":
-            ax[0].plot(x, [h["eval"]["success_rate"] for h in history], "o-", label="arrived (held-out)")
-            ax[0].plot(x, [h["eval"]["collision_rate"] for h in history], "s-", label="collided (held-out)")
+            ax[0].plot(x, [e["success_rate"] for e in ev], "o-", label="arrived")
+            ax[0].plot(x, [e["collision_rate"] for e in ev], "s-", label="collided")
         else:
-            ax[0].plot(x, [np.mean(h["eval"]["coverage"]) for h in history], "o-", label="final coverage (held-out)")
+            ax[0].plot(x, [np.mean(e["coverage"]) for e in ev], "o-", label="final coverage")
+            ax[0].plot(x, [e.get("success_rate", 0.0) for e in ev], "s-", label="worlds at 80 %")
+            t80 = [np.mean([t for t in e["t80_s"] if t is not None]) if any(t is not None for t in e["t80_s"]) else np.nan
+                   for e in ev]
+            ax1 = ax[1].twinx()
+            ax1.plot(x, t80, "^--", color="tab:green", label="T80 (s, worlds that reached it)")
+            ax1.set_ylabel("T80 (s)")
+            ax1.legend(loc="lower right")
+        ax[1].plot(x, [e.get("mean_return", np.nan) for e in ev], "o-", color="tab:purple")
+        if kept is not None and kept in x:
+            i = x.index(kept)
+            ax[0].plot([kept], [ev[i]["success_rate"] if task == "navigation" else np.mean(ev[i]["coverage"])], "o",
+                       ms=14, mfc="none", color="k", label="kept")
         ax[0].set_ylim(-0.02, 1.02)
         ax[0].legend()
-    ax[0].set_xlabel("transitions")
-    ax[0].set_title(f"{task}: evaluation")
+    for a in ax:
+        if actor_from is not None:
+            a.axvline(actor_from, ls="--", color="grey", lw=1)
+        a.set_xlabel("transitions")
+    ax[0].set_title(f"{task}: held-out evaluation")
+    ax[1].set_title("held-out mean return")
     if train_log:
-        ax[1].plot([t["timesteps"] for t in train_log], [t["value"] for t in train_log], ".-")
-    ax[1].set_xlabel("transitions")
-    ax[1].set_title("training: arrived fraction (last 100)" if task == "navigation" else "training: mean macro reward")
+        ax[2].plot([t["timesteps"] for t in train_log], [t["value"] for t in train_log], ".-")
+    ax[2].set_title("training: arrived fraction (last 100)" if task == "navigation" else "training: mean macro reward")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)

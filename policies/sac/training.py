@@ -94,6 +94,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
             state["bc"] = dagger(model, env, args, preset, encoder, log)
             env.reset()  # the learner starts on fresh worlds after the demonstrations
         state["sac_start_updates"] = int(model._n_updates)
+        state["sac_start_timesteps"] = int(model.num_timesteps)
     anchor = install_anchor(model, args.anchor, args.actor_delay, args.batch_size)
     if anchor is not None and args.resume:
         if args.init_from:  # the anchor is the run's starting point, not the resumed actor
@@ -121,7 +122,11 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         p["state"].write_text(json.dumps(state, indent=1, default=float))
         if not p["weights"].exists() or state.get("best") is None:
             model.save(p["weights"])
-        plot_curve(p["curve"], state["history"], state["train_log"], args.task)
+        actor_from = None
+        if anchor is not None and anchor.delay > 0:  # the first actor update, in transitions
+            actor_from = int(state.get("sac_start_timesteps", 0)) + anchor.delay * int(args.n_agents) // max(1, args.gradient_steps)
+        plot_curve(p["curve"], state["history"], state["train_log"], args.task, actor_from=actor_from,
+                   kept=(state.get("best") or {}).get("timesteps"))
         meta = {
             "format": "swarm-sac/1", "task": args.task, "preset": preset.name,
             "obs_dim": int(env.observation_space.shape[0]), "action_dim": 2,
