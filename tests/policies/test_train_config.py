@@ -45,6 +45,22 @@ def test_config_reproduces_the_shipped_autoencoder_arguments():
     assert args.config is None  # the preset's own architecture
 
 
+def test_config_reproduces_the_five_block_autoencoder_arguments():
+    from policies.train_autoencoder import args_from_namespace
+
+    ns = _namespace(["train", "autoencoder", "--config", str(CONFIGS / "ae_small_b5.toml")])
+    args = args_from_namespace(ns)
+    meta = json.loads((WEIGHTS_DIR / "ae_small_b5.pt.json").read_text())
+    assert args.config is not None and dataclasses.asdict(args.config) == meta["config"]
+    got = {"epochs": args.epochs, "dice": args.dice, "edge_weight": args.edge_weight, "augment": args.augment,
+           "bn_batches": args.bn_batches, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+           "data_seed": args.data_seed, "maps": args.maps}
+    want = {"epochs": meta["epochs"], "dice": meta["dice"], "edge_weight": meta["edge_weight"], "augment": meta["augment"],
+            "bn_batches": meta["bn_batches"], "batch": meta["batch"], "lr": meta["lr"], "seed": meta["seed"],
+            "data_seed": meta["data"]["seed"], "maps": meta["data"]["count"]}
+    assert got == want
+
+
 def test_typed_flags_override_the_config(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text('preset = "small"\nout = "runs/x.pt"\nepochs = 7\naugment = true\n')
