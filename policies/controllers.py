@@ -28,7 +28,7 @@ from .envs import scale_action
 from .inference import batched_actions
 from .observations import ObservationBuilder
 
-__all__ = ["deterministic_actions", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
+__all__ = ["deterministic_actions", "policy_encoder", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
            "WEIGHTS_DIR", "SHIELD_TUNING"]
 
 SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100, "stall_ticks": 30}
@@ -51,6 +51,32 @@ def policy_paths(preset: str, task: str, weights_dir: Path | None = None) -> tup
 
 def _train_hint(task: str, preset: str, path: Path) -> str:
     return f"train it with: swarm train {task} --preset {preset} --out {path}"
+
+
+def policy_encoder(meta: dict, preset: Preset):
+    """The map autoencoder a policy was trained on, named by its metadata's ``autoencoder``
+    (a path, relative to the working directory or to the repository; missing: the preset's
+    shipped one).  Observations must be encoded by the very weights the policy learned from:
+    its crop probe and frozen decoder were fitted to them.  ValueError when the file is gone,
+    was a random development encoder, or no longer has the recorded ``autoencoder_sha256``."""
+    import hashlib
+
+    from .latent_codec import load_autoencoder, weights_path
+
+    src = str(meta.get("autoencoder") or weights_path(preset.name))
+    if src.startswith("random"):
+        raise ValueError("this policy was trained on a random (untrained) encoder, for development only")
+    path = Path(src)
+    if not path.is_absolute() and not path.exists():
+        path = WEIGHTS_DIR.parent.parent / src
+    if not path.exists():
+        raise ValueError(f"the autoencoder this policy was trained on, {src}, is missing")
+    want = meta.get("autoencoder_sha256")
+    if want and hashlib.sha256(path.read_bytes()).hexdigest() != want:
+        raise ValueError(f"{src} is not the autoencoder this policy was trained on (sha256 differs)")
+    if path.resolve() == Path(weights_path(preset.name)).resolve():
+        return load_autoencoder(preset.name)  # also checks it fits the preset
+    return load_autoencoder(path)
 
 
 def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2048):
@@ -274,8 +300,8 @@ class LearnedPlanner:
 def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None = None, encoder=None,
                             shield: bool = False, waypoints: str = "learned"):
     """The learned hierarchical controller of ``preset``: exploration SAC picks a waypoint every
-    macro step, navigation SAC flies to it.  ``encoder``: the map autoencoder (default: the
-    preset's shipped one, :func:`policies.latent_codec.load_autoencoder`).  ``shield``: the
+    macro step, navigation SAC flies to it.  ``encoder``: the map autoencoder of both (default:
+    each policy's own, :func:`policy_encoder`).  ``shield``: the
     navigation policy's accelerations pass :class:`agents.planning.shield.SafetyShield`.
     ``waypoints="frontier"``: the classical nearest-frontier planner picks the waypoints instead
     (the navigation policy in the whole exploration loop, without the exploration policy).
@@ -295,12 +321,27 @@ def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None
     for task, path in needed:
         if not path.exists():
             raise FileNotFoundError(f"no learned {task} policy for preset {p.name!r} at {path}; {_train_hint(task, p.name, path)}")
-    enc = encoder if encoder is not None else load_autoencoder(p.name)
-    nav = LearnedNavigator.from_file(nav_path, p, enc, shield=shield)
+    if encoder is not None:
+        nav_enc = expl_enc = encoder
+    else:  # each policy reads the latents of the encoder it was trained on (one load per file)
+        metas = {task: json.loads(path.with_suffix(".json").read_text()) for task, path in needed
+                 if path.with_suffix(".json").exists()}
+        loaded: dict[str, object] = {}
+
+        def enc_of(task: str):
+            meta = metas.get(task, {})
+            key = str(meta.get("autoencoder", ""))
+            if key not in loaded:
+                loaded[key] = policy_encoder(meta, p) if meta else load_autoencoder(p.name)
+            return loaded[key]
+
+        nav_enc = enc_of("navigation")
+        expl_enc = enc_of("exploration") if waypoints == "learned" else nav_enc
+    nav = LearnedNavigator.from_file(nav_path, p, nav_enc, shield=shield)
     if waypoints == "frontier":
         from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
 
         planner = NearestFrontierPlanner(FrontierParams.from_world(p.world))
     else:
-        planner = LearnedPlanner.from_file(expl_path, p, enc)
+        planner = LearnedPlanner.from_file(expl_path, p, expl_enc)
     return HierarchicalController(planner, nav, macro_step=p.episode.macro_step, arrival_radius=15.0)

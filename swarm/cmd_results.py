@@ -68,8 +68,7 @@ def nav_job(job: tuple) -> dict:
     """One row of the navigation table on one world: (preset, row, seed, ticks[, weights]) ->
     the :func:`policies.sac.evaluation.evaluate_navigation` record (a picklable worker
     function); ``weights`` defaults to the preset's shipped navigation policy."""
-    from policies.controllers import SHIELD_TUNING, load_policy, policy_paths, deterministic_actions
-    from policies.latent_codec import load_autoencoder
+    from policies.controllers import SHIELD_TUNING, deterministic_actions, load_policy, policy_encoder, policy_paths
     from policies.sac.evaluation import evaluate_navigation
 
     preset_name, row, seed, ticks = job[:4]
@@ -80,7 +79,7 @@ def nav_job(job: tuple) -> dict:
     if row == "learned + shield":
         args = replace(args, shield=True, **{f"shield_{k}": v for k, v in SHIELD_TUNING.items()})
     predict = None if row.startswith("teacher") else (lambda o: deterministic_actions(model, o))
-    return evaluate_navigation(predict, args, preset, load_autoencoder(preset_name), [seed], ticks, drain=True)
+    return evaluate_navigation(predict, args, preset, policy_encoder(meta, preset), [seed], ticks, drain=True)
 
 
 def nav_args(preset, meta: dict):

@@ -43,6 +43,15 @@ from .imitation import dagger
 from .outputs import paths_for, plot_curve, versions
 
 
+def _sha256_of(source: str) -> str | None:
+    """sha256 of the autoencoder file a run reads (None for a random encoder)."""
+    import hashlib
+    from pathlib import Path
+
+    path = Path(source)
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
 def _start_actor(path: str) -> dict[str, Any]:
     """The actor state dict of the SB3 file ``path``."""
     from stable_baselines3 import SAC
@@ -60,6 +69,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
     t_start = time.time()
     preset = preset_of(args)
     encoder, ae_source = encoder_of(args, preset)
+    ae_sha = _sha256_of(ae_source)
     p = paths_for(args.out)
     p["ckpt"].mkdir(parents=True, exist_ok=True)
     use_teacher = args.bc_steps > 0
@@ -133,7 +143,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
             "latent_dim": int(encoder.latent_dim), "max_neighbours": int(preset.mind.max_neighbours),
             "net_arch": arch, "activation": "LeakyReLU", "buffer_size": int(buf),
             "timesteps": int(model.num_timesteps), "n_agents": args.n_agents, "seed": args.seed,
-            "autoencoder": ae_source,
+            "autoencoder": ae_source, "autoencoder_sha256": ae_sha,
             "tricks": {"behaviour_cloning": state.get("bc"), "robots_per_world": args.n_agents,
                        "fine_tune": {"init_from": state.get("init_from"), "actor_delay": args.actor_delay,
                                      "anchor": args.anchor,

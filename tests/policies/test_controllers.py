@@ -294,3 +294,24 @@ def test_a_route_guided_navigator_observes_and_pulls_toward_the_point_ahead(tmp_
     shutil.copy(path, tmp_path / "nav.zip")
     (tmp_path / "nav.json").write_text(json.dumps(meta))
     assert LearnedNavigator.from_file(tmp_path / "nav.zip", SMALL, enc).guide_ahead == 32.0
+
+
+def test_each_policy_reads_the_encoder_it_was_trained_on(tmp_path):
+    import hashlib
+
+    from policies.controllers import policy_encoder
+    from policies.latent_codec import load_autoencoder
+
+    shipped = json.loads(policy_paths("small", "navigation")[1].read_text())
+    enc = policy_encoder(shipped, SMALL)
+    maps = (np.random.default_rng(6).random((2, 256, 256)) > 0.8).astype(np.float32)
+    np.testing.assert_array_equal(enc.encode(maps), load_autoencoder("small").encode(maps))
+    other = WEIGHTS_DIR / "ae_small_b5.pt"
+    meta = {"autoencoder": str(other), "autoencoder_sha256": hashlib.sha256(other.read_bytes()).hexdigest()}
+    assert policy_encoder(meta, SMALL).cfg.blocks == 5
+    with pytest.raises(ValueError, match="sha256 differs"):
+        policy_encoder({**meta, "autoencoder_sha256": "0" * 64}, SMALL)
+    with pytest.raises(ValueError, match="missing"):
+        policy_encoder({"autoencoder": str(tmp_path / "gone.pt")}, SMALL)
+    with pytest.raises(ValueError, match="random"):
+        policy_encoder({"autoencoder": "random (untrained) - development only"}, SMALL)
