@@ -1,4 +1,4 @@
-"""Fuzz harness over every decoder that takes bytes from the network (issue 6, part 2).
+"""Fuzz harness over every decoder that takes bytes from the network.
 
     python bench/fuzz.py                       # 30 s over all decoders
     python bench/fuzz.py --seconds 120 --json runs/fuzz.json

@@ -15,7 +15,7 @@ SB3's own.
 Why not the plain MLP head on the same features: cloned with mean-squared error, a head that
 must *copy* a waypoint is pulled toward the average of the teacher's labels wherever two
 frontiers compete, and an average of two frontiers lies in explored space, often at the robot
-itself (the shipped MLP clone of session 3 ended each run choosing waypoints ~5 px from its
+itself (an earlier MLP clone ended each run choosing waypoints ~5 px from its
 robot and stopped at 78.5 % coverage).  The arg max of a classification does not average.
 """
 

@@ -1,4 +1,4 @@
-"""Zenoh authentication and access control for the distributed runtime (issue 6, part 3).
+"""Zenoh authentication and access control for the distributed runtime.
 
 What this module builds
     * **Credentials** (zenoh ``transport/auth/usrpwd``): robot ``k`` is user ``robot-k`` with a

@@ -1,4 +1,4 @@
-"""Robot checkpoints of the agent node (issue 6): what a restarted ``swarm agent --resume``
+"""Robot checkpoints of the agent node: what a restarted ``swarm agent --resume``
 continues from, written atomically every ``--checkpoint-every`` ticks.  Format and rules in
 :mod:`swarm.nodes.agent_node`'s docstring ("Checkpoints and restart")."""
 

@@ -22,7 +22,7 @@ final maps, :meth:`Minds.state_dict`, plus targets per tick and frame snapshots)
 ``nodes/agent-K.rec``; :func:`replay` re-runs the mind offline from it and checks it gives the
 same outputs (:func:`verify_recording`).
 
-Checkpoints and restart (issue 6): every ``--checkpoint-every T`` ticks (default 10 = 1 s;
+Checkpoints and restart: every ``--checkpoint-every T`` ticks (default 10 = 1 s;
 0: none), after the tick's outputs are out, the node writes ``nodes/agent-K.ckpt`` atomically
 (:func:`write_checkpoint`: ``np.savez`` bytes, ``os.replace``): the mind
 (:meth:`Minds.state_dict`), the tick, counters and per-tick history, tagged with

@@ -1,4 +1,4 @@
-"""Bad input on every decoder that takes bytes from the network (issue 6, part 2), property-based.
+"""Bad input on every decoder that takes bytes from the network, property-based.
 
 The targets, mutators and the oracle live in ``bench/fuzz.py`` (the standalone harness runs the
 same ones for a time budget); here hypothesis drives them: random bytes, truncations of valid

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing at the process boundary (issue 6, part 3).
+"""MAVLink 2 signing at the process boundary.
 
 Keys come from ``swarm keys``.  Robot processes (each its own OS process, holding only its own
 key file) publish setpoints over zenoh on ``robot/0/mavlink/up``; the test plays the sim: one

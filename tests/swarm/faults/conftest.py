@@ -1,4 +1,4 @@
-"""Fixtures of the fault-injection suite over the distributed runtime (issue 6, part 1).
+"""Fixtures of the fault-injection suite over the distributed runtime.
 
 Run it alone with ``pytest -m faults tests/swarm/faults`` (the ``faults`` marker is in
 pyproject's markers list; registered here too when missing).  Every run ends with

@@ -1,4 +1,4 @@
-"""The fault-injection suite (issue 6, part 1): loss, noise, latency from tick 0; link flaps and
+"""The fault-injection suite: loss, noise, latency from tick 0; link flaps and
 partitions that heal while the run goes on.  Each run ends with every surviving process alive
 until the end and exiting cleanly, a status per robot, and the final map accuracy recorded
 (``runs/faults-report.jsonl``).  ``pytest -m faults tests/swarm/faults``.

@@ -1,4 +1,4 @@
-"""SIGKILL of an agent with restart (issue 6): the robot's periodic checkpoint, its restore, and
+"""SIGKILL of an agent with restart: the robot's periodic checkpoint, its restore, and
 the supervisor's ``--restart-agents`` policy.
 
 Unit: a checkpoint round trip gives identical maps; one of another robot or run, or a truncated

@@ -1,4 +1,4 @@
-"""Restarts of the services (issue 6): SIGKILL and restart of the radio, SIGKILL of the sim with a
+"""Restarts of the services: SIGKILL and restart of the radio, SIGKILL of the sim with a
 restart from its checkpoint (``swarm sim --resume``) and without one (the agents stop with
 ``sim_lost`` after their grace).  Every run ends with every surviving process exited cleanly, a
 status per robot and the final map accuracy recorded (``runs/faults-report.jsonl``).
