@@ -136,6 +136,8 @@ class LatentCache:
     def encode(self, images: np.ndarray, encode_fn: Any) -> np.ndarray:
         images = np.asarray(images, dtype=bool)
         n = len(images)
+        if n == 0:
+            return np.asarray(encode_fn(images), dtype=np.float32)
         packed = np.packbits(images.reshape(n, -1), axis=1)
         keys = [row.tobytes() for row in packed]
         found: list[np.ndarray | None] = [self._store.get(k) for k in keys]
@@ -157,6 +159,4 @@ class LatentCache:
                     self._store[k] = z
             while len(self._store) > self.capacity:
                 self._store.popitem(last=False)
-        if n == 0:
-            return np.asarray(encode_fn(images), dtype=np.float32)
         return np.stack(found).astype(np.float32, copy=False)  # type: ignore[arg-type]

@@ -7,9 +7,9 @@ Three pieces, each optional and recorded in the weights' metadata:
   is skipped: the buffer fills with the clone's own (stochastic) actions, the states the
   fine-tune has to improve on.
 - **Actor delay** (``--actor-delay K``): the first K gradient updates leave the actor as it
-  is, so the critics learn the clone's values before they steer it.  A clone's critics are
-  untrained (cloning fits the actor only); without the delay the first actor updates follow
-  a random critic and undo the imitation within a few thousand steps.
+  is, so the critics learn the clone's values before they steer it: a clone's critics are
+  untrained (cloning fits the actor only), and an actor update follows whatever the critic
+  says.
 - **Anchor** (``--anchor W``): every actor update also pulls the deterministic action
   toward the starting policy's on a separate replay batch, ``W * mean ||mu(s) - mu_0(s)||^2``
   (a KL anchor for a fixed-variance Gaussian, up to scale).  It bounds how far SAC's noisy
@@ -62,7 +62,8 @@ class AnchoredOptimizer:
     """Stands in for the actor's optimizer: skips the first ``delay`` steps (the actor stays
     put while the critics learn), then adds the anchor's gradient before each real step.
 
-    ``actor``: the SB3 actor being trained; ``start``: a frozen copy of it at the start;
+    ``actor``: the SB3 actor being trained; ``start``: a frozen copy of it at the start (None
+    when ``weight`` is 0);
     ``buffer``: the replay buffer the anchor states come from; ``weight``, ``batch``: the
     anchor's weight and batch size.  ``updates`` counts calls to :meth:`step`."""
 

@@ -58,19 +58,6 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
     return np.concatenate(xs), np.concatenate(ys), {"arrived": arrived, "collided": collided, "beta": beta}
 
 
-class _FrozenOptimizer:
-    """Stands in for the actor's optimizer during critic warm-up: its step does nothing."""
-
-    def __init__(self, real) -> None:
-        self.param_groups = [dict(g) for g in real.param_groups]
-
-    def zero_grad(self, *a, **k) -> None:
-        pass
-
-    def step(self, *a, **k) -> None:
-        pass
-
-
 def warm_up_critic(model, updates: int, batch: int) -> None:
     """``updates`` SAC updates with the actor's parameters left unchanged (critics and the
     entropy coefficient learn); needs a filled replay buffer."""
@@ -80,9 +67,12 @@ def warm_up_critic(model, updates: int, batch: int) -> None:
         return
     if getattr(model, "_logger", None) is None:
         model.set_logger(configure(None, []))
+    from .finetune import AnchoredOptimizer
+
     real = model.actor.optimizer
     before = {k: v.clone() for k, v in model.actor.state_dict().items()}
-    model.actor.optimizer = _FrozenOptimizer(real)
+    # every one of these steps falls in the wrapper's delay: the actor never moves
+    model.actor.optimizer = AnchoredOptimizer(real, model.actor, None, model.replay_buffer, 0.0, batch, delay=int(updates))
     try:
         model.train(gradient_steps=int(updates), batch_size=int(batch))
     finally:
