@@ -189,11 +189,19 @@ class EmbeddedTeam:
                 inbox[receiver].append(replace(d.payloads[2], obstacles=d.payloads[0], explored=d.payloads[1]))
         return inbox
 
-    def _snapshot(self, explored: np.ndarray) -> None:
+    def frame(self, watch: int | None = None, explored: np.ndarray | None = None) -> Frame:
+        """What the team knows now: ``explored`` (H, W) bool (default: the union of the robots'
+        self exploration maps, the collective coverage), positions, targets, and robot
+        ``watch``'s four maps (default: the team's ``watch``)."""
         w = self.grid.shape[1]
-        i = int(np.clip(self.watch, 0, self.n_agents - 1))
+        if explored is None:
+            explored = bitmaps.unpack(np.bitwise_or.reduce(self.minds.self_exp, axis=0), w)
+        i = int(np.clip(self.watch if watch is None else watch, 0, self.n_agents - 1))
         maps = tuple(bitmaps.unpack(getattr(self.minds, name)[i], w) for name in ("fused_obs", "fused_exp", "self_obs", "self_exp"))
-        self.frames.append(Frame(self.tick, explored, self.state.pos.copy(), self.targets.copy(), maps))
+        return Frame(self.tick, explored, self.state.pos.copy(), self.targets.copy(), maps)
+
+    def _snapshot(self, explored: np.ndarray) -> None:
+        self.frames.append(self.frame(explored=explored))
 
     def done(self) -> bool:
         ep = self.preset.episode

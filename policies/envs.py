@@ -44,13 +44,13 @@ Action in [-1, 1]^2 -> waypoint ``(a + 1) / 2 * (W - 1, H - 1)`` px (normalised 
 coordinates).  The episode ends for all robots at ``stop_coverage`` (terminated) or
 ``max_ticks`` (truncated).
 
-:class:`SingleRobotEnv` wraps either with N = 1 as a plain ``gymnasium.Env`` for the checkers.
+:mod:`policies.gym_envs` shows either as a Gymnasium env (N = 1) or a PettingZoo ``ParallelEnv``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -71,7 +71,7 @@ from . import rewards
 from .observations import ObservationBuilder, expl_bounds, nav_bounds
 
 __all__ = ["TeamTicker", "NavEnvConfig", "ExplEnvConfig", "NavigationVecEnv", "ExplorationVecEnv",
-           "SingleRobotEnv", "ScaledReward", "scale_action", "world_streams"]
+           "ScaledReward", "scale_action", "world_streams"]
 
 
 def scale_action(action: np.ndarray, amax: float) -> np.ndarray:
@@ -254,14 +254,27 @@ class _TeamVecEnv(VecEnv):
     def close(self) -> None:
         self.team = None
 
+    # The N sub-environments are the robots of one world: one shared object.  Reading an
+    # attribute gives each robot the shared value; writing one or calling a method acts on
+    # the world once, so it must address every robot, never a subset.
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         return [getattr(self, attr_name) for _ in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        self._whole_team(indices, f"set_attr({attr_name!r})")
         setattr(self, attr_name, value)
 
     def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
-        return [getattr(self, method_name)(*args, **kwargs) for _ in self._get_indices(indices)]
+        idx = self._whole_team(indices, f"env_method({method_name!r})")
+        result = getattr(self, method_name)(*args, **kwargs)
+        return [result for _ in idx]
+
+    def _whole_team(self, indices, what: str) -> Sequence[int]:
+        idx = self._get_indices(indices)
+        if sorted(int(i) for i in idx) != list(range(self.num_envs)):
+            raise ValueError(f"{what}: the {self.num_envs} robots share one world, so it applies to all of them "
+                             f"(indices=None), not to {list(idx)}")
+        return idx
 
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
@@ -419,7 +432,7 @@ class NavigationVecEnv(_TeamVecEnv):
                 infos[i].update(terminal_observation=obs[i].copy(), **{"TimeLimit.truncated": bool(truncated[i])},
                                 arrived=bool(arrived[i]), collided=bool(collided[i]), is_success=bool(arrived[i]),
                                 world_collision=bool(res.obstacle_hit[i] | res.robot_hit[i]),
-                                ticks=int(self.target_ticks[i]), respawned=bool(respawn[i]),
+                                ticks=int(self.target_ticks[i]), respawned=bool(respawn[i]), world_over=bool(world_over),
                                 collision_kind=_collision_kind(res, pred_obstacle, predicted, i))
             if world_over:
                 obs = self._start_world()
@@ -531,40 +544,3 @@ class ScaledReward(VecEnvWrapper):
     def step_wait(self):
         obs, rew, dones, infos = self.venv.step_wait()
         return obs, (np.asarray(rew) * self.scale).astype(np.float32), dones, infos
-
-
-class SingleRobotEnv(gym.Env):
-    """One robot (N = 1) of a navigation / exploration VecEnv as a plain ``gymnasium.Env``.
-
-    ``make_vec(seed) -> VecEnv`` builds the one-robot VecEnv.  ``reset(seed=s)`` re-seeds and
-    starts a new world; ``step`` returns the sub-episode's end as ``terminated`` / ``truncated``
-    (the final observation, not the auto-reset one).
-    """
-
-    metadata = {"render_modes": []}
-
-    def __init__(self, make_vec: Callable[[int], VecEnv], seed: int = 0) -> None:
-        super().__init__()
-        self._make = make_vec
-        self.vec = make_vec(seed)
-        if self.vec.num_envs != 1:
-            raise ValueError(f"SingleRobotEnv needs a one-robot VecEnv, got {self.vec.num_envs}")
-        self.observation_space = self.vec.observation_space
-        self.action_space = self.vec.action_space
-        self._seed = int(seed)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._seed = int(seed)
-        self.vec.seed(self._seed)
-        return self.vec.reset()[0], {}
-
-    def step(self, action):
-        obs, rew, done, infos = self.vec.step(np.asarray(action, dtype=np.float32)[None])
-        info = dict(infos[0])
-        if done[0]:
-            final = info.pop("terminal_observation")
-            truncated = bool(info.get("TimeLimit.truncated", False))
-            return final, float(rew[0]), not truncated, truncated, info
-        return obs[0], float(rew[0]), False, False, info

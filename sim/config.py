@@ -130,7 +130,7 @@ PRESETS: dict[str, Preset] = {
     "small": Preset(
         name="small",
         world=WorldConfig(size=256),
-        autoencoder=AutoencoderConfig(input_size=256, blocks=6),
+        autoencoder=AutoencoderConfig(input_size=256, blocks=5),
     ),
 }
 

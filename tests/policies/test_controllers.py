@@ -306,9 +306,9 @@ def test_each_policy_reads_the_encoder_it_was_trained_on(tmp_path):
     enc = policy_encoder(shipped, SMALL)
     maps = (np.random.default_rng(6).random((2, 256, 256)) > 0.8).astype(np.float32)
     np.testing.assert_array_equal(enc.encode(maps), load_autoencoder("small").encode(maps))
-    other = WEIGHTS_DIR / "ae_small_b5.pt"
+    other = WEIGHTS_DIR / "ae_small_b6.pt"
     meta = {"autoencoder": str(other), "autoencoder_sha256": hashlib.sha256(other.read_bytes()).hexdigest()}
-    assert policy_encoder(meta, SMALL).cfg.blocks == 5
+    assert policy_encoder(meta, SMALL).cfg.blocks == 6
     with pytest.raises(ValueError, match="sha256 differs"):
         policy_encoder({**meta, "autoencoder_sha256": "0" * 64}, SMALL)
     with pytest.raises(ValueError, match="missing"):

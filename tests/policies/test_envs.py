@@ -15,7 +15,6 @@ from policies.envs import (
     ExplorationVecEnv,
     NavEnvConfig,
     NavigationVecEnv,
-    SingleRobotEnv,
     TeamTicker,
     scale_action,
 )
@@ -84,37 +83,14 @@ def test_navigation_vecenv_pools_robots_and_is_seeded(ae):
         np.testing.assert_array_equal(env2.step(a)[0], o)
 
 
-def _nav1(ae):
-    return lambda s: NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=1, world_ticks=60, target_max_px=30), seed=s)
-
-
-def _expl1(ae):
-    return lambda s: ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=1, max_ticks=150), seed=s)
-
-
-def _nav1_guided(ae):
-    cfg = NavEnvConfig(n_agents=1, world_ticks=60, target_max_px=30, guide_ahead=16.0)
-    return lambda s: NavigationVecEnv(PRESET, ae, cfg, seed=s)
-
-
-@pytest.mark.parametrize("which", ["nav", "nav-guided", "expl"])
-def test_gymnasium_and_sb3_checkers(ae, which):
-    from gymnasium.utils.env_checker import check_env as gym_check
-    from stable_baselines3.common.env_checker import check_env as sb3_check
-
-    make = {"nav": _nav1, "nav-guided": _nav1_guided, "expl": _expl1}[which]
-    env = SingleRobotEnv(make(ae), seed=1)
-    gym_check(env, skip_render_check=True)
-    sb3_check(env, warn=True)
-
-
 def test_exploration_macro_step_uses_classical_navigator_by_default(ae):
     env = ExplorationVecEnv(PRESET, ae, ExplEnvConfig(n_agents=2, max_ticks=150), seed=2)
     obs = env.reset()
     assert obs.shape == (2, 2064)
     obs, rew, done, infos = env.step(np.zeros((2, 2), np.float32))
     assert infos[0]["navigator"] == "classical PathNavigator"
-    assert env.team.tick in (50, 150) or done.all()
+    assert env.team.tick == 50 and not done.any()  # one macro step of 50 ticks, coverage still below the stop
+    assert 0.0 < infos[0]["coverage"] < PRESET.episode.stop_coverage
     assert np.isfinite(rew).all()
 
 

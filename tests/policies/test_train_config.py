@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from policies.controllers import WEIGHTS_DIR
+from sim.config import get_preset
 from swarm.cli import _expand, build_parser, main
 
 CONFIGS = Path(__file__).resolve().parents[2] / "policies" / "configs"
@@ -30,35 +31,32 @@ def test_config_reproduces_the_shipped_policy_arguments(task, name):
     assert not args["out"].startswith("policies/weights")  # a rerun never overwrites the shipped file
 
 
-def test_config_reproduces_the_shipped_autoencoder_arguments():
+def _ae_args_and_meta(config: str, weights: str):
     from policies.train_autoencoder import args_from_namespace
 
-    ns = _namespace(["train", "autoencoder", "--config", str(CONFIGS / "ae_small.toml")])
-    args = args_from_namespace(ns)
-    meta = json.loads((WEIGHTS_DIR / "ae_small.pt.json").read_text())
-    got = {"epochs": args.epochs, "batch": args.batch, "lr": args.lr, "seed": args.seed, "threads": args.threads,
-           "data_seed": args.data_seed, "maps": args.maps, "full_share": args.full_share}
-    want = {"epochs": meta["epochs"], "batch": meta["batch"], "lr": meta["lr"], "seed": meta["seed"],
-            "threads": meta["threads"], "data_seed": meta["data"]["seed"], "maps": meta["data"]["count"],
-            "full_share": meta["data"]["full_share"]}
-    assert got == want
-    assert args.config is None  # the preset's own architecture
-
-
-def test_config_reproduces_the_five_block_autoencoder_arguments():
-    from policies.train_autoencoder import args_from_namespace
-
-    ns = _namespace(["train", "autoencoder", "--config", str(CONFIGS / "ae_small_b5.toml")])
-    args = args_from_namespace(ns)
-    meta = json.loads((WEIGHTS_DIR / "ae_small_b5.pt.json").read_text())
-    assert args.config is not None and dataclasses.asdict(args.config) == meta["config"]
+    args = args_from_namespace(_namespace(["train", "autoencoder", "--config", str(CONFIGS / config)]))
+    meta = json.loads((WEIGHTS_DIR / weights).read_text())
     got = {"epochs": args.epochs, "dice": args.dice, "edge_weight": args.edge_weight, "augment": args.augment,
            "bn_batches": args.bn_batches, "batch": args.batch, "lr": args.lr, "seed": args.seed,
-           "data_seed": args.data_seed, "maps": args.maps}
-    want = {"epochs": meta["epochs"], "dice": meta["dice"], "edge_weight": meta["edge_weight"], "augment": meta["augment"],
-            "bn_batches": meta["bn_batches"], "batch": meta["batch"], "lr": meta["lr"], "seed": meta["seed"],
-            "data_seed": meta["data"]["seed"], "maps": meta["data"]["count"]}
+           "threads": args.threads, "data_seed": args.data_seed, "maps": args.maps, "full_share": args.full_share}
+    want = {"epochs": meta["epochs"], "dice": meta.get("dice", 0.0), "edge_weight": meta.get("edge_weight", 0.0),
+            "augment": meta.get("augment", False), "bn_batches": meta.get("bn_batches", 0), "batch": meta["batch"],
+            "lr": meta["lr"], "seed": meta["seed"], "threads": meta["threads"], "data_seed": meta["data"]["seed"],
+            "maps": meta["data"]["count"], "full_share": meta["data"]["full_share"]}
+    return args, meta, got, want
+
+
+def test_config_reproduces_the_shipped_autoencoder_arguments():
+    args, meta, got, want = _ae_args_and_meta("ae_small.toml", "ae_small.pt.json")
     assert got == want
+    assert args.config is None  # the preset's own architecture, which is the one the file holds
+    assert dataclasses.asdict(get_preset("small").autoencoder) == meta["config"]
+
+
+def test_config_reproduces_the_six_block_autoencoder_arguments():
+    args, meta, got, want = _ae_args_and_meta("ae_small_b6.toml", "ae_small_b6.pt.json")
+    assert got == want
+    assert args.config is not None and args.config.blocks == meta["config"]["blocks"] == 6
 
 
 def test_typed_flags_override_the_config(tmp_path):

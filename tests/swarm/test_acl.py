@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh
 
 from swarm import acl, cli  # noqa: E402
 from swarm.keys import Keys  # noqa: E402

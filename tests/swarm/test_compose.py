@@ -18,7 +18,7 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def _load(text):
-    yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (dev dependency)")
+    import yaml
     return yaml.safe_load(text)
 
 

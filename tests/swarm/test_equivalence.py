@@ -6,7 +6,7 @@ cheapest controller; and a robot's recording replays offline to the same outputs
 
 import pytest
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm.launcher import distributed_options, run_distributed  # noqa: E402
 from swarm.nodes.agent_node import verify_recording  # noqa: E402

@@ -15,7 +15,7 @@ import subprocess
 import numpy as np
 import pytest
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from sim.radio import LinkFaults  # noqa: E402
 from swarm import cli  # noqa: E402

@@ -183,7 +183,7 @@ def test_lossless_codec_random_bytes(data):
 
 @pytest.fixture(scope="module")
 def latent_target():
-    pytest.importorskip("torch")
+    import torch  # noqa: F401
     return F.LatentTarget()
 
 
@@ -217,7 +217,7 @@ def test_minds_drop_hostile_share_messages(seed):
 
 @pytest.fixture(scope="module")
 def latent_minds():
-    pytest.importorskip("torch")
+    import torch  # noqa: F401
     return F.MindsTarget(F.tiny_latent_codec(), F.LATENT_SHAPE)
 
 

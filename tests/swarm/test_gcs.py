@@ -11,7 +11,7 @@ from swarm.keys import Keys
 from swarm.mavlink import MavlinkEncoder, MavlinkParser
 
 pytestmark = pytest.mark.timeout(60)
-mavutil = pytest.importorskip("pymavlink.mavutil")
+from pymavlink import mavutil
 
 
 def _free_udp_port() -> int:
@@ -113,7 +113,7 @@ def test_unreachable_ground_station_never_raises():
 @pytest.mark.distributed
 def test_telemetry_process_forwards_the_zenoh_downlink(tmp_path):
     """``swarm telemetry --mavlink-udp``: the sim's zenoh downlink reaches mavutil as two vehicles."""
-    pytest.importorskip("zenoh")
+    import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
     from swarm.telemetry import TelemetryConfig, run_telemetry
     from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint
 

@@ -102,7 +102,7 @@ def test_bad_ctl_names(k):
 
 
 def test_keys_are_valid_zenoh_key_expressions(k):
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
     for key in [k.sensor(1), k.mavlink_up(2), k.radio_rx(3), k.ctl("faults"), k.alive(4), k.all_ctl,
                 k.all_sensor, k.all_alive, k.everything]:
         assert str(zenoh.KeyExpr(key)) == key

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm import cli  # noqa: E402
 from swarm.keys import Keys  # noqa: E402

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm import acl  # noqa: E402
 from swarm.keystore import write_keys  # noqa: E402

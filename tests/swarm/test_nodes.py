@@ -5,7 +5,7 @@ import types
 import numpy as np
 import pytest
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from agents.team import EmbeddedTeam  # noqa: E402
 from sim.radio import LinkFaults, LinkParams  # noqa: E402

@@ -42,7 +42,7 @@ def _capture(monkeypatch):
 
 @pytest.mark.parametrize("codec, sigma", [("lossless", 0.0), ("latent", 0.004)])
 def test_shadow_with_the_driving_beta_reproduces_the_driving_maps(monkeypatch, codec, sigma):
-    pytest.importorskip("torch")
+    import torch  # noqa: F401  (a hard dependency: a broken install fails here)
     if codec == "latent":
         from policies.latent_codec import weights_path
 

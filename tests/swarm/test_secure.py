@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh
 
 from swarm import acl, cli  # noqa: E402
 from swarm.launcher import node_commands  # noqa: E402

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh
 
 from swarm import cli  # noqa: E402
 from swarm.keys import Keys  # noqa: E402

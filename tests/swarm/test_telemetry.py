@@ -14,8 +14,8 @@ from pathlib import Path
 import msgpack
 import pytest
 
-pytest.importorskip("zenoh")
-aiomqtt = pytest.importorskip("aiomqtt")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
+import aiomqtt
 
 from swarm.keys import Keys  # noqa: E402
 from swarm.mavlink import MavlinkEncoder  # noqa: E402

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh
 
 from swarm.keys import Keys  # noqa: E402
 from swarm.transport import (  # noqa: E402

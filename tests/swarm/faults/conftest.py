@@ -20,7 +20,7 @@ from typing import Iterator, Optional
 
 import pytest
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm import cli  # noqa: E402
 from swarm.nodes.testing import BackgroundRun, load_run, pids_alive, small_scenario, wait_for_progress  # noqa: E402
