@@ -7,7 +7,7 @@ The latent (autoencoder) codec lives in ``policies`` and plugs in through the sa
 from __future__ import annotations
 
 import zlib
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

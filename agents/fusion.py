@@ -132,7 +132,7 @@ def _check_inputs(
     }
     for name, arr in named.items():
         if not isinstance(arr, np.ndarray) or arr.dtype != dtype:
-            got = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
+            got: object = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
             raise ValueError(f"{name} must be a numpy array of dtype {np.dtype(dtype)}, got {got}")
     if self_obs.ndim != 3:
         raise ValueError(f"self_obs must have shape (n, H, W), got {self_obs.shape}")
@@ -615,7 +615,7 @@ def _fuse_blocks(
     neighbour take :func:`_fuse_alone` instead (blocks are views: nothing is gathered)."""
     m = nbr_obs.shape[1]
     program = _compile(beta, m)
-    talking = nbr_real.any(axis=1)
+    talking = np.any(nbr_real, axis=1)
     ones = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
     slots: list[np.ndarray] = []
     for robots, rows in _blocks(*self_obs.shape):

@@ -5,7 +5,7 @@ The same class serves both runtimes: the embedded team loop holds one ``Minds`` 
 robots; an agent process holds one for its single robot.  Every per-robot computation is
 independent of the others in the batch, so both give bit-identical maps.
 
-Per tick, in this order (DESIGN.md "One clock"):
+Per tick, in this order (docs/design.md "One clock"):
 1. :meth:`Minds.sense`      - own sensor patch -> self maps (O_s, E_s);
 2. :meth:`Minds.integrate`  - this tick's deliveries -> Algorithm 2 -> decode -> fusion;
 3. :meth:`Minds.view`       - what the controller may look at;
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -43,7 +43,7 @@ class Minds:
 
     def __init__(
         self,
-        ids: Sequence[int],
+        ids: Sequence[int] | np.ndarray,
         team_size: int,
         shape: tuple[int, int],
         cfg: MindConfig,
@@ -162,7 +162,7 @@ class Minds:
             nbrs = self._choose(pos, usable)
             chosen = [(i, j, next(m for m in usable[i] if m.sender == nbrs.ids[i, j]))
                       for i in range(n) for j in range(m_max) if nbrs.ids[i, j] >= 0]
-            obs, exp, ok = self._decode([c[2] for c in chosen]) if chosen else (None, None, np.ones(0, bool))
+            obs, exp, ok = self._decode([c[2] for c in chosen]) if chosen else (np.empty(0), np.empty(0), np.ones(0, bool))
             if ok.all():
                 break
             bad = {id(c[2]) for c, good in zip(chosen, ok) if not good}
@@ -179,7 +179,7 @@ class Minds:
         soft = self.soft and bool(chosen)  # nobody heard: the packed program, no float maps
         nbr_exp = np.zeros((n, m_max, h, wq), dtype=np.uint64)
         nbr_obs = np.zeros((n, m_max, h, w), np.float32) if soft else np.zeros_like(nbr_exp)
-        for (i, j, _), o, e in zip(chosen, obs if chosen else [], exp if chosen else []):
+        for (i, j, _), o, e in zip(chosen, obs, exp):
             nbr_obs[i, j], nbr_exp[i, j] = o, e
         fuse = fuse_soft if soft else fuse_packed
         self.fused_obs, self.fused_exp = fuse(

@@ -10,7 +10,7 @@ import numpy as np
 
 from .types import MindView, robot_rng
 
-__all__ = ["RandomWaypointController", "HoldController"]
+__all__ = ["RandomWaypointController"]
 
 
 class RandomWaypointController:
@@ -43,13 +43,3 @@ class RandomWaypointController:
         v_max = np.minimum(self.speed, np.sqrt(2.0 * 5.0 * dist))
         v_des = np.where(dist > 1e-9, delta / np.maximum(dist, 1e-9) * v_max, 0.0)
         return (v_des - view.vel) / self.dt, self.targets.copy()
-
-
-class HoldController:
-    """Every robot brakes to a stop and stays: for tests of the runtime itself."""
-
-    def reset(self, ids: np.ndarray, seed: int) -> None:
-        self.ids = np.asarray(ids, dtype=np.int64)
-
-    def act(self, view: MindView) -> tuple[np.ndarray, np.ndarray]:
-        return -view.vel / 0.1, view.pos.copy()

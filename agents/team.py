@@ -1,6 +1,6 @@
 """The embedded runtime: N robots' minds against the world in one process, batched.
 
-One tick (DESIGN.md "One clock"): the world senses -> every robot reads its inputs for tick k
+One tick (docs/design.md "One clock"): the world senses -> every robot reads its inputs for tick k
 (state, sensor patch, radio deliveries due at k) -> every robot returns an acceleration and a
 share message -> the world integrates -> the radio schedules deliveries for k + 1 + latency.
 
@@ -9,8 +9,8 @@ The team holds the ground truth (the world); the minds only get what a robot wou
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 
@@ -20,7 +20,7 @@ from sim.radio import RadioModel
 
 from . import bitmaps
 from .mind import Minds
-from .types import MapCodec, MindView, SensorPatches, ShareMessage
+from .types import Controller, MapCodec, MindView, SensorPatches, ShareMessage
 
 __all__ = ["EmbeddedTeam", "Frame", "TickInputs", "run_seeds"]
 
@@ -71,7 +71,7 @@ class EmbeddedTeam:
     grid: np.ndarray
     preset: Preset
     n_agents: int
-    controller: object
+    controller: Controller
     codec: MapCodec
     seed: int = 0
     frame_every: int = 0
@@ -197,7 +197,9 @@ class EmbeddedTeam:
         if explored is None:
             explored = bitmaps.unpack(np.bitwise_or.reduce(self.minds.self_exp, axis=0), w)
         i = int(np.clip(self.watch if watch is None else watch, 0, self.n_agents - 1))
-        maps = tuple(bitmaps.unpack(getattr(self.minds, name)[i], w) for name in ("fused_obs", "fused_exp", "self_obs", "self_exp"))
+        m = self.minds
+        maps = (bitmaps.unpack(m.fused_obs[i], w), bitmaps.unpack(m.fused_exp[i], w), bitmaps.unpack(m.self_obs[i], w),
+                bitmaps.unpack(m.self_exp[i], w))
         return Frame(self.tick, explored, self.state.pos.copy(), self.targets.copy(), maps)
 
     def _snapshot(self, explored: np.ndarray) -> None:
@@ -227,5 +229,6 @@ class EmbeddedTeam:
         out = self.recorder.summary(ground=self.grid, obstacles=obs, explored=exp, self_exp=self_exp)
         out["rejected_messages"] = int(sum(self.minds.rejected.values()))
         out["radio"] = self.radio.totals()
+        assert self.state.rejected_commands is not None
         out["rejected_commands"] = int(self.state.rejected_commands.sum())
         return out

@@ -10,8 +10,9 @@ Conventions (everywhere in the project):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence, Union, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -26,19 +27,13 @@ __all__ = [
     "MindView",
     "WaypointPlanner",
     "Navigator",
+    "Controller",
     "MapCodec",
-    "cells_of",
     "robot_rng",
 ]
 
-Payload = Union[bytes, np.ndarray]
+Payload = bytes | np.ndarray
 """What a map codec puts on the radio: ``bytes`` (lossless) or a float vector (latent)."""
-
-
-def cells_of(pos: np.ndarray) -> np.ndarray:
-    """Cells ``(row, col)`` (int64) of positions ``(..., 2)`` given as ``(x, y)``."""
-    pos = np.asarray(pos, dtype=np.float64)
-    return np.floor(pos[..., ::-1]).astype(np.int64)
 
 
 def robot_rng(seed: int, robot_id: int, stream: int = 0) -> np.random.Generator:
@@ -71,7 +66,7 @@ class SensorPatches:
                 f"sensed {self.sensed.shape}, obstacles {self.obstacles.shape}"
             )
 
-    def select(self, index: np.ndarray | Sequence[int]) -> "SensorPatches":
+    def select(self, index: np.ndarray | Sequence[int]) -> SensorPatches:
         idx = np.asarray(index, dtype=np.int64)
         return SensorPatches(self.origin[idx], self.sensed[idx], self.obstacles[idx])
 
@@ -136,7 +131,7 @@ class PeerMemory:
     target: np.ndarray
 
     @classmethod
-    def empty(cls, n: int, team_size: int) -> "PeerMemory":
+    def empty(cls, n: int, team_size: int) -> PeerMemory:
         return cls(
             last_tick=np.full((n, team_size), -1, dtype=np.int64),
             position=np.zeros((n, team_size, 2)),
@@ -182,7 +177,7 @@ class MindView:
     def n(self) -> int:
         return int(self.ids.shape[0])
 
-    def subset(self, rows: np.ndarray) -> "MindView":
+    def subset(self, rows: np.ndarray) -> MindView:
         """The view of batch rows ``rows`` (k,) int only, in that order (copies of the arrays)."""
         r = np.asarray(rows, dtype=np.int64).reshape(-1)
         nb, pm = self.neighbours, self.peers
@@ -218,6 +213,16 @@ class Navigator(Protocol):
         """Accelerations (n, 2) px/s^2 (any magnitude: the world clips to amax) and a
         ``stuck`` flag (n,) bool meaning "this target cannot be reached, pick another".
         ``new_target`` (n,) bool marks robots whose target changed this tick."""
+
+
+class Controller(Protocol):
+    """A whole team's controller: both levels, or anything else that turns views into commands."""
+
+    def reset(self, ids: np.ndarray, seed: int) -> None:
+        """As :meth:`WaypointPlanner.reset`."""
+
+    def act(self, view: MindView) -> tuple[np.ndarray, np.ndarray]:
+        """Accelerations (n, 2) px/s^2 and current waypoints (n, 2) px for the batch."""
 
 
 @runtime_checkable

@@ -114,13 +114,13 @@ def bench_speed(batch: int, repeat: int, gflops_mm: float) -> list[dict]:
         codec = LatentCodec(model, batch_size=batch)
         packed = bitmaps.pack(maps)
         x = maps.astype(np.float32)
-        t_enc_net = best_time(lambda: model.encode(x, batch), repeat)
+        t_enc_net = best_time(lambda model=model, x=x: model.encode(x, batch), repeat)
         z = model.encode(x, batch)
-        t_dec_net = best_time(lambda: model.decode(z, batch), repeat)
-        t_enc = best_time(lambda: codec.encode(packed, (s, s)), repeat)
+        t_dec_net = best_time(lambda model=model, z=z: model.decode(z, batch), repeat)
+        t_enc = best_time(lambda codec=codec, packed=packed, s=s: codec.encode(packed, (s, s)), repeat)
         payloads = codec.encode(packed, (s, s))
 
-        def dec():
+        def dec(codec=codec, payloads=payloads, s=s):
             codec.clear_cache()
             codec.decode(payloads, (s, s))
 
@@ -156,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     mm = matmul_gflops(a.repeat)
     print(f"matmul 2048x2048 float32: {mm:.1f} GFLOP/s")
     codec_rows = bench_codecs(a.maps)
-    print(f"\n{'codec':16} {'weights':8} {'B/msg':>8} | {'full obs acc':>12} {'IoU':>6} | {'self obs acc':>12} {'IoU':>6} | {'self exp acc':>12} {'IoU':>6}")
+    print(f"\n{'codec':16} {'weights':8} {'B/msg':>8} | {'full obs acc':>12} {'IoU':>6} | {'self obs acc':>12} {'IoU':>6} | "
+          f"{'self exp acc':>12} {'IoU':>6}")
     for r in codec_rows:
         f, o, e = r["full_obstacles"], r["self_obstacles"], r["self_explored"]
         print(
@@ -164,14 +165,17 @@ def main(argv: list[str] | None = None) -> int:
             f"{o['pixel_accuracy']:12.4f} {o['iou']:6.3f} | {e['pixel_accuracy']:12.4f} {e['iou']:6.3f}"
         )
     speed_rows = bench_speed(a.batch, a.repeat, mm)
-    print(f"\n{'preset':6} {'size':>4} {'batch':>5} | {'encode ms/map':>13} {'decode ms/map':>13} | {'enc net':>8} {'dec net':>8} | {'enc GFLOP/s':>11} {'vs mm':>6}")
+    print(f"\n{'preset':6} {'size':>4} {'batch':>5} | {'encode ms/map':>13} {'decode ms/map':>13} | {'enc net':>8} "
+          f"{'dec net':>8} | {'enc GFLOP/s':>11} {'vs mm':>6}")
     for r in speed_rows:
         print(
             f"{r['preset']:6} {r['size']:4d} {r['batch']:5d} | {r['encode_ms_per_map']:13.2f} {r['decode_ms_per_map']:13.2f} | "
-            f"{r['encoder_net_ms_per_map']:8.2f} {r['decoder_net_ms_per_map']:8.2f} | {r['encoder_gflops']:11.1f} {r['encoder_vs_matmul']:6.2f}"
+            f"{r['encoder_net_ms_per_map']:8.2f} {r['decoder_net_ms_per_map']:8.2f} | {r['encoder_gflops']:11.1f} "
+            f"{r['encoder_vs_matmul']:6.2f}"
         )
     if a.json:
-        Path(a.json).write_text(json.dumps({"threads": a.threads, "matmul_gflops": mm, "codecs": codec_rows, "speed": speed_rows}, indent=2))
+        Path(a.json).write_text(json.dumps({"threads": a.threads, "matmul_gflops": mm, "codecs": codec_rows, "speed": speed_rows},
+            indent=2))
     return 0
 
 

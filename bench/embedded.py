@@ -47,7 +47,7 @@ def main() -> None:
         # Time the parts by wrapping the calls the tick makes (same run, same state).
         parts: dict[str, float] = defaultdict(float)
 
-        def timed(obj, name, label):
+        def timed(obj, name, label, parts=parts):
             fn = getattr(obj, name)
 
             def wrapper(*a, **k):

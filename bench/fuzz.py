@@ -8,7 +8,7 @@ Decoders: ``sensor`` / ``share`` / ``bundle`` / ``control`` / ``world`` / ``read
 (:mod:`swarm.wire`), ``mavlink.up`` (the sim's :class:`~swarm.mavlink.MavlinkParser` of robot 3,
 with its key) and ``mavlink.down`` (the agent's), ``lossless`` (:meth:`agents.codec.LosslessCodec.decode`),
 ``latent`` (:meth:`policies.latent_codec.LatentCodec.decode`, a tiny random 32x32 model; payload
-arrays as :func:`swarm.wire.decode_share` would hand them over) and ``minds``
+arrays as :func:`swarm.wire.share.decode_share` would hand them over) and ``minds``
 (:meth:`agents.mind.Minds.integrate` fed decoded but hostile share messages).
 
 Inputs: valid messages, then mutants: random bytes, truncations, bit flips (wrong CRC), byte
@@ -19,7 +19,7 @@ frame (unsigned, another robot's key, replayed, wrong system / component, NaN se
 bad type mask / tick / target, MAVLink 1, unknown message id).
 
 Oracle: a decoder either accepts (the result is then checked: ids, shapes, finiteness) or
-rejects with a *counted kind* (:class:`~swarm.wire.WireError` kind, parser reject kind,
+rejects with a *counted kind* (:class:`~swarm.wire.rejects.WireError` kind, parser reject kind,
 ``ValueError`` for the codecs, ``Minds.rejected`` kind); where a mutant's kind is known it must be
 that one (``misses``).  Anything else raised is a crash (saved with its input under
 ``--crash-dir``).  For ``minds``: after ``integrate`` the maps and radio memory must equal
@@ -38,9 +38,10 @@ import struct
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -53,8 +54,20 @@ from agents import bitmaps  # noqa: E402
 from agents.codec import LosslessCodec  # noqa: E402
 from agents.types import ShareMessage  # noqa: E402
 from swarm import mavlink as M  # noqa: E402
-from swarm import wire  # noqa: E402
-from swarm.wire import FaultCommand, Progress, RunCommand, WireError  # noqa: E402
+from swarm.wire.control import FaultCommand, RunCommand, decode_control, encode_control  # noqa: E402
+from swarm.wire.fields import DEFAULT_LIMITS  # noqa: E402
+from swarm.wire.rejects import REJECT_KINDS, WireError  # noqa: E402
+from swarm.wire.runtime import (  # noqa: E402
+    Progress,
+    decode_progress,
+    decode_ready,
+    decode_world,
+    encode_progress,
+    encode_ready,
+    encode_world,
+)
+from swarm.wire.sensor import decode_sensor, encode_sensor  # noqa: E402
+from swarm.wire.share import PAYLOAD_DTYPES, decode_bundle, decode_share, encode_bundle, encode_share  # noqa: E402
 
 ROBOT = 3          # the robot whose keys the decoders guard
 OTHER = 1          # another robot
@@ -80,7 +93,7 @@ class Outcome:
 class Mutant:
     data: Any
     how: str                     # mutation name (for the statistics)
-    expect: Optional[frozenset] = None   # the kinds a reject must have (None: anything, or ok)
+    expect: frozenset | None = None   # the kinds a reject must have (None: anything, or ok)
     must_reject: bool = False
 
 
@@ -99,8 +112,8 @@ def valid_sensor(rng: random.Random, robot: int = ROBOT) -> bytes:
     g = np.random.default_rng(rng.getrandbits(32))
     sensed = g.random((WINDOW, WINDOW)) < 0.7
     obst = sensed & (g.random((WINDOW, WINDOW)) < 0.3)
-    return wire.encode_sensor(rng.randrange(0, 10_000), robot, g.uniform(0, 200, 2), g.normal(0, 2, 2),
-                              g.integers(-20, 200, 2), sensed, obst)
+    return encode_sensor(rng.randrange(0, 10_000), robot, g.uniform(0, 200, 2), g.normal(0, 2, 2),
+                         g.integers(-20, 200, 2), sensed, obst)
 
 
 def lossless_payloads(rng: random.Random, shape=SHAPE) -> tuple[bytes, bytes]:
@@ -121,38 +134,38 @@ def share_message(rng: random.Random, sender: int = ROBOT, codec: str = "lossles
 
 
 def valid_share(rng: random.Random) -> bytes:
-    return wire.encode_share(share_message(rng, ROBOT, rng.choice(["lossless", "latent"])))
+    return encode_share(share_message(rng, ROBOT, rng.choice(["lossless", "latent"])))
 
 
 def valid_bundle(rng: random.Random) -> bytes:
     senders = sorted(rng.sample([r for r in range(TEAM) if r != ROBOT], rng.randrange(0, 3)))
-    return wire.encode_bundle(ROBOT, rng.randrange(0, 10_000), [share_message(rng, s) for s in senders])
+    return encode_bundle(ROBOT, rng.randrange(0, 10_000), [share_message(rng, s) for s in senders])
 
 
 def valid_control(rng: random.Random) -> bytes:
     c = rng.randrange(4)
     if c == 0:
-        return wire.encode_control(RunCommand(op="stop", reason="fuzz", tick=rng.randrange(100), seq=rng.randrange(9)))
+        return encode_control(RunCommand(op="stop", reason="fuzz", tick=rng.randrange(100), seq=rng.randrange(9)))
     if c == 1:
-        return wire.encode_control(FaultCommand(op="set", loss=rng.random(), noise=rng.random() * 0.01,
-                                                latency=rng.randrange(11), seq=rng.randrange(9)))
+        return encode_control(FaultCommand(op="set", loss=rng.random(), noise=rng.random() * 0.01,
+                                           latency=rng.randrange(11), seq=rng.randrange(9)))
     if c == 2:
-        return wire.encode_control(FaultCommand(op="set", partition=((0, 1), (2, 3, 4)), seq=1))
-    return wire.encode_control(FaultCommand(op="clear", link=(0, 2), seq=2))
+        return encode_control(FaultCommand(op="set", partition=((0, 1), (2, 3, 4)), seq=1))
+    return encode_control(FaultCommand(op="clear", link=(0, 2), seq=2))
 
 
 def valid_world(rng: random.Random) -> bytes:
     g = np.random.default_rng(rng.getrandbits(32))
-    return wire.encode_world(rng.randrange(1000), g.uniform(0, 100, (TEAM, 2)), g.random(TEAM) < 0.8)
+    return encode_world(rng.randrange(1000), g.uniform(0, 100, (TEAM, 2)), g.random(TEAM) < 0.8)
 
 
 def valid_ready(rng: random.Random) -> bytes:
-    return wire.encode_ready("radio", sorted(rng.sample(range(TEAM), rng.randrange(TEAM + 1))))
+    return encode_ready("radio", sorted(rng.sample(range(TEAM), rng.randrange(TEAM + 1))))
 
 
 def valid_progress(rng: random.Random) -> bytes:
-    return wire.encode_progress(Progress(tick=rng.randrange(1000), coverage=rng.random(), live=(0, 1, 2),
-                                         lost=(3,), failsafe=rng.randrange(5), done=rng.random() < 0.5))
+    return encode_progress(Progress(tick=rng.randrange(1000), coverage=rng.random(), live=(0, 1, 2),
+                                    lost=(3,), failsafe=rng.randrange(5), done=rng.random() < 0.5))
 
 
 # ---- byte-level mutants ---------------------------------------------------------------------
@@ -194,7 +207,7 @@ def splice(a: bytes, b: bytes, rng: random.Random) -> bytes:
 BYTE_MUTATORS = ("truncate", "bit_flip", "insert_delete", "splice", "random_bytes", "trailing")
 
 
-def byte_mutant(valid: bytes, other: bytes, rng: random.Random, how: Optional[str] = None) -> Mutant:
+def byte_mutant(valid: bytes, other: bytes, rng: random.Random, how: str | None = None) -> Mutant:
     how = how or rng.choice(BYTE_MUTATORS)
     if how == "truncate":
         return Mutant(truncate(valid, rng), how)
@@ -229,12 +242,12 @@ def huge_bin_header(n: int = 0xFFFFFFF0) -> bytes:
     return b"\xc6" + struct.pack(">I", n) + b"abc"
 
 
-def structural_mutants(valid: bytes, rng: random.Random, expect_id_field: Optional[str]) -> list[Mutant]:
+def structural_mutants(valid: bytes, rng: random.Random, expect_id_field: str | None) -> list[Mutant]:
     """Every structural mutant of one valid msgpack message that applies, with its expected kind."""
     obj = _unpack(valid)
     out: list[Mutant] = []
 
-    def add(how: str, o: Any, expect=None, raw: Optional[bytes] = None) -> None:
+    def add(how: str, o: Any, expect=None, raw: bytes | None = None) -> None:
         out.append(Mutant(raw if raw is not None else _pack(o), how,
                           frozenset(expect) if expect else None, must_reject=bool(expect)))
 
@@ -279,7 +292,7 @@ def structural_mutants(valid: bytes, rng: random.Random, expect_id_field: Option
         add("payload_missing", {**obj, f: {"dtype": arr["dtype"], "shape": arr["shape"]}}, {"missing_field"})
     for f in ("obst", "expl") if obj.get("t") == "share" else ():
         if isinstance(obj.get(f), bytes):
-            add("payload_huge", {**obj, f: b"\x00" * (wire.DEFAULT_LIMITS.max_payload_bytes + 1)}, {"too_large"})
+            add("payload_huge", {**obj, f: b"\x00" * (DEFAULT_LIMITS.max_payload_bytes + 1)}, {"too_large"})
     if obj.get("t") == "sensor":
         add("window_mismatch", {**obj, "p": obj["p"] + 1}, {"bad_shape"})
         add("window_huge", {**obj, "p": 10**6}, {"too_large"})
@@ -323,7 +336,7 @@ def structural_mutants(valid: bytes, rng: random.Random, expect_id_field: Option
     add("huge_str_len", None, {"too_large", "truncated", "bad_type"}, raw=b"\xdb\xff\xff\xff\xf0abc")
     add("deep_nesting", None, {"not_msgpack", "too_large", "bad_type"}, raw=b"\x91" * 5000 + b"\x00")
     add("ext_type", None, {"bad_type", "not_msgpack"}, raw=b"\xd4\x01\x00")
-    add("over_message_limit", None, {"too_large"}, raw=b"\x00" * (wire.DEFAULT_LIMITS.max_message_bytes + 1))
+    add("over_message_limit", None, {"too_large"}, raw=b"\x00" * (DEFAULT_LIMITS.max_message_bytes + 1))
     return out
 
 
@@ -364,13 +377,13 @@ class WireTarget:
     valid: Callable[[random.Random], bytes]
     decode: Callable[[bytes], Any]
     check: Callable[[Any], None]
-    id_field: Optional[str] = None
+    id_field: str | None = None
 
     def run(self, data: Any) -> Outcome:
         try:
             value = self.decode(data)
         except WireError as exc:
-            if exc.kind not in wire.REJECT_KINDS:
+            if exc.kind not in REJECT_KINDS:
                 raise Crash(f"WireError with unknown kind {exc.kind!r}") from exc
             return Outcome("reject", exc.kind)
         self.check(value)
@@ -386,16 +399,16 @@ class WireTarget:
 
 
 WIRE_TARGETS = {
-    "sensor": WireTarget("sensor", valid_sensor, lambda d: wire.decode_sensor(d, expect_id=ROBOT, window=WINDOW),
+    "sensor": WireTarget("sensor", valid_sensor, lambda d: decode_sensor(d, expect_id=ROBOT, window=WINDOW),
                          _check_sensor, "id"),
-    "share": WireTarget("share", valid_share, lambda d: wire.decode_share(d, expect_id=ROBOT), _check_share, "id"),
-    "bundle": WireTarget("bundle", valid_bundle, lambda d: wire.decode_bundle(d, expect_id=ROBOT), _check_bundle, "to"),
-    "control": WireTarget("control", valid_control, wire.decode_control, lambda c: None),
-    "world": WireTarget("world", valid_world, lambda d: wire.decode_world(d, n=TEAM),
+    "share": WireTarget("share", valid_share, lambda d: decode_share(d, expect_id=ROBOT), _check_share, "id"),
+    "bundle": WireTarget("bundle", valid_bundle, lambda d: decode_bundle(d, expect_id=ROBOT), _check_bundle, "to"),
+    "control": WireTarget("control", valid_control, decode_control, lambda c: None),
+    "world": WireTarget("world", valid_world, lambda d: decode_world(d, n=TEAM),
                         lambda w: None if w.pos.shape == (TEAM, 2) and np.isfinite(w.pos).all()
                         else (_ for _ in ()).throw(Crash("bad world accepted"))),
-    "ready": WireTarget("ready", valid_ready, wire.decode_ready, lambda r: None),
-    "progress": WireTarget("progress", valid_progress, wire.decode_progress,
+    "ready": WireTarget("ready", valid_ready, decode_ready, lambda r: None),
+    "progress": WireTarget("progress", valid_progress, decode_progress,
                            lambda p: None if 0 <= p.coverage <= 1 else (_ for _ in ()).throw(Crash("coverage"))),
 }
 
@@ -571,7 +584,8 @@ def _zip_bomb() -> bytes:
 
 def _codec_kind(exc: ValueError) -> str:
     t = str(exc)
-    for needle, kind in (("int8 scale", "bad_scale"), ("must be bytes", "not_bytes"), ("not zlib", "not_zlib"), ("does not inflate", "wrong_size"),
+    for needle, kind in (("int8 scale", "bad_scale"), ("must be bytes", "not_bytes"), ("not zlib", "not_zlib"), ("does not inflate",
+        "wrong_size"),
                          ("outside the map", "padding_bits"), ("numpy array", "not_array"), ("dtype", "bad_dtype"),
                          ("shape", "bad_shape"), ("NaN", "not_finite"), ("inf values", "not_finite")):
         if needle in t:
@@ -596,7 +610,7 @@ def wire_array(dtype: str, shape: list, data: bytes):
     obj = _pack({"v": 1, "t": "share", "id": OTHER, "tick": 0, "pos": bytes(16), "vel": bytes(16),
                  "target": bytes(16), "codec": "latent", "obst": {"dtype": dtype, "shape": shape, "data": data},
                  "expl": b""})
-    return wire.decode_share(obj).obstacles
+    return decode_share(obj).obstacles
 
 
 class LatentTarget:
@@ -642,7 +656,7 @@ class LatentTarget:
         for _ in range(2):
             dtype = rng.choice(["float32", "float16", "int8"])
             n = rng.choice([1, 2047, 2048, 2052])
-            item = np.dtype(wire.PAYLOAD_DTYPES[dtype]).itemsize
+            item = np.dtype(PAYLOAD_DTYPES[dtype]).itemsize
             try:
                 arr = wire_array(dtype, [n], bytes(rng.getrandbits(8) for _ in range(n * item)))
             except WireError:  # NaN / inf bytes: the wire drops it before any codec sees it
@@ -683,7 +697,7 @@ class MindsTarget:
         g = np.random.default_rng(rng.getrandbits(32))
         m = ShareMessage(sender=sender, tick=rng.randrange(100), position=g.uniform(0, 20, 2), velocity=g.normal(0, 1, 2),
                          target=g.uniform(0, 20, 2), obstacles=obst, explored=expl, codec=self.codec.name)
-        return wire.decode_share(wire.encode_share(m))  # what a node hands over
+        return decode_share(encode_share(m))  # what a node hands over
 
     def hostile(self, rng: random.Random, sender: int) -> tuple[ShareMessage, str]:
         """A decoded share message that passes the wire but must not reach the maps, and its kind."""
@@ -799,7 +813,7 @@ class Stats:
                 "misses": len(self.misses), "crash_examples": self.crashes[:5], "miss_examples": self.misses[:5]}
 
 
-def check(target, mutant: Mutant, stats: Optional[Stats] = None) -> Outcome:
+def check(target, mutant: Mutant, stats: Stats | None = None) -> Outcome:
     """Run one input through ``target`` and judge it; raises :class:`Crash` on a finding."""
     try:
         outcome = target.run(mutant.data)
@@ -824,7 +838,7 @@ def check(target, mutant: Mutant, stats: Optional[Stats] = None) -> Outcome:
     return outcome
 
 
-def all_targets(only: Optional[set] = None, latent: bool = True) -> dict:
+def all_targets(only: set | None = None, latent: bool = True) -> dict:
     targets: dict[str, Any] = dict(WIRE_TARGETS)
     targets["mavlink.up"] = MavlinkTarget("robot")
     targets["mavlink.down"] = MavlinkTarget("sim")
@@ -844,8 +858,8 @@ def _describe(data: Any) -> str:
     return repr(data)[:300]
 
 
-def fuzz(seconds: float = 30.0, max_inputs: int = 0, seed: int = 0, only: Optional[set] = None,
-         crash_dir: Optional[Path] = None, latent: bool = True) -> dict[str, Stats]:
+def fuzz(seconds: float = 30.0, max_inputs: int = 0, seed: int = 0, only: set | None = None,
+         crash_dir: Path | None = None, latent: bool = True) -> dict[str, Stats]:
     targets = all_targets(only, latent)
     per = seconds / max(1, len(targets))
     results: dict[str, Stats] = {}
@@ -868,7 +882,7 @@ def fuzz(seconds: float = 30.0, max_inputs: int = 0, seed: int = 0, only: Option
     return results
 
 
-def main(argv: Optional[list] = None) -> int:
+def main(argv: list | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=30.0, help="total time budget, split over the decoders")
     ap.add_argument("--max", type=int, default=0, help="at most this many inputs per decoder (0: time only)")

@@ -61,7 +61,7 @@ def ping_pong(rounds: int = 2000, sizes=(64, 8192)) -> dict:
     with open_session(TransportSettings(listen=(ep,))) as session:
         proc = subprocess.Popen([sys.executable, __file__, "--pong", ep], start_new_session=True)
         try:
-            got: "queue.SimpleQueue[bytes]" = queue.SimpleQueue()
+            got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
             sub = session.declare_subscriber("bench/pong", lambda s: got.put(s.payload.to_bytes()))  # noqa: F841
             pub = session.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
             end = time.monotonic() + 30

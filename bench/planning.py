@@ -160,7 +160,8 @@ def main() -> None:
         for name, ms in bench_replans(size, args.repeats).items():
             print(f"{size:4d}  replan {name:8s}  ms: {summary(ms)}")
         ms, hits = bench_navigator(size, args.ticks)
-        print(f"{size:4d}  navigator N=20 tick  ms: {summary(ms)}  (first tick plans 20 paths: {ms[0]:.1f} ms; collisions obstacle/robot {hits})")
+        print(f"{size:4d}  navigator N=20 tick  ms: {summary(ms)}  (first tick plans 20 paths: {ms[0]:.1f} ms; collisions "
+              f"obstacle/robot {hits})")
         print(f"{size:4d}  navigator N=20 tick, steady (ticks 2+) ms: {summary(ms[1:])}")
         for name in ("frontier", "utility"):
             ms, choices, hits, cov = bench_closed_loop(size, name, args.loop_ticks)

@@ -38,7 +38,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +49,7 @@ if str(ROOT) not in sys.path:
 CORNER = 96  # px walled off in each corner of the 256 x 256 map
 
 
-def rss_kib(pid: int) -> Optional[int]:
+def rss_kib(pid: int) -> int | None:
     """Resident set size of ``pid`` in KiB (``VmRSS``), None when the process is gone."""
     try:
         with open(f"/proc/{pid}/status") as fh:
@@ -63,8 +63,7 @@ def rss_kib(pid: int) -> Optional[int]:
 
 def soak_map(out: Path, seed: int, difficulty: float) -> Path:
     """The run's map: Algorithm 1's small-preset map of ``seed`` with the corners walled off."""
-    from swarm.nodes.testing import small_scenario
-    from swarm.scenario import build_grid
+    from swarm.scenario import build_grid, small_scenario
 
     grid = build_grid(small_scenario(n=1, seed=seed, difficulty=difficulty)).copy()
     c = CORNER
@@ -84,7 +83,7 @@ class Sampler(threading.Thread):
         self.failsafe = 0
         self.samples: list[dict[str, Any]] = []
         self.stop = threading.Event()
-        self.error: Optional[str] = None
+        self.error: str | None = None
 
     def _procs(self) -> dict[str, int]:
         try:
@@ -102,7 +101,8 @@ class Sampler(threading.Thread):
         from swarm.keys import Keys
         from swarm.nodes.common import node_config
         from swarm.transport import TransportSettings, open_session
-        from swarm.wire import WireError, decode_progress
+        from swarm.wire.rejects import WireError
+        from swarm.wire.runtime import decode_progress
 
         ep_path = self.out / "endpoints.json"
         while not ep_path.is_file() and not self.stop.is_set():
@@ -187,13 +187,12 @@ def by_role(per: dict[str, dict]) -> dict[str, dict]:
     return roles
 
 
-def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warmup: Optional[int] = None,
+def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warmup: int | None = None,
              seed: int = 2, difficulty: float = 0.3, max_drift: float = 10.0, planner: str = "random",
              echo: bool = True) -> dict[str, Any]:
     """Run the soak (see the module doc) and return its report (also the JSON's content)."""
     from swarm.launcher import distributed_options, run_distributed
-    from swarm.nodes.testing import small_scenario
-    from swarm.scenario import Scenario
+    from swarm.scenario import Scenario, small_scenario
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +204,7 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
     sampler = Sampler(out, sample_every, ticks, echo=echo)
     sampler.start()
     t0 = time.monotonic()
-    error: Optional[str] = None
+    error: str | None = None
     metrics: dict[str, Any] = {}
     try:
         _, metrics, _, _ = run_distributed(sc, out, opts)
@@ -231,7 +230,8 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
         "ok": ok, "error": error or sampler.error, "agents": agents, "ticks": ticks, "steps": steps, "planner": planner,
         "preset": "small", "seed": seed, "difficulty": difficulty, "map": sc.map_path, "clock": "lockstep",
         "sample_every_s": sample_every, "warmup_tick": warmup, "wall_s": round(wall, 1),
-        "ticks_per_s_sim": None if dist.get("ticks_per_s") is None else round(float(dist["ticks_per_s"]), 2), "ticks_per_s_steady": ana.get("ticks_per_s_steady"),
+        "ticks_per_s_sim": None if dist.get("ticks_per_s") is None else round(float(dist["ticks_per_s"]), 2),
+            "ticks_per_s_steady": ana.get("ticks_per_s_steady"),
         "tick_ms_median": None if dist.get("tick_ms_median") is None else round(float(dist["tick_ms_median"]), 2), "failsafe": failsafe,
         "failsafe_per_robot": dist.get("failsafe_per_robot"), "lost_robots": dist.get("lost_robots"),
         "coverage": metrics.get("coverage"), "max_drift_limit_pct": max_drift,
@@ -258,7 +258,7 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--agents", type=int, default=50)
     p.add_argument("--ticks", type=int, default=5000)

@@ -29,9 +29,10 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -110,7 +111,7 @@ class GeneratedMaps:
         return generate_map(spec.size, d, rng, spec.clearing_radius), d
 
     @classmethod
-    def generate(cls, spec: DataSpec, progress: bool = False) -> "GeneratedMaps":
+    def generate(cls, spec: DataSpec, progress: bool = False) -> GeneratedMaps:
         wq = bitmaps.words_per_row(spec.size)
         packed = np.empty((spec.count, spec.size, wq), dtype=np.uint64)
         ds = np.empty(spec.count, dtype=np.float64)
@@ -126,7 +127,7 @@ class GeneratedMaps:
         return cls(spec, packed, ds)
 
     @classmethod
-    def load_or_generate(cls, spec: DataSpec, cache_dir: Path | str | None = None, progress: bool = False) -> "GeneratedMaps":
+    def load_or_generate(cls, spec: DataSpec, cache_dir: Path | str | None = None, progress: bool = False) -> GeneratedMaps:
         """From ``cache_dir/ae_maps_<size>_<key>.npz`` if it matches ``spec``, else generate
         and write it (``cache_dir=None``: the default cache dir; pass ``""`` to skip caching)."""
         if cache_dir == "":
@@ -238,7 +239,7 @@ class PackedPairPool:
         self.obstacles, self.explored, self.size = obstacles, explored, int(size)
 
     @classmethod
-    def load(cls, path: str | Path, size: int) -> "PackedPairPool":
+    def load(cls, path: str | Path, size: int) -> PackedPairPool:
         with np.load(path, allow_pickle=False) as z:
             return cls(z["obstacles"], z["explored"], size)
 
@@ -313,5 +314,7 @@ def evaluation_sets(
     for i in np.asarray(indices):
         g = maps.map(int(i))
         o, e = partials.sample(g, np.random.default_rng([seed, PARTIAL_EVAL_STREAM, int(i)]))
-        full.append(g), obs.append(o), exp.append(e)
+        full.append(g)
+        obs.append(o)
+        exp.append(e)
     return {"full": np.stack(full), "partial_obstacles": np.stack(obs), "partial_explored": np.stack(exp)}

@@ -9,9 +9,11 @@ Architecture (paper preset, Table 2 exactly)::
     conv-transpose block 1..6    128x8, 128x16, 128x32, 64x64, 32x128, 16x256 (mirror image)
     conv-transpose block 7       1x512x512, then sigmoid
 
-The ``small`` preset (256x256) uses six blocks with channels 16, 32, 64, 128, 128, 128 and
-still ends at 128x4x4 = 2048, so every policy keeps the paper's observation layout.  In
-general the channels of block ``i`` are ``min(base * 2**i, max)`` (Table 2: base 16, max 128) and the last block has
+The ``small`` preset (256x256) uses five blocks with channels 16, 32, 64, 128 and a last
+block of 32, ending at 32x8x8 = 2048: the paper's observation layout, with a wider spatial
+bottleneck (each latent cell describes a 32x32 px patch).  With Table 2's six blocks at 256 px
+(128x4x4) the obstacle edges blurred: held-out obstacle IoU 0.76 against 0.91 (docs/learning.md,
+"Autoencoder").  In general the channels of block ``i`` are ``min(base * 2**i, max)`` (Table 2: base 16, max 128) and the last block has
 ``latent_dim / side**2`` channels, ``side = input_size / 2**blocks``; a config that does not
 divide evenly is rejected with a ValueError (tests use e.g. a 32x32, 3-block, 2048-d model).
 
@@ -133,7 +135,7 @@ class MapAutoencoder(nn.Module):
             cin = cout
         self.decoder = nn.Sequential(*dec)
         self._init_weights()
-        self.to(memory_format=torch.channels_last)
+        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's overloads omit the documented to(memory_format=)
         self._fused_cache: dict[str, tuple[tuple, list]] = {}
 
     def _init_weights(self) -> None:
@@ -164,6 +166,7 @@ class MapAutoencoder(nn.Module):
     def _folded(blk: nn.Sequential, transposed: bool) -> tuple[torch.Tensor, torch.Tensor, bool]:
         """(weight, bias, has_activation) of a block with its eval-mode BatchNorm folded in."""
         conv = blk[0]
+        assert isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d))
         w, b = conv.weight, conv.bias
         out_dim = 1 if transposed else 0
         cout = w.shape[out_dim]
@@ -171,6 +174,7 @@ class MapAutoencoder(nn.Module):
             b = torch.zeros(cout, dtype=w.dtype)
         if len(blk) > 1:
             bn = blk[1]
+            assert isinstance(bn, nn.BatchNorm2d) and bn.running_mean is not None and bn.running_var is not None
             scale = torch.rsqrt(bn.running_var + bn.eps)
             shift = -bn.running_mean * scale
             if bn.affine:

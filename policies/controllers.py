@@ -21,28 +21,31 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.types import MindView
+from agents.planning.shield import SafetyShield, ShieldParams
+from agents.types import MindView, WaypointPlanner
 from sim.config import Preset, get_preset
 
 from .envs import scale_action
 from .inference import batched_actions
 from .observations import ObservationBuilder
 
-__all__ = ["deterministic_actions", "policy_encoder", "LearnedNavigator", "LearnedPlanner", "load_learned_controller", "policy_paths", "load_policy",
-           "WEIGHTS_DIR", "SHIELD_TUNING"]
+__all__ = ["deterministic_actions", "policy_encoder", "LearnedNavigator", "LearnedPlanner", "load_learned_controller",
+    "policy_paths", "load_policy",
+           "WEIGHTS_DIR", "LEARNED_SHIELD"]
 
-SHIELD_TUNING = {"goal_pull": 0.5, "slide_ticks": 100, "stall_ticks": 30}
-"""How the shield of planner ``learned-shield`` steers a replaced action
-(:class:`agents.planning.shield.ShieldParams`): half of vmax toward the waypoint, a 100-tick
-slide along a wall that would otherwise hold the robot at rest, and 30 ticks of that pull alone
-for a robot that barely moved in the 30 before.  The pull was chosen on navigation worlds
+LEARNED_SHIELD = ShieldParams(goal_pull=0.5, slide_ticks=100, stall_ticks=30)
+"""How the shield of planner ``learned-shield`` steers a replaced action (its
+:meth:`~agents.planning.shield.ShieldParams.steering`; the check itself comes from the world,
+:meth:`~agents.planning.shield.ShieldParams.from_world`): half of vmax toward the waypoint, a
+100-tick slide along a wall that would otherwise hold the robot at rest, and 30 ticks of that
+pull alone for a robot that barely moved in the 30 before.  The pull was chosen on navigation worlds
 90001-90003 and checked on 90004-90024 (``docs/results_notes.md``)."""
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 _TASK_FILE = {"navigation": "nav", "exploration": "expl"}
 
 
-def policy_paths(preset: str, task: str, weights_dir: Path | None = None) -> tuple[Path, Path]:
+def policy_paths(preset: str, task: str, weights_dir: str | Path | None = None) -> tuple[Path, Path]:
     """(weights .zip, metadata .json) of a preset's shipped policy."""
     d = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
     zp = d / f"{_TASK_FILE[task]}_{preset}.zip"
@@ -107,7 +110,7 @@ def load_policy(path: str | Path, task: str, preset: Preset, latent_dim: int = 2
         model = SAC.load(path, device="cpu")
     except Exception as exc:  # noqa: BLE001 - any unreadable zip is the same user error
         raise ValueError(f"{path} is not a readable SB3 SAC file ({type(exc).__name__}: {exc})") from None
-    if tuple(model.observation_space.shape) != (want_dim,):
+    if model.observation_space.shape != (want_dim,):
         raise ValueError(f"{path} takes observations of shape {model.observation_space.shape}, expected ({want_dim},)")
     return model, meta
 
@@ -160,13 +163,11 @@ class LearnedNavigator:
         self._target: dict[int, np.ndarray] = {}
 
     @classmethod
-    def from_file(cls, path: str | Path, preset: Preset, encoder, shield: bool = False) -> "LearnedNavigator":
+    def from_file(cls, path: str | Path, preset: Preset, encoder, shield: bool = False) -> LearnedNavigator:
         model, meta = load_policy(path, "navigation", preset, int(encoder.latent_dim))
         guard = None
         if shield:
-            from agents.planning.shield import SafetyShield, ShieldParams
-
-            guard = SafetyShield(ShieldParams.from_world(preset.world, **SHIELD_TUNING))
+            guard = SafetyShield(ShieldParams.from_world(preset.world, **LEARNED_SHIELD.steering()))
         ahead = float(meta.get("args", {}).get("guide_ahead", 0.0) or 0.0)
         return cls(model, ObservationBuilder(encoder, preset), preset.world.max_acceleration, shield=guard,
                    guide_ahead=ahead, world=preset.world)
@@ -231,7 +232,7 @@ class LearnedPlanner:
         self._proposed: dict[int, np.ndarray] = {}
 
     @classmethod
-    def from_file(cls, path: str | Path, preset: Preset, encoder) -> "LearnedPlanner":
+    def from_file(cls, path: str | Path, preset: Preset, encoder) -> LearnedPlanner:
         model, _ = load_policy(path, "exploration", preset, int(encoder.latent_dim))
         return cls(model, ObservationBuilder(encoder, preset))
 
@@ -338,6 +339,7 @@ def load_learned_controller(preset: str | Preset, weights_dir: str | Path | None
         nav_enc = enc_of("navigation")
         expl_enc = enc_of("exploration") if waypoints == "learned" else nav_enc
     nav = LearnedNavigator.from_file(nav_path, p, nav_enc, shield=shield)
+    planner: WaypointPlanner
     if waypoints == "frontier":
         from agents.planning.frontier import FrontierParams, NearestFrontierPlanner
 

@@ -49,13 +49,14 @@ coordinates).  The episode ends for all robots at ``stop_coverage`` (terminated)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from scipy import ndimage
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvObs, VecEnvWrapper
 
 from agents import bitmaps
 from agents.codec import LosslessCodec
@@ -161,12 +162,12 @@ class NavEnvConfig:
     """Filter the actions through :class:`agents.planning.shield.SafetyShield` before the world
     applies them (a change of design on top of the paper; ``info["shielded"]`` says when it
     replaced one).  The reward is that of the filtered action, which the world carried out."""
-    shield_goal_pull: float = 0.0
+    shield_goal_pull: float = ShieldParams.goal_pull
     """The shield's :attr:`agents.planning.shield.ShieldParams.goal_pull` (the robots' targets
     are its goals)."""
-    shield_slide_ticks: int = 0
+    shield_slide_ticks: int = ShieldParams.slide_ticks
     """The shield's :attr:`agents.planning.shield.ShieldParams.slide_ticks`."""
-    shield_stall_ticks: int = 0
+    shield_stall_ticks: int = ShieldParams.stall_ticks
     """The shield's :attr:`agents.planning.shield.ShieldParams.stall_ticks`."""
     guide_ahead: float = 0.0
     """Route guidance (a change of design on top of the paper): the observation's target is
@@ -215,6 +216,8 @@ class _TeamVecEnv(VecEnv):
     """Shared plumbing: the world episode, the ticker, VecEnv boilerplate."""
 
     render_mode = None
+    difficulty: tuple[float, float]
+    """Map difficulty range of the worlds (the task's config, set before ``__init__`` runs)."""
 
     def __init__(self, preset: Preset, encoder, n_agents: int, seed: int, codec: MapCodec | None,
                  obs_bounds: tuple[np.ndarray, np.ndarray]) -> None:
@@ -228,6 +231,13 @@ class _TeamVecEnv(VecEnv):
         self.episode = -1
         self._actions: np.ndarray | None = None
         self.team: EmbeddedTeam | None = None
+
+    @property
+    def current_team(self) -> EmbeddedTeam:
+        """The team of the current world (between ``reset()`` and ``close()``)."""
+        if self.team is None:
+            raise RuntimeError("no world: call reset() first")
+        return self.team
 
     # --- world
     def _new_world(self) -> None:
@@ -320,8 +330,8 @@ class NavigationVecEnv(_TeamVecEnv):
 
     # --- targets
     def _draw_targets(self, which: np.ndarray) -> None:
-        pos = self.team.state.pos
-        h, w = self.team.grid.shape
+        pos = self.current_team.state.pos
+        h, w = self.current_team.grid.shape
         for i in np.flatnonzero(which):
             row, col = int(np.floor(pos[i, 1])), int(np.floor(pos[i, 0]))
             lab = self.labels[min(max(row, 0), h - 1), min(max(col, 0), w - 1)]
@@ -340,8 +350,8 @@ class NavigationVecEnv(_TeamVecEnv):
 
     def _respawn(self, which: np.ndarray) -> None:
         """Robots ``which`` (n,) bool restart at rest at random free spots of their component."""
-        st = self.team.state
-        h, w = self.team.grid.shape
+        st = self.current_team.state
+        h, w = self.current_team.grid.shape
         apart = 2.0 * self.preset.world.collision_radius + 2.0
         for i in np.flatnonzero(which):
             row, col = int(np.floor(st.pos[i, 1])), int(np.floor(st.pos[i, 0]))
@@ -376,16 +386,16 @@ class NavigationVecEnv(_TeamVecEnv):
     def _start_world(self) -> np.ndarray:
         self._new_world()
         n = self.num_envs
-        self.targets = self.team.state.pos.copy()
+        self.targets = self.current_team.state.pos.copy()
         self.target_ticks = np.zeros(n, dtype=np.int64)
         self.new_target = np.zeros(n, dtype=bool)
         self._draw_targets(np.ones(n, dtype=bool))
         if self.teacher is not None:
-            self.teacher.reset(self.team.ids, 0)
+            self.teacher.reset(self.current_team.ids, 0)
         if self.shield is not None:
             self.shield.reset()
         if self.guide is not None:
-            self.guide.reset(self.team.ids, 0)
+            self.guide.reset(self.current_team.ids, 0)
         _, obs = self._observe()
         self._teach()
         return obs
@@ -469,20 +479,22 @@ class ExplorationVecEnv(_TeamVecEnv):
     def _teach(self) -> None:
         """The teacher's waypoint for the current view, as the action that picks it."""
         if self.teacher is not None:
-            h, w = self.team.grid.shape
+            h, w = self.current_team.grid.shape
             wp = self.teacher.choose(self.view, np.ones(self.num_envs, dtype=bool))
             a = 2.0 * np.asarray(wp, dtype=np.float64) / np.array([w - 1.0, h - 1.0]) - 1.0
             self.teacher_action = np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def _self_fraction(self) -> np.ndarray:
-        return bitmaps.popcount(self.team.minds.self_exp, axis=(1, 2)) / float(self.team.grid.size)
+        team = self.current_team
+        return bitmaps.popcount(team.minds.self_exp, axis=(1, 2)) / float(team.grid.size)
 
     def _start_world(self) -> np.ndarray:
         self._new_world()
-        self.navigator.reset(self.team.ids, int(self.team.seed))
+        team = self.current_team
+        self.navigator.reset(team.ids, int(team.seed))
         if self.teacher is not None:
-            self.teacher.reset(self.team.ids, int(self.team.seed))
-        self.waypoints = self.team.state.pos.copy()
+            self.teacher.reset(team.ids, int(team.seed))
+        self.waypoints = team.state.pos.copy()
         self.view = self.ticker.begin()
         self._teach()
         return self.builder.exploration(self.view)
@@ -538,7 +550,7 @@ class ScaledReward(VecEnvWrapper):
         super().__init__(venv)
         self.scale = float(scale)
 
-    def reset(self) -> np.ndarray:
+    def reset(self) -> VecEnvObs:
         return self.venv.reset()
 
     def step_wait(self):

@@ -67,9 +67,8 @@ from __future__ import annotations
 
 import gymnasium as gym
 import torch
-from torch import nn
-
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
 
 __all__ = ["RelativeFeatures", "CropDecoder", "centre_on_robot", "robot_cell", "fit_crop_probe", "pool_crops", "RAY_DIRECTIONS"]
 
@@ -116,6 +115,8 @@ class CropDecoder(nn.Module):
     and no gradient flows through it.  ``forward``: latents (B, D) -> occupancy (B, c, c).
     """
 
+    pool: torch.Tensor
+
     def __init__(self, ae_config: dict, crop_side: int) -> None:
         super().__init__()
         from .autoencoder import MapAutoencoder, config_from_dict
@@ -132,7 +133,7 @@ class CropDecoder(nn.Module):
         self.requires_grad_(False)
         self.train(False)
 
-    def train(self, mode: bool = True) -> "CropDecoder":
+    def train(self, mode: bool = True) -> CropDecoder:
         return super().train(False)
 
     def load_from(self, autoencoder) -> None:
@@ -179,6 +180,12 @@ class RelativeFeatures(BaseFeaturesExtractor):
     ``"exploration"`` (latent, pos, vel, neighbours).  ``map_side`` px; scales in px.
     """
 
+    crop_rays: torch.Tensor
+    canvas_offsets: torch.Tensor
+    probe_w: torch.Tensor
+    probe_fitted: torch.Tensor
+    ray_index: torch.Tensor
+
     def __init__(self, observation_space: gym.spaces.Box, *, task: str, latent_dim: int, max_neighbours: int,
                  map_side: float, target_scale: float = 50.0, neighbour_scale: float = 30.0,
                  clip: float = 3.0, latent_features: int = 128, probe_side: int = 0,
@@ -211,6 +218,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
         batch, set by behaviour cloning so that each labelled state is decoded once rather than
         once per epoch."""
         if use_decoder:
+            assert decoder_config is not None
             c = int(crop_side)
             self.crop = CropDecoder(decoder_config, c)
             q = -(-c // 4)
@@ -226,6 +234,7 @@ class RelativeFeatures(BaseFeaturesExtractor):
             g = int(map_grid)
             if g < 4:
                 raise ValueError(f"map_grid must be at least 4 cells, got {map_grid}")
+            assert decoder_config is not None
             self.crop = CropDecoder(decoder_config, g)
             q = -(-(2 * g - 1) // 8)
             self.cnn = nn.Sequential(

@@ -34,14 +34,13 @@ watched robot's four maps.
 
 from __future__ import annotations
 
-import functools
+from collections.abc import Callable
 from dataclasses import fields
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from pettingzoo import ParallelEnv
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from sim.config import Preset, get_preset
 
@@ -51,6 +50,9 @@ from .render import render_frame
 __all__ = ["SingleRobotEnv", "NavigationEnv", "ExplorationEnv", "TeamParallelEnv", "parallel_env"]
 
 RENDER_FPS = 10
+
+TeamVecEnv = NavigationVecEnv | ExplorationVecEnv
+"""The VecEnvs these envs wrap: the robots of one world as sub-environments."""
 
 
 def _preset(preset: str | Preset) -> Preset:
@@ -80,7 +82,7 @@ def _config(kind: type, config: dict[str, Any], **fixed: Any):
     return kind(**{**config, **fixed})
 
 
-def _render(vec: VecEnv, watch: int = 0) -> np.ndarray:
+def _render(vec: TeamVecEnv, watch: int = 0) -> np.ndarray:
     team = vec.team
     if team is None:
         raise RuntimeError("render() before reset()")
@@ -97,7 +99,7 @@ class SingleRobotEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
-    def __init__(self, make_vec: Callable[[int], VecEnv], seed: int = 0, render_mode: str | None = None) -> None:
+    def __init__(self, make_vec: Callable[[int], TeamVecEnv], seed: int = 0, render_mode: str | None = None) -> None:
         super().__init__()
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -170,9 +172,9 @@ class TeamParallelEnv(ParallelEnv):
     steps (None: the world's own end).  Episode and seeding as in the module docstring.
     """
 
-    metadata = {"name": "swarm_explore_team_v0", "render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
+    metadata: dict[str, Any] = {"name": "swarm_explore_team_v0", "render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
-    def __init__(self, vec: VecEnv, max_cycles: int | None = None, render_mode: str | None = None) -> None:
+    def __init__(self, vec: TeamVecEnv, max_cycles: int | None = None, render_mode: str | None = None) -> None:
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.vec = vec
@@ -184,11 +186,11 @@ class TeamParallelEnv(ParallelEnv):
         self._cycles = 0
         self._obs: np.ndarray | None = None
 
-    @functools.lru_cache(maxsize=None)
+    # Every robot has the same spaces: the VecEnv's own objects (PettingZoo wants the same
+    # object on every call, so that seeding a space sticks).
     def observation_space(self, agent: str) -> gym.spaces.Space:
         return self.vec.observation_space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> gym.spaces.Space:
         return self.vec.action_space
 
@@ -212,6 +214,7 @@ class TeamParallelEnv(ParallelEnv):
             if a in actions:
                 act[i] = np.asarray(actions[a], dtype=np.float32).reshape(2)
         obs, rew, dones, infos = self.vec.step(act)
+        assert isinstance(obs, np.ndarray)  # the team VecEnvs observe one array
         self._cycles += 1
         world_over = bool(dones.all()) and all(i.get("world_over", self.task == "exploration") for i in infos)
         capped = self.max_cycles is not None and self._cycles >= int(self.max_cycles)
@@ -255,7 +258,7 @@ def parallel_env(task: str = "exploration", preset: str | Preset = "small", n_ag
     p = _preset(preset)
     enc = _encoder(encoder, p)
     if task == "navigation":
-        vec: VecEnv = NavigationVecEnv(p, enc, _config(NavEnvConfig, config, n_agents=int(n_agents)), seed=int(seed))
+        vec: TeamVecEnv = NavigationVecEnv(p, enc, _config(NavEnvConfig, config, n_agents=int(n_agents)), seed=int(seed))
     elif task == "exploration":
         vec = ExplorationVecEnv(p, enc, _config(ExplEnvConfig, config, n_agents=int(n_agents)), seed=int(seed))
     else:

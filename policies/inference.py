@@ -42,7 +42,7 @@ class one_thread:
     (the embedded process uses every core, a robot process one thread; one thread inside the
     actor keeps both on the same reduction order)."""
 
-    def __enter__(self) -> "one_thread":
+    def __enter__(self) -> one_thread:
         import torch
 
         self._threads = torch.get_num_threads()
@@ -96,17 +96,22 @@ def batched_actions(model: Any, obs: np.ndarray, *, blocked: np.ndarray | None =
             for lo in range(0, n, rows):
                 hi = min(lo + rows, n)
                 if blk is not None:
+                    assert fe is not None
                     fe.blocked = _pad_rows(blk[lo:hi], rows)
                 if occ is not None:
+                    assert fe is not None
                     fe.occupancy_override = _pad_rows(occ[lo:hi], rows)
                 a = actor(_pad_rows(x[lo:hi], rows), deterministic=True)
                 out[lo:hi] = a[: hi - lo].numpy()
                 if props is not None:
+                    assert fe is not None  # only an extractor proposes
                     props[lo:hi] = fe.last_proposal[: hi - lo].numpy()
     finally:
         if blk is not None:
+            assert fe is not None
             fe.blocked = None
         if occ is not None:
+            assert fe is not None
             fe.occupancy_override = None
     return np.clip(out, -1.0, 1.0), props
 

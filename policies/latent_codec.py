@@ -44,8 +44,8 @@ wrap it too).
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -248,7 +248,7 @@ class LatentCodec:
         return p.dtype.str.encode() + b"|" + np.ascontiguousarray(p).tobytes()
 
     @staticmethod
-    def _lookup(cache: "OrderedDict[bytes, np.ndarray]", keys: list[bytes], zs: list[np.ndarray], decode,
+    def _lookup(cache: OrderedDict[bytes, np.ndarray], keys: list[bytes], zs: list[np.ndarray], decode,
                 keep: int) -> list[np.ndarray]:
         """The cached result of each key, ``decode(latents)`` -> one result per latent for the
         keys not cached yet (each once, in one batch); keeps the ``keep`` most recent, at least

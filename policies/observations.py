@@ -32,9 +32,9 @@ import numpy as np
 
 from agents import bitmaps
 from agents.types import MindView
+from sim.config import Preset
 
 from .inference import LatentCache
-from sim.config import Preset
 
 __all__ = ["ObservationBuilder", "nav_layout", "expl_layout", "nav_bounds", "expl_bounds", "disk_offsets"]
 

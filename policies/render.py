@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 
 __all__ = ["ground_rgb", "render_frame"]
 
@@ -50,7 +51,9 @@ def render_frame(grid: np.ndarray, frame, sensing_radius: float, watch: int = 0,
         a.set_xticks([])
         a.set_yticks([])
     fig.tight_layout()
-    fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    canvas = fig.canvas
+    assert isinstance(canvas, FigureCanvasAgg)  # the Agg backend, chosen above
+    canvas.draw()
+    img = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)
     return img

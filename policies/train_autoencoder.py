@@ -32,9 +32,10 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -45,7 +46,8 @@ from .ae_data import AEDataset, DataSpec, GeneratedMaps, Mix, PackedPairPool, Pa
 if TYPE_CHECKING:  # torch is imported by the functions that need it: the CLI's flags stay light
     from .autoencoder import MapAutoencoder
 
-__all__ = ["TrainArgs", "train", "evaluate", "evaluate_weights", "save_weights", "WEIGHTS_FORMAT", "main", "add_arguments", "args_from_namespace"]
+__all__ = ["TrainArgs", "train", "evaluate", "evaluate_weights", "save_weights", "WEIGHTS_FORMAT", "main", "add_arguments",
+    "args_from_namespace"]
 
 WEIGHTS_FORMAT = "swarm-ae/1"
 
@@ -173,8 +175,9 @@ def evaluate_weights(
     ``.json`` (or ``data_seed``/``maps``), with partial maps from ``partials`` (default: the
     random-walk source; pass a :class:`PackedPairPool` of held-out rollout maps to measure
     on the maps the codec really carries)."""
-    from .latent_codec import load_autoencoder, weights_path
     from sim.config import PRESETS
+
+    from .latent_codec import load_autoencoder, weights_path
 
     model = load_autoencoder(weights)
     path = weights_path(str(weights)) if str(weights) in PRESETS else Path(weights)
@@ -293,7 +296,8 @@ def save_weights(model: MapAutoencoder, path: Path, preset: str, half: bool) -> 
     from .autoencoder import config_to_dict
 
     sd = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in model.state_dict().items()}
-    obj = {"format": WEIGHTS_FORMAT, "config": config_to_dict(model.cfg), "preset": preset, "dtype": "float16" if half else "float32", "state_dict": sd}
+    obj = {"format": WEIGHTS_FORMAT, "config": config_to_dict(model.cfg), "preset": preset,
+        "dtype": "float16" if half else "float32", "state_dict": sd}
     _atomic_save(obj, path)
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -330,7 +334,8 @@ def train(
     elif maps.spec.size != cfg.input_size:
         raise ValueError(f"maps are {maps.spec.size}px but the model takes {cfg.input_size}px")
     spec = maps.spec
-    log(f"data: {len(maps)} maps {spec.size}px seed {spec.seed} (train {maps.train_idx.size}, test {maps.test_idx.size}) in {time.time() - t0:.1f}s")
+    log(f"data: {len(maps)} maps {spec.size}px seed {spec.seed} (train {maps.train_idx.size}, test {maps.test_idx.size}) in "
+        f"{time.time() - t0:.1f}s")
 
     torch.manual_seed(args.seed)
     model = MapAutoencoder(cfg)
@@ -372,7 +377,8 @@ def train(
         model.train()
         e_t0 = time.time()
         losses = []
-        bar = tqdm(data.batches(epoch, args.batch), total=steps, desc=f"epoch {epoch + 1}/{args.epochs}", unit="step", disable=not args.progress, file=sys.stderr, mininterval=5.0)
+        bar = tqdm(data.batches(epoch, args.batch), total=steps, desc=f"epoch {epoch + 1}/{args.epochs}", unit="step",
+            disable=not args.progress, file=sys.stderr, mininterval=5.0)
         for s, xb in enumerate(bar):
             for g in opt.param_groups:
                 g["lr"] = _lr_at(args, epoch * steps + s, total)
@@ -388,7 +394,8 @@ def train(
             if s % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}")
         train_seconds += time.time() - e_t0
-        rec: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "lr": _lr_at(args, (epoch + 1) * steps, total), "seconds": time.time() - e_t0}
+        rec: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "lr": _lr_at(args, (epoch + 1) * steps,
+            total), "seconds": time.time() - e_t0}
         last = epoch + 1 == args.epochs
         out_of_time = args.time_limit_min > 0 and (time.time() - run_t0) / 60 >= args.time_limit_min
         out_of_time = out_of_time or (args.stop_after > 0 and epoch + 1 >= args.stop_after)

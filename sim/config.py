@@ -119,7 +119,7 @@ class Preset:
         r = self.radio.range_px
         return self.world.sensing_radius if r is None else float(r)
 
-    def with_overrides(self, **sections: dict[str, Any]) -> "Preset":
+    def with_overrides(self, **sections: dict[str, Any]) -> Preset:
         """A copy with fields replaced per section, e.g. ``world={"size": 128}``."""
         changes = {name: replace(getattr(self, name), **values) for name, values in sections.items()}
         return replace(self, **changes)

@@ -71,7 +71,7 @@ class RobotState:
                 setattr(self, name, np.zeros(n, dtype=np.int64))
 
     @classmethod
-    def at_rest(cls, pos: np.ndarray) -> "RobotState":
+    def at_rest(cls, pos: np.ndarray) -> RobotState:
         """Robots at ``pos`` (N, 2) with zero velocity and zero counters."""
         pos = np.asarray(pos, dtype=np.float64).reshape(-1, 2)
         return cls(pos=pos, vel=np.zeros_like(pos))
@@ -126,7 +126,7 @@ def in_forbidden(forbidden: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """(N,) bool: position (N, 2) lies in a forbidden cell, outside the map, or is not finite."""
     pos = np.asarray(pos, dtype=np.float64).reshape(-1, 2)
     h, w = forbidden.shape
-    ok = np.isfinite(pos).all(axis=1)
+    ok = np.all(np.isfinite(pos), axis=1)
     safe = np.where(ok[:, None], pos, -1.0)
     col = np.floor(safe[:, 0]).astype(np.int64)
     row = np.floor(safe[:, 1]).astype(np.int64)
@@ -177,7 +177,7 @@ def step(
     if forbidden is None:
         forbidden = forbidden_grid(grid, cfg.collision_radius)
 
-    rejected = ~np.isfinite(accel).all(axis=1)
+    rejected = ~np.all(np.isfinite(accel), axis=1)
     a = clip_norm(accel, cfg.max_acceleration)
     v_new = clip_norm(state.vel + a * cfg.dt, cfg.max_velocity)
     p_new = state.pos + v_new * cfg.dt

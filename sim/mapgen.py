@@ -17,8 +17,8 @@ feed hand-made layers through the real code path.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
-from typing import Sequence
 
 import numpy as np
 

@@ -34,7 +34,7 @@ def coverage(explored_any: np.ndarray) -> float:
 def collective_explored(fused_exp: np.ndarray) -> np.ndarray:
     """OR over robots: (N, H, W) bool -> (H, W) bool.  Works for any per-robot map stack
     (e.g. the collective obstacle map from the fused obstacle maps)."""
-    return np.asarray(fused_exp, dtype=bool).any(axis=0)
+    return np.any(np.asarray(fused_exp, dtype=bool), axis=0)
 
 
 def map_accuracy(ground: np.ndarray, obstacles: np.ndarray, explored: np.ndarray) -> float:

@@ -25,8 +25,9 @@ in ascending id, for each its receivers in ascending id (never itself), the link
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -185,9 +186,14 @@ class RadioModel:
             raise ValueError(f"sender ids {senders.tolist()} outside 0..{self.n - 1}")
         if len(np.unique(senders)) != len(senders):
             raise ValueError("a robot sends at most one message per tick")
-        by_sender = None if callable(payloads) else dict(zip(senders.tolist(), payloads))
-        if by_sender is not None and len(by_sender) != len(senders):
-            raise ValueError(f"{len(senders)} senders but {len(payloads)} payload lists")
+        fetch: Callable[[int], Sequence[Any]]
+        if callable(payloads):
+            fetch = payloads
+        else:
+            by_sender = dict(zip(senders.tolist(), payloads))
+            if len(by_sender) != len(senders):
+                raise ValueError(f"{len(senders)} senders but {len(payloads)} payload lists")
+            fetch = by_sender.__getitem__
 
         d = positions[:, None, :] - positions[None, :, :]
         in_range = d[..., 0] ** 2 + d[..., 1] ** 2 <= self.comm_range * self.comm_range
@@ -209,7 +215,7 @@ class RadioModel:
                     self.counts["dropped_loss"][a, b] += 1
                     continue
                 if items is None:
-                    items = tuple(payloads(a) if by_sender is None else by_sender[a])
+                    items = tuple(fetch(a))
                 sigma = float(self.sigma[a, b])
                 copies = tuple(self._transmit(p, sigma, rng) for p in items)
                 due = int(tick) + 1 + int(self.latency[a, b])

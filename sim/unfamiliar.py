@@ -24,7 +24,7 @@ can reach at all are filled, so coverage targets stay attainable.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from scipy import ndimage

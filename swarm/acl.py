@@ -110,10 +110,12 @@ import hmac
 import json
 import os
 import secrets
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Optional, Union
+from typing import Any
 
+from .errors import UsageError
 from .keys import SERVICE_ROLES, Keys, check_robot_id
 from .keystore import KeyStoreError, key_path, load_key
 
@@ -147,7 +149,7 @@ SERVICE_SECRET_FILE = "services.key"
 DICTIONARY_FILE = "zenoh-users.txt"
 _CONTEXT = b"swarm zenoh usrpwd v1"
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 
 @dataclass(frozen=True)
@@ -214,7 +216,7 @@ def load_service_secret(keys_dir: PathLike) -> bytes:
         raise KeyStoreError(f"{exc} (the service secret: swarm.acl.ensure_service_secret({str(keys_dir)!r}) makes it)") from None
 
 
-def load_credential(keys_dir: PathLike, role: str, robot: Optional[int] = None) -> Credential:
+def load_credential(keys_dir: PathLike, role: str, robot: int | None = None) -> Credential:
     """The credential of one process: ``role="agent"`` with ``robot``, or a service role."""
     if role == "agent":
         if robot is None:
@@ -231,7 +233,7 @@ def all_credentials(keys_dir: PathLike, n_robots: int) -> list[Credential]:
     return out
 
 
-def write_dictionary(keys_dir: PathLike, n_robots: int, path: Optional[PathLike] = None) -> Path:
+def write_dictionary(keys_dir: PathLike, n_robots: int, path: PathLike | None = None) -> Path:
     """The usrpwd dictionary of a run (``user:password`` per line, mode 0600); returns its path
     (default ``keys_dir/zenoh-users.txt``).  Makes the service secret when missing."""
     ensure_service_secret(keys_dir)
@@ -334,7 +336,7 @@ def _set_credential(cfg, cred: Credential) -> None:
 
 
 def apply_listener(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: str = "sim",
-                   dictionary: Optional[PathLike] = None):
+                   dictionary: PathLike | None = None):
     """Make ``cfg`` (a :class:`zenoh.Config`) a protected listener: its own credential, the
     usrpwd dictionary (written when ``dictionary`` is None), the ACL.  The sim and the radio
     also take their fixed :func:`service_zid` and trust the other one's (the radio dials the
@@ -352,7 +354,7 @@ def apply_listener(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: st
     return cfg
 
 
-def apply_connector(cfg, keys_dir: PathLike, role: str, robot: Optional[int] = None):
+def apply_connector(cfg, keys_dir: PathLike, role: str, robot: int | None = None):
     """Give ``cfg`` the credential of ``role`` (``"agent"`` with ``robot``); in peer mode also
     stop it listening (an unprotected listener would bypass the hubs' ACL).  Returns ``cfg``."""
     _set_credential(cfg, load_credential(keys_dir, role, robot))
@@ -365,8 +367,8 @@ def apply_connector(cfg, keys_dir: PathLike, role: str, robot: Optional[int] = N
     return cfg
 
 
-def secure_config(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: str, robot: Optional[int] = None,
-                  listener: Optional[bool] = None):
+def secure_config(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: str, robot: int | None = None,
+                  listener: bool | None = None):
     """One call per process: ``role`` in :data:`ROLES`; ``listener`` defaults to ``role`` in
     :data:`LISTENER_ROLES`.  The keys directory must hold the robots' keys (``swarm keys``);
     the service secret is made there when missing (by the first listener)."""
@@ -378,7 +380,7 @@ def secure_config(cfg, keys_dir: PathLike, run_id: str, n_robots: int, role: str
     return apply_connector(cfg, keys_dir, role, robot)
 
 
-def connector_config(settings, keys_dir: PathLike, role: str, robot: Optional[int] = None):
+def connector_config(settings, keys_dir: PathLike, role: str, robot: int | None = None):
     """A :class:`zenoh.Config` for a process that joins a secure run from outside the nodes
     (the launcher's progress watcher, ``swarm faults``, ``swarm telemetry``): ``settings`` (a
     :class:`swarm.transport.TransportSettings`) built, gossip off, ``role``'s credential
@@ -390,11 +392,10 @@ def connector_config(settings, keys_dir: PathLike, role: str, robot: Optional[in
     return apply_connector(cfg, keys_dir, role, robot)
 
 
-def outside_connector(settings, keys_dir: Optional[PathLike], role: str, missing_keys: str):
+def outside_connector(settings, keys_dir: PathLike | None, role: str, missing_keys: str):
     """:func:`connector_config` for a CLI tool joining a ``--secure`` run as ``role``, with the
-    user's mistakes as one-line :class:`swarm.cli.UsageError` messages: no key directory
+    user's mistakes as one-line :class:`swarm.errors.UsageError` messages: no key directory
     (``missing_keys`` says how to give one), client mode, or no readable credential."""
-    from .cli import UsageError
     from .keystore import KeyStoreError
 
     if keys_dir is None:

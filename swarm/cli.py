@@ -3,7 +3,7 @@
 Each subcommand lives in its own ``swarm/cmd_<name>.py`` module exposing
 ``register(subparsers) -> None``, which adds its parser and sets ``func`` to a callable
 ``func(args) -> int``.  Errors the user can fix (bad arguments, unreadable files) raise
-:class:`UsageError` and end as one line on stderr with exit code 2.
+:class:`swarm.errors.UsageError` and end as one line on stderr with exit code 2.
 """
 
 from __future__ import annotations
@@ -11,9 +11,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from typing import Sequence
+from collections.abc import Sequence
+from typing import Any
 
-__all__ = ["main", "UsageError", "COMMAND_MODULES"]
+from .errors import UsageError
+from .helpfmt import HelpFormatter, VersionAction
+
+__all__ = ["main", "COMMAND_MODULES", "version_line"]
 
 COMMAND_MODULES = [
     "swarm.cmd_mapgen",
@@ -24,17 +28,19 @@ COMMAND_MODULES = [
     "swarm.cmd_faults",
     "swarm.cmd_telemetry",
     "swarm.cmd_compose",
+    "swarm.cmd_collect",
     "swarm.cmd_keys",
     "swarm.cmd_figures",
 ]
 
 
-class UsageError(Exception):
-    """A problem with what the user asked for; printed as one line, exit code 2."""
-
-
 class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line (no usage dump), exit code 2."""
+    """An ArgumentParser whose errors are one line (no usage dump), exit code 2, and whose
+    help is plain text with every default shown (:class:`swarm.helpfmt.HelpFormatter`)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs["formatter_class"] = HelpFormatter
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
@@ -42,6 +48,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="swarm", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action=VersionAction, version=version_line())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
         try:
@@ -52,6 +59,22 @@ def build_parser() -> argparse.ArgumentParser:
             raise
         module.register(sub)
     return parser
+
+
+def version_line() -> str:
+    """``swarm-explore 0.1.0 (Python 3.11.7, torch 2.13.0, eclipse-zenoh 1.x)``: what a bug
+    report needs; versions come from the installed distributions' metadata."""
+    import platform
+    from importlib import metadata
+
+    def ver(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    deps = ", ".join(f"{d} {ver(d)}" for d in ("torch", "eclipse-zenoh", "pymavlink", "stable-baselines3"))
+    return f"swarm-explore {ver('swarm-explore')} (Python {platform.python_version()}, {deps})"
 
 
 def _expand(argv: list[str]) -> list[str]:

@@ -13,7 +13,8 @@
 
 Episode e of a cell uses run seed ``--seed + e``: the map, the spawns and the radio draws
 depend only on it, so every planner meets the same worlds.  Episodes run in parallel worker
-processes (``--workers``); results are simulated times, never wall clock.
+processes (``--workers``); results are simulated times, never wall clock (the protocol:
+:mod:`swarm.evaluation`).
 """
 
 from __future__ import annotations
@@ -22,29 +23,22 @@ import argparse
 import csv
 import functools
 import json
-import multiprocessing
 import os
-import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from .args import difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name
+from .cmd_eval_ae import register_autoencoder_eval
+from .cmd_eval_nav import register_navigation_eval
+from .cmd_results import register_results
+from .errors import UsageError
+from .evaluation import aggregate, mean_curve, run_all, seeded_scenarios
 from .noise_paired import run_paired_episode
-from .scenario import CODECS, PLANNERS, Scenario
+from .scenario import CODECS, planner_list
 
-__all__ = ["register", "run_episode", "aggregate"]
-
-
-def _planner_list(text: str) -> list[str]:
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [n for n in names if n not in PLANNERS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown planner(s) {bad or text!r} (known: {', '.join(PLANNERS)})")
-    return names
+__all__ = ["register", "main_grid", "main_noise", "main_unfamiliar"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -61,14 +55,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--out", required=True)
 
     g = esub.add_parser("grid", help="time and distance to 80 %% over N x d (Tables 3-4)")
-    g.add_argument("--planner", type=_planner_list, default=["frontier", "utility"], help="comma-separated planners")
+    g.add_argument("--planner", type=planner_list, default=["frontier", "utility"], help="comma-separated planners")
     g.add_argument("--agents", type=int_list, default=[1, 5, 10, 15, 20])
     g.add_argument("--difficulty", type=difficulty_list, default=[0.1, 0.2, 0.3, 0.4])
     common(g)
     g.set_defaults(func=main_grid)
 
     n = esub.add_parser("noise", help="final map accuracy over beta x sigma (Fig. 16)")
-    n.add_argument("--planner", type=_planner_list, default=["utility"])
+    n.add_argument("--planner", type=planner_list, default=["utility"])
     n.add_argument("--beta", type=float_list, default=[0.1, 0.3, 0.5, 0.7, 0.9])
     n.add_argument("--sigma", type=float_list, default=[0.0, 0.001, 0.002, 0.003, 0.004])
     n.add_argument("--agents", type=positive_int, default=10)
@@ -81,109 +75,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     n.set_defaults(func=main_noise, codec="latent")
 
     u = esub.add_parser("unfamiliar", help="handcrafted unfamiliar maps (Sec. 7.2)")
-    u.add_argument("--planner", type=_planner_list, default=["frontier", "utility"])
+    u.add_argument("--planner", type=planner_list, default=["frontier", "utility"])
     u.add_argument("--agents", type=int_list, default=[10])
     common(u)
     u.set_defaults(func=main_unfamiliar)
 
-    from .cmd_eval_ae import register_autoencoder_eval
-    from .cmd_eval_nav import register_navigation_eval
-    from .cmd_results import register_results
-
     register_results(esub, common)
     register_autoencoder_eval(esub)
     register_navigation_eval(esub)
-
-
-def run_episode(sc_dict: dict) -> dict:
-    """Run one scenario (given as :meth:`Scenario.to_dict`) and return its metrics + curve."""
-    from .cmd_run import run_embedded
-
-    sc = Scenario.from_dict(sc_dict)
-    team, metrics = run_embedded(sc, progress=False)
-    metrics["curve"] = [round(float(c), 5) for c in team.recorder.curve]
-    metrics["scenario"] = sc_dict
-    return metrics
-
-
-def _one_thread() -> None:
-    """Worker initializer: one torch thread per worker, so ``workers`` processes share the
-    cores instead of oversubscribing them (the learned planner runs torch every tick); and on
-    Linux the worker is killed when the parent dies (a SIGTERM to ``swarm eval`` would leave
-    spawned workers running otherwise)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-            import signal
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-    try:
-        import torch
-    except ImportError:  # the classical planners do not need it
-        return
-    torch.set_num_threads(1)
-
-
-def _run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str, episode=None) -> list[dict]:
-    """Run every scenario with ``episode`` (default :func:`run_episode`; a picklable function of
-    the scenario dict), in ``workers`` processes; logs each result to ``out/episodes.jsonl``."""
-    episode = episode or run_episode
-    out.mkdir(parents=True, exist_ok=True)
-    results: list[dict] = []
-    with open(out / "episodes.jsonl", "w") as log, tqdm(total=len(scenarios), desc=desc, unit="episode") as bar:
-        for r in map_in_workers(episode, [s.to_dict() for s in scenarios], workers):
-            results.append(r)
-            log.write(json.dumps({k: v for k, v in r.items() if k != "curve"}, default=float) + "\n")
-            log.flush()
-            bar.update(1)
-            t = r.get("t80_s")
-            bar.set_postfix_str(f"last T80 {t:.0f}s" if t is not None else "last: limit")
-    return results
-
-
-def map_in_workers(fn, items: list, workers: int):
-    """``fn`` (picklable) over ``items``, in order, in ``workers`` one-thread processes (1: in
-    this one); yields each result as it comes.  Unstarted work is cancelled on an error."""
-    if workers <= 1:
-        yield from map(fn, items)
-        return
-    # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
-    try:
-        yield from pool.map(fn, items)
-    finally:
-        pool.shutdown(cancel_futures=True)
-
-
-def episode_time(m: dict) -> float:
-    """Time to 80 % in simulated seconds, or the time limit when never reached (Table 3)."""
-    return float(m["t80_s"]) if m.get("t80_s") is not None else float(m["duration_s"])
-
-
-def aggregate(results: list[dict], keys: tuple[str, ...]) -> dict[tuple, dict[str, float]]:
-    """Mean and std of time, distance and other metrics per cell named by ``keys``."""
-    cells: dict[tuple, list[dict]] = {}
-    for r in results:
-        sc = r["scenario"]
-        cells.setdefault(tuple(sc[k] if k in sc else sc["radio"][k] for k in keys), []).append(r)
-    table = {}
-    for key, rs in cells.items():
-        times = np.array([episode_time(r) for r in rs])
-        dist = np.array([r["distance_px"] for r in rs])
-        acc = np.array([r["accuracy"] for r in rs])
-        table[key] = {
-            "episodes": len(rs), "time_mean": float(times.mean()), "time_std": float(times.std()),
-            "distance_mean": float(dist.mean()), "distance_std": float(dist.std()),
-            "reached": int(sum(r.get("t80_s") is not None for r in rs)),
-            "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std()),
-            "collisions_mean": float(np.mean([r["collisions"] for r in rs])),
-            "curve_area_mean": float(np.mean([r.get("curve_area", 0.0) for r in rs])),
-            "overlap_mean": float(np.mean([r.get("overlap_ratio", 0.0) for r in rs])),
-            "bytes_per_robot_s_mean": float(np.mean([r["bytes_sent_per_robot_s"] for r in rs])),
-        }
-    return table
 
 
 def _markdown_table(title: str, rows: list, cols: list, cell) -> str:
@@ -193,29 +92,16 @@ def _markdown_table(title: str, rows: list, cols: list, cell) -> str:
     return "\n".join([f"**{title}**", "", head, sep, *body, ""])
 
 
-def _scenarios(args, planner: str, cells) -> list[Scenario]:
-    from sim.config import get_preset
-
-    preset = get_preset(args.preset)
-    if args.max_steps is not None:
-        preset = preset.with_overrides(episode={"max_steps": args.max_steps})
-    out = []
-    for extra in cells:
-        for e in range(args.episodes):
-            base = Scenario(preset=preset, difficulty=0.3, seed=args.seed + e, n_agents=1, planner=planner, codec=args.codec)
-            out.append(extra(base))
-    return out
-
-
 def main_grid(args: argparse.Namespace) -> int:
     from .plots import plot_curves, plot_grid_tables
 
     out = Path(args.out)
-    md = [f"# Exploration grid: preset `{args.preset}`, {args.episodes} episodes per cell, seeds {args.seed}..{args.seed + args.episodes - 1}", ""]
+    md = [f"# Exploration grid: preset `{args.preset}`, {args.episodes} episodes per cell, seeds "
+          f"{args.seed}..{args.seed + args.episodes - 1}", ""]
     summary = {}
     for planner in args.planner:
         cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
-        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"eval {planner}")
+        results = run_all(seeded_scenarios(args, planner, cells), args.workers, out / planner, f"eval {planner}")
         table = aggregate(results, ("n_agents", "difficulty"))
         summary[planner] = {f"{n},{d}": v for (n, d), v in table.items()}
         with open(out / planner / "table.csv", "w", newline="") as f:
@@ -229,16 +115,17 @@ def main_grid(args: argparse.Namespace) -> int:
                             f"{v['bytes_per_robot_s_mean']:.0f}"])
         md.append(f"## {planner}\n")
         md.append(_markdown_table("Average time (s) to 80 % (limit counts as the time limit)", args.agents, args.difficulty,
-                                  lambda n, d: f"{table[(n, d)]['time_mean']:.2f} ± {table[(n, d)]['time_std']:.2f}"))
+                                  lambda n, d, table=table: f"{table[(n, d)]['time_mean']:.2f} ± {table[(n, d)]['time_std']:.2f}"))
         md.append(_markdown_table("Average summed distance (px)", args.agents, args.difficulty,
-                                  lambda n, d: f"{table[(n, d)]['distance_mean']:.0f} ± {table[(n, d)]['distance_std']:.0f}"))
+                                  lambda n, d, table=table: f"{table[(n, d)]['distance_mean']:.0f} ± {table[(n, d)]['distance_std']:.0f}"))
         md.append(_markdown_table("Episodes reaching 80 %", args.agents, args.difficulty,
-                                  lambda n, d: f"{table[(n, d)]['reached']}/{table[(n, d)]['episodes']}"))
+                                  lambda n, d, table=table: f"{table[(n, d)]['reached']}/{table[(n, d)]['episodes']}"))
         plot_grid_tables(table, args.agents, args.difficulty, out / planner, planner)
         by_n: dict[int, list] = {}
         for r in results:
             by_n.setdefault(r["scenario"]["n_agents"], []).append(r["curve"])
-        plot_curves({f"N={n}": _mean_curve(c) for n, c in sorted(by_n.items())}, 0.1, out / planner / "coverage_curves.png", f"{planner}: mean coverage")
+        plot_curves({f"N={n}": mean_curve(c) for n, c in sorted(by_n.items())}, 0.1, out / planner / "coverage_curves.png",
+            f"{planner}: mean coverage")
     (out / "results.md").write_text("\n".join(md) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print("\n".join(md))
@@ -246,17 +133,9 @@ def main_grid(args: argparse.Namespace) -> int:
     return 0
 
 
-def _mean_curve(curves: list[list[float]]) -> np.ndarray:
-    """Mean of coverage curves of different lengths (each held at its last value)."""
-    t = max(len(c) for c in curves)
-    arr = np.array([np.pad(np.asarray(c, float), (0, t - len(c)), mode="edge") for c in curves])
-    return arr.mean(0)
-
-
 def main_noise(args: argparse.Namespace) -> int:
     from sim.config import get_preset
 
-    from .cli import UsageError
     from .plots import plt
 
     out = Path(args.out)
@@ -278,7 +157,7 @@ def main_noise(args: argparse.Namespace) -> int:
     md = [f"# Noise test: accuracy over beta x sigma, N={args.agents}, d={args.difficulty}, codec {args.codec}, "
           f"{args.episodes} episodes, {how}", ""]
     for planner in args.planner:
-        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"noise {planner}", episode)
+        results = run_all(seeded_scenarios(args, planner, cells), args.workers, out / planner, f"noise {planner}", episode)
         acc: dict[tuple, list] = {}
         for r in results:
             sigma = r["scenario"]["radio"]["noise_sigma"]
@@ -321,11 +200,12 @@ def main_unfamiliar(args: argparse.Namespace) -> int:
     cells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.agents for k in UNFAMILIAR_KINDS]
     md = [f"# Unfamiliar maps: preset `{args.preset}`, {args.episodes} episodes per kind", ""]
     for planner in args.planner:
-        results = _run_all(_scenarios(args, planner, cells), args.workers, out / planner, f"unfamiliar {planner}")
+        results = run_all(seeded_scenarios(args, planner, cells), args.workers, out / planner, f"unfamiliar {planner}")
         table = aggregate(results, ("n_agents", "unfamiliar"))
         md.append(f"## {planner}\n\n| N | map kind | time to 80 % (s) | distance (px) | reached |\n|---|---|---|---|---|")
         for (n, k), v in sorted(table.items()):
-            md.append(f"| {n} | {k} | {v['time_mean']:.1f} ± {v['time_std']:.1f} | {v['distance_mean']:.0f} | {v['reached']}/{v['episodes']} |")
+            md.append(f"| {n} | {k} | {v['time_mean']:.1f} ± {v['time_std']:.1f} | {v['distance_mean']:.0f} | "
+                      f"{v['reached']}/{v['episodes']} |")
         md.append("")
     (out / "results.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

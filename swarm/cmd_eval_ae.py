@@ -16,6 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
+from .errors import UsageError
+
 __all__ = ["register_autoencoder_eval", "main_autoencoder"]
 
 SETS = ("full", "partial_obstacles", "partial_explored")
@@ -47,8 +49,6 @@ def main_autoencoder(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from policies.train_autoencoder import evaluate_weights
-
-    from .cli import UsageError
 
     names = [w.strip() for w in str(args.weights).split(",") if w.strip()]
     if not names:

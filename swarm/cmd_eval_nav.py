@@ -17,6 +17,8 @@ import argparse
 from pathlib import Path
 
 from .args import positive_int, preset_name
+from .errors import UsageError
+from .evaluation import map_in_workers, nav_job
 
 __all__ = ["register_navigation_eval", "main_navigation", "seed_range"]
 
@@ -59,10 +61,6 @@ def main_navigation(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from policies.sac.evaluation import merge_navigation_evals
-
-    from .cli import UsageError
-    from .cmd_eval import map_in_workers
-    from .cmd_results import nav_job
 
     files = [w.strip() for w in str(args.weights).split(",") if w.strip()]
     for f in files:

@@ -22,9 +22,9 @@ import asyncio
 import json
 import time
 from pathlib import Path
-from typing import Optional
 
 from .args import nonneg_int, probability
+from .errors import UsageError
 
 __all__ = ["register", "parse_link", "parse_partition", "send_fault", "query_faults"]
 
@@ -83,8 +83,7 @@ def _where_args(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("faults", help="inject radio faults into a running distributed run", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("faults", help="inject radio faults into a running distributed run", description=__doc__)
     fs = p.add_subparsers(dest="faults_command", required=True, metavar="{set,clear,show}")
     s = fs.add_parser("set", help="change loss / noise / latency / link state / partition")
     s.add_argument("--loss", type=probability, default=None, help="loss probability per message and link")
@@ -109,7 +108,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _locate(args: argparse.Namespace):
-    from .cli import UsageError
     from .keys import Keys
     from .transport import settings_from
 
@@ -136,7 +134,7 @@ def _locate(args: argparse.Namespace):
                                listen=() if mode == "client" else (args.listen or None))
 
 
-def query_faults(session, keys, timeout: float = 2.0) -> Optional[dict]:
+def query_faults(session, keys, timeout: float = 2.0) -> dict | None:
     """The radio's current faults (``ctl/faults/state``), or None when no radio answers."""
     for reply in session.get(keys.faults_state, timeout=timeout):
         try:
@@ -146,10 +144,10 @@ def query_faults(session, keys, timeout: float = 2.0) -> Optional[dict]:
     return None
 
 
-async def send_fault(session, keys, cmd, timeout: float = 10.0) -> Optional[dict]:
+async def send_fault(session, keys, cmd, timeout: float = 10.0) -> dict | None:
     """Publish ``cmd`` once the radio subscribes; returns the radio's state once it holds it."""
     from .transport import Bridge
-    from .wire import encode_control
+    from .wire.control import encode_control
 
     with Bridge(session) as bridge:
         if not await bridge.wait_subscribers([keys.faults], timeout=timeout):
@@ -184,9 +182,9 @@ def _secured(args: argparse.Namespace, settings):
 
 
 def main(args: argparse.Namespace) -> int:
-    from .cli import UsageError
     from .transport import TransportError, open_session
-    from .wire import FaultCommand, WireError
+    from .wire.control import FaultCommand
+    from .wire.rejects import WireError
 
     keys, settings = _locate(args)
     settings = _secured(args, settings)

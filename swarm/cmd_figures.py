@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .args import nonneg_int, preset_name
+from .errors import UsageError
 
 __all__ = ["register", "reconstruction_inputs"]
 
@@ -84,7 +85,6 @@ def main_reconstruction(args: argparse.Namespace) -> int:
     from policies.latent_codec import load_autoencoder
     from sim.config import get_preset
 
-    from .cli import UsageError
     from .plots import plt
 
     preset = get_preset(args.preset)

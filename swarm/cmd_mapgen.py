@@ -13,6 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .args import difficulty, nonneg_int, positive_int, preset_name
+from .errors import UsageError
 
 __all__ = ["register"]
 
@@ -20,7 +21,8 @@ __all__ = ["register"]
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mapgen", help="generate ground maps", description=__doc__)
     p.add_argument("--preset", type=preset_name, default="small")
-    p.add_argument("--difficulty", type=difficulty, default=None, help="d in [0, 1] (default: 0.3 for one map, random in [0.1, 0.4] for --count)")
+    p.add_argument("--difficulty", type=difficulty, default=None,
+        help="d in [0, 1] (default: 0.3 for one map, random in [0.1, 0.4] for --count)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--count", type=positive_int, default=None, help="number of maps (writes an .npz)")
     p.add_argument("--size", type=positive_int, default=None, help="map side in px (default: the preset's L)")
@@ -47,7 +49,6 @@ def main(args: argparse.Namespace) -> int:
     from sim.config import get_preset
     from sim.mapgen import generate_map, generate_maps
 
-    from .cli import UsageError
     from .mapio import save_grid_png
 
     preset = get_preset(args.preset)

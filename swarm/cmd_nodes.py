@@ -13,12 +13,9 @@ import asyncio
 from pathlib import Path
 
 from .args import nonneg_int
+from .nodes.timing import DEFAULT_SIM_GRACE_S
 
-__all__ = ["register", "DEFAULT_SIM_GRACE_S"]
-
-DEFAULT_SIM_GRACE_S = 10.0
-"""Default ``--sim-grace`` (s) of the radio and the agents; equals ``radio_node.DEFAULT_SIM_GRACE_S``
-and ``agent_node.DEFAULT_SIM_GRACE_S`` (not imported here: the CLI would load numpy to print help)."""
+__all__ = ["register"]
 
 
 def _seconds(text: str) -> float:

@@ -29,11 +29,15 @@ from tqdm import tqdm
 from sim.config import get_preset
 
 from .args import difficulty_list, int_list, positive_int
+from .errors import UsageError
+from .evaluation import NAV_ROWS, aggregate, map_in_workers, mean_curve, nav_args, nav_job, run_all, seeded_scenarios
+from .scenario import planner_list
 
+__all__ = ["register_results", "main_results", "DEFAULT_COLUMNS"]
 
-__all__ = ["register_results", "main_results"]
-
-PLANNERS = ("learned", "learned-shield", "frontier", "utility")
+DEFAULT_COLUMNS = ("learned", "learned-shield", "frontier", "utility")
+"""The planners of the exploration tables unless ``--planners`` names others (any of
+:data:`swarm.scenario.PLANNERS`): the learned policy, alone and shielded, beside both classical ones."""
 
 
 def register_results(esub: argparse._SubParsersAction, common) -> None:
@@ -45,62 +49,18 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
     r.add_argument("--nav-seeds", type=int_list, default=list(range(90001, 90013)),
                    help="held-out navigation worlds (difficulty drawn per world: a few worlds swing the rates by tens of points)")
     r.add_argument("--nav-ticks", type=positive_int, default=800, help="ticks per navigation world")
-    r.add_argument("--planners", type=planner_subset, default=list(PLANNERS),
-                   help=f"comma-separated columns of the exploration tables, in order (default: {','.join(PLANNERS)})")
+    r.add_argument("--planners", type=planner_list, default=list(DEFAULT_COLUMNS),
+                   help=f"comma-separated columns of the exploration tables, in order (default: {','.join(DEFAULT_COLUMNS)})")
     r.add_argument("--notes", default=None, help="a markdown file appended to the page (the reading of the numbers)")
     common(r)
     r.set_defaults(func=main_results)
 
 
-def planner_subset(text: str) -> list[str]:
-    """``"learned-shield,utility"`` -> the named planners of :data:`PLANNERS`, in that order."""
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [n for n in names if n not in PLANNERS]
-    if bad or not names or len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError(f"expected distinct planners out of {', '.join(PLANNERS)}, got {text!r}")
-    return names
-
-
-NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")
-
-
-def nav_job(job: tuple) -> dict:
-    """One row of the navigation table on one world: (preset, row, seed, ticks[, weights]) ->
-    the :func:`policies.sac.evaluation.evaluate_navigation` record (a picklable worker
-    function); ``weights`` defaults to the preset's shipped navigation policy."""
-    from policies.controllers import SHIELD_TUNING, deterministic_actions, load_policy, policy_encoder, policy_paths
-    from policies.sac.evaluation import evaluate_navigation
-
-    preset_name, row, seed, ticks = job[:4]
-    preset = get_preset(preset_name)
-    path = job[4] if len(job) > 4 and job[4] else policy_paths(preset_name, "navigation")[0]
-    model, meta = load_policy(path, "navigation", preset)
-    args = nav_args(preset, meta)
-    if row == "learned + shield":
-        args = replace(args, shield=True, **{f"shield_{k}": v for k, v in SHIELD_TUNING.items()})
-    predict = None if row.startswith("teacher") else (lambda o: deterministic_actions(model, o))
-    return evaluate_navigation(predict, args, preset, policy_encoder(meta, preset), [seed], ticks, drain=True)
-
-
-def nav_args(preset, meta: dict):
-    """The evaluation arguments of a navigation policy: its training world settings (metadata ``args``)."""
-    from policies.sac.args import SacArgs
-
-    tr = meta.get("args", {})
-    return SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
-                   target_max_px=tr.get("target_max_px", 100.0), target_timeout=int(tr.get("target_timeout", 600)),
-                   difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), guide_ahead=float(tr.get("guide_ahead", 0.0) or 0.0),
-                   progress=False)
-
-
 def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 1) -> tuple[list[str], dict]:
     """Held-out navigation check of the shipped policy and of its teacher, one job per
     (row, world) in ``workers`` processes."""
-    from agents.planning.shield import ShieldParams
-    from policies.controllers import SHIELD_TUNING, load_policy, policy_paths
+    from policies.controllers import LEARNED_SHIELD, load_policy, policy_paths
     from policies.sac.evaluation import merge_navigation_evals
-
-    from .cmd_eval import map_in_workers
 
     preset = get_preset(preset_name)
     path, _ = policy_paths(preset_name, "navigation")
@@ -127,17 +87,19 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 
           "(as a Gymnasium reset would), so each target episode is a fresh trial; the teacher keeps the paper's "
           "rule too (`NavParams.paper_rule`).  With the shield (`agents.planning.shield.SafetyShield`) the "
           "policy's accelerations pass the classical avoidance check first; a replaced action is searched "
-          f"around the policy's plus {SHIELD_TUNING['goal_pull']} vmax toward the target, and a robot the check "
-          f"would still hold at rest slides along the wall for {SHIELD_TUNING['slide_ticks']} ticks (or takes the "
+          f"around the policy's plus {LEARNED_SHIELD.goal_pull} vmax toward the target, and a robot the check "
+          f"would still hold at rest slides along the wall for {LEARNED_SHIELD.slide_ticks} ticks (or takes the "
           "most goal-ward free heading when it can slide neither way); a robot that moved less than "
-          f"{ShieldParams().stall_px:g} px in {SHIELD_TUNING['stall_ticks']} ticks, its target still away, follows that pull alone for as many ticks.  A robot "
+          f"{LEARNED_SHIELD.stall_px:g} px in {LEARNED_SHIELD.stall_ticks} ticks, its target still away, follows that pull "
+          "alone for as many ticks.  A robot "
           "that stalls holds its target until the time limit and counts as a timeout."
           + (f"  Route guidance (`--guide-ahead {args.guide_ahead:g}`, the policy's training setting): every controller "
              f"row's policy observes, in place of its target, the point {args.guide_ahead:g} px ahead on its grid path to "
              "the target over its own fused map (`PathNavigator.points_ahead`), and the shield pulls toward that point; "
              "arrival and rewards keep the real target.  The teacher follows the same paths." if args.guide_ahead else "")
           + "\n",
-          "| controller | target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean ticks to arrive | collisions by kind | actions the shield replaced |",
+          "| controller | target episodes | arrived | collision (paper rule) | collision (world stopped it) | timeout | mean "
+          "ticks to arrive | collisions by kind | actions the shield replaced |",
           "|---|---|---|---|---|---|---|---|---|"]
     for name, ev in rows.items():
         fin = max(ev["finished"], 1)
@@ -155,7 +117,8 @@ def _training_section(preset_name: str) -> list[str]:
     """How each shipped policy was trained, from the metadata beside its weights."""
     from policies.controllers import policy_paths
 
-    md = ["## How the shipped policies were trained\n", "| policy | transitions (SAC) | warm start | reward scale | lr | network | wall time | kept evaluation |",
+    md = ["## How the shipped policies were trained\n",
+        "| policy | transitions (SAC) | warm start | reward scale | lr | network | wall time | kept evaluation |",
           "|---|---|---|---|---|---|---|---|"]
     for task in ("navigation", "exploration"):
         _, meta_path = policy_paths(preset_name, task)
@@ -185,7 +148,7 @@ def _warm_start(meta: dict) -> str:
     return (f"behaviour cloning of {bc['teacher'].rsplit('.', 1)[-1]}, {bc['rounds']} DAgger rounds, "
             f"{bc.get('labelled_states', bc.get('transitions'))} labelled states"
             + (f", then {bc['final_epochs']} epochs on all of them" if bc.get("final_epochs") else "")
-            + f", kept {bc.get('kept') or 'round %s' % bc.get('kept_round', bc['rounds'])}")
+            + ", kept " + str(bc.get("kept") or f"round {bc.get('kept_round', bc['rounds'])}"))
 
 
 def _cell(table: dict, key: tuple, field: str, fmt: str) -> str:
@@ -216,7 +179,7 @@ def _by_n_section(tables: dict, agents: list[int]) -> tuple[list[str], dict]:
     DESIGN asks for: coverage-curve area (:func:`sim.metrics.curve_area` over the tick limit),
     overlap ratio (cells explored per robot summed / cells explored by the team), bytes sent per
     robot per simulated second, collisions per episode.  ``tables`` maps each planner shown, in column order, to the
-    :func:`swarm.cmd_eval.aggregate` table keyed by (N, d)."""
+    :func:`swarm.evaluation.aggregate` table keyed by (N, d)."""
     measures = (("t80", "time_mean", ".1f"), ("curve_area", "curve_area_mean", ".3f"),
                 ("overlap", "overlap_mean", ".2f"), ("bytes_per_robot_s", "bytes_per_robot_s_mean", ".0f"),
                 ("collisions", "collisions_mean", ".1f"))
@@ -247,8 +210,6 @@ def _by_n_section(tables: dict, agents: list[int]) -> tuple[list[str], dict]:
 def main_results(args: argparse.Namespace) -> int:
     from sim.unfamiliar import UNFAMILIAR_KINDS
 
-    from .cli import UsageError
-    from .cmd_eval import _mean_curve, _run_all, _scenarios, aggregate
     from .plots import plot_curves
 
     try:
@@ -264,7 +225,7 @@ def main_results(args: argparse.Namespace) -> int:
           f"Written by `swarm eval results --preset {args.preset} --agents {','.join(map(str, args.agents))} "
           f"--difficulty {','.join(map(str, args.difficulty))} --episodes {args.episodes} --seed {args.seed}"
           + (f" --max-steps {args.max_steps}" if args.max_steps else "")
-          + (f" --planners {','.join(args.planners)}" if list(args.planners) != list(PLANNERS) else "")
+          + (f" --planners {','.join(args.planners)}" if list(args.planners) != list(DEFAULT_COLUMNS) else "")
           + (f" --unfamiliar-episodes {args.unfamiliar_episodes}" if args.unfamiliar_episodes != 1 else "")
           + f" --out {args.out}`.  Tick limit {_limit(args)} ticks ({_limit(args) * get_preset(args.preset).world.dt:.0f} s).  "
           "Simulated times; the same seeds (maps, spawns, radio draws) for every planner; lossless codec "
@@ -277,7 +238,7 @@ def main_results(args: argparse.Namespace) -> int:
     cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
     tables, curves = {}, {}
     for planner in args.planners:
-        res = _run_all(_scenarios(args, planner, cells), args.workers, art / "grid" / planner, f"grid {planner}")
+        res = run_all(seeded_scenarios(args, planner, cells), args.workers, art / "grid" / planner, f"grid {planner}")
         tables[planner] = aggregate(res, ("n_agents", "difficulty"))
         for r in res:
             curves.setdefault(r["scenario"]["n_agents"], {}).setdefault(planner, []).append(r["curve"])
@@ -289,7 +250,7 @@ def main_results(args: argparse.Namespace) -> int:
     by_n_md, summary = _by_n_section(tables, list(args.agents))
     md += by_n_md
     for n in args.agents:
-        plot_curves({p: _mean_curve(curves[n][p]) for p in args.planners}, dt, art / f"coverage_N{n}.png",
+        plot_curves({p: mean_curve(curves[n][p]) for p in args.planners}, dt, art / f"coverage_N{n}.png",
                     f"mean coverage, N={n} ({args.episodes} episodes x {len(args.difficulty)} difficulties)")
     md.append("")
     md += [f"![coverage N={n}]({art.name}/coverage_N{n}.png)" for n in args.agents]
@@ -298,7 +259,7 @@ def main_results(args: argparse.Namespace) -> int:
     uargs = argparse.Namespace(**{**vars(args), "episodes": args.unfamiliar_episodes})
     utables = {}
     for planner in args.planners:
-        res = _run_all(_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")
+        res = run_all(seeded_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")
         utables[planner] = aggregate(res, ("n_agents", "unfamiliar"))
     md += _side_by_side(f"Unfamiliar maps (Sec. 7.2): time (s) to 80 %, {args.unfamiliar_episodes} episode(s) per kind",
                         ("N", "map kind"), [(n, k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS],

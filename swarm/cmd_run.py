@@ -15,9 +15,14 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .args import add_scenario_args, nonneg_int, positive_int
+from .errors import UsageError
 from .scenario import CODECS, PLANNERS, Scenario, build_grid, make_codec, make_controller, scenario_from_args
 
-__all__ = ["register", "run_embedded", "write_outputs"]
+__all__ = ["register", "run_embedded", "write_outputs", "SCENARIO_OPTIONS"]
+
+SCENARIO_OPTIONS = ("preset", "difficulty", "seed", "map", "unfamiliar", "loss", "latency", "noise", "trust",
+                    "line_of_sight", "planner", "agents", "codec", "max_steps")
+"""The options a ``scenario.json`` fixes (:meth:`swarm.scenario.Scenario.to_dict`)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--frame-every", type=nonneg_int, default=None, help="ticks between animation frames (0: no animation)")
     p.add_argument("--watch", type=nonneg_int, default=0, help="robot whose four maps the animation shows")
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="re-run the scenario a run wrote (RUN_DIR/scenario.json): it replaces the scenario options "
+                        "(preset, map, seed, radio, planner, agents, codec, max steps), which must not be given too")
     add_scenario_args(p)
     try:
         from .launcher import add_distributed_args
@@ -37,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         pass
     else:
         add_distributed_args(p)
-    p.set_defaults(func=main)
+    p.set_defaults(func=main, scenario_defaults={d: p.get_default(d) for d in SCENARIO_OPTIONS})
 
 
 def _frame_every(args: argparse.Namespace, sc: Scenario) -> int:
@@ -85,10 +93,23 @@ def summary_line(metrics: dict) -> str:
             f"accuracy {metrics['accuracy']:.4f} | {metrics['bytes_sent_per_robot_s'] / 1024:.1f} KiB/s per robot")
 
 
-def main(args: argparse.Namespace) -> int:
-    from .cli import UsageError
+def _scenario(args: argparse.Namespace) -> Scenario:
+    """The run's scenario: from ``--scenario FILE`` (options that would contradict it are
+    refused) or from the options."""
+    if args.scenario is None:
+        return scenario_from_args(args)
+    given = [d for d, default in args.scenario_defaults.items() if getattr(args, d) != default]
+    if given:
+        flags = ", ".join("--" + d.replace("_", "-") for d in given)
+        raise UsageError(f"--scenario {args.scenario} fixes the scenario; drop {flags}")
+    try:
+        return Scenario.from_file(args.scenario)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
-    sc = scenario_from_args(args)
+
+def main(args: argparse.Namespace) -> int:
+    sc = _scenario(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")

@@ -22,7 +22,11 @@ import signal
 import sys
 from pathlib import Path
 
+from .errors import UsageError
 from .gcs import host_port_arg
+from .gcs_config import GcsLinkConfig, GeoOrigin, m_per_px_arg, origin_arg
+
+_ORIGIN = GeoOrigin()
 
 __all__ = ["register", "main", "config_from_args"]
 
@@ -46,6 +50,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="MQTT broker to publish to (aiomqtt)")
     p.add_argument("--mavlink-udp", type=host_port_arg, default=None, metavar="HOST:PORT",
                    help="forward every robot's MAVLink downlink to this UDP endpoint (a ground station)")
+    g = p.add_argument_group("ground station (--mavlink-udp)")
+    g.add_argument("--gcs-origin", type=origin_arg, default=None, metavar="LAT,LON[,ALT]",
+                   help=f"where map pixel (0, 0) lies: degrees, degrees, metres above sea level (default "
+                        f"{_ORIGIN.lat_deg},{_ORIGIN.lon_deg},{_ORIGIN.alt_m:g}: ArduPilot SITL's home)")
+    g.add_argument("--gcs-m-per-px", type=m_per_px_arg, default=_ORIGIN.m_per_px, metavar="M",
+                   help=f"metres per map pixel (default {_ORIGIN.m_per_px:g})")
+    key = g.add_mutually_exclusive_group()
+    key.add_argument("--gcs-passphrase", default=None, metavar="TEXT",
+                     help="sign the ground-station link with the key MAVProxy's `signing setup TEXT` makes "
+                          "(visible in ps; prefer --gcs-key)")
+    key.add_argument("--gcs-key", default=None, metavar="FILE",
+                     help="sign the ground-station link with the key in FILE (a `swarm keys` key file)")
+    p.add_argument("--mqtt-auth", default=None, metavar="FILE",
+                   help="log in to the broker as the USER:PASSWORD in FILE (one line; e.g. a compose run's "
+                        "keys/mqtt-telemetry.auth)")
     p.add_argument("--run-id", default=None, help="the run to watch (keys swarm/RUN/...)")
     p.add_argument("--endpoints", default=None, metavar="FILE",
                    help="a run's endpoints.json: run id and zenoh endpoints to connect to")
@@ -70,8 +89,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _read_endpoints(path: str) -> dict:
-    from .cli import UsageError
-
     f = Path(path)
     if f.is_dir():
         f = f / "endpoints.json"
@@ -103,8 +120,7 @@ def _endpoint_list(data: dict) -> list[str]:
 
 
 def config_from_args(args: argparse.Namespace):
-    from .cli import UsageError
-    from .telemetry import TelemetryConfig
+    from .telemetry.bridge import TelemetryConfig
     from .transport import TransportError, settings_from
 
     run_id, connect = args.run_id, None
@@ -127,10 +143,38 @@ def config_from_args(args: argparse.Namespace):
         return TelemetryConfig(run_id=run_id, mqtt=args.mqtt, mavlink_udp=args.mavlink_udp, prefix=args.prefix,
                                period=args.period, stats_period=args.stats_period,
                                radio_stats=not args.no_radio_stats, duration=args.duration,
-                               client_id=args.client_id, transport=transport,
+                               client_id=args.client_id, transport=transport, mqtt_auth=_mqtt_auth(args),
+                               gcs_link=_gcs_link(args),
                                exit_on_stop=args.exit_on_stop, supervised=args.supervised)
     except (ValueError, TransportError) as exc:
         raise UsageError(str(exc)) from None
+
+
+def _gcs_link(args: argparse.Namespace) -> GcsLinkConfig:
+    """The ground-station link from ``--gcs-*`` (a bad key file or passphrase: one usage error)."""
+    from .keystore import KeyStoreError, load_key, passphrase_key
+
+    lat, lon, alt = getattr(args, "gcs_origin", None) or (_ORIGIN.lat_deg, _ORIGIN.lon_deg, _ORIGIN.alt_m)
+    origin = GeoOrigin(lat, lon, alt, getattr(args, "gcs_m_per_px", _ORIGIN.m_per_px))
+    try:
+        if getattr(args, "gcs_passphrase", None) is not None:
+            key = passphrase_key(args.gcs_passphrase)
+        elif getattr(args, "gcs_key", None):
+            key = load_key(args.gcs_key)
+        else:
+            key = None
+    except KeyStoreError as exc:
+        raise UsageError(str(exc)) from None
+    return GcsLinkConfig(origin=origin, key=key)
+
+
+def _mqtt_auth(args: argparse.Namespace) -> tuple[str, str] | None:
+    """``--mqtt-auth FILE`` read (a ValueError names the file: one usage error)."""
+    if not getattr(args, "mqtt_auth", None):
+        return None
+    from .broker import read_auth_file
+
+    return read_auth_file(args.mqtt_auth)
 
 
 def _secured(transport, keys_dir):
@@ -142,8 +186,7 @@ def _secured(transport, keys_dir):
 
 
 def main(args: argparse.Namespace) -> int:
-    from .cli import UsageError
-    from .telemetry import run_telemetry
+    from .telemetry.bridge import run_telemetry
     from .transport import TransportError
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -170,7 +213,7 @@ def main(args: argparse.Namespace) -> int:
     rej = stats["rejects"]
     rej_text = ", ".join(f"{k} {v}" for k, v in sorted(rej.items())) or "none"
     gcs = stats.get("gcs")
-    gcs_text = f", {gcs['sent']} UDP frames to {gcs['target']}" if gcs else ""
+    gcs_text = f", {gcs['frames']} MAVLink frames in {gcs['sent']} UDP datagrams to {gcs['target']}" if gcs else ""
     print(f"swarm telemetry: stopped: {stats['frames']} frames from {len(stats['robots'])} robots, "
           f"rejected: {rej_text}, {stats['mqtt_published']} MQTT messages{gcs_text}", file=sys.stderr, flush=True)
     return 0

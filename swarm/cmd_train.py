@@ -13,9 +13,9 @@ appending it there.  Torch is imported only when a command runs, so ``swarm --he
 from __future__ import annotations
 
 import argparse
-from typing import Callable
+from collections.abc import Callable
 
-from .cli import UsageError
+from .errors import UsageError
 
 __all__ = ["register", "register_autoencoder", "TRAINERS", "expand_argv"]
 

@@ -2,71 +2,148 @@
 
 Services (``swarm compose --agents N`` writes them for any N):
 
-=============  ==========================  ===================================================
-service        image                       what it runs
-=============  ==========================  ===================================================
-``router``     ``eclipse/zenoh``           ``zenohd`` on ``tcp/0.0.0.0:7447``, multicast
-                                           scouting off; every other zenoh process is a
-                                           client of it (published on the host's 7447, so
-                                           outside clients can join or watch the run)
-``setup``      project image               writes ``scenario.json`` / ``endpoints.json`` of
-                                           the run into the shared ``runs`` volume, once
-``sim``        project image               ``swarm sim``   (the same command as the launcher's)
-``radio``      project image               ``swarm radio`` (idem)
-``agent-K``    project image               ``swarm agent --id K`` for K = 0..N-1 (idem)
-``telemetry``  project image               ``swarm telemetry --mqtt mosquitto:1883``
-``mosquitto``  ``eclipse-mosquitto``       the MQTT broker (published on the host's 1883)
-=============  ==========================  ===================================================
+=============  ====================  =========================================================
+service        image                 what it runs
+=============  ====================  =========================================================
+``router``     ``eclipse/zenoh``     ``zenohd`` on ``tcp/0.0.0.0:7447``, multicast scouting off,
+                                     its REST API on the container's own loopback (the
+                                     healthcheck asks it for the router's admin state); every
+                                     other zenoh process is a client of it.  Not there with
+                                     ``--secure`` (below)
+``setup``      project image, built  the run files (:mod:`swarm.compose_setup`): scenario,
+                                     endpoints, keys, broker credentials; once per ``up``
+``mosquitto``  ``eclipse-mosquitto`` the MQTT broker: no anonymous clients, the password file,
+                                     ACL and config ``setup`` wrote (:mod:`swarm.broker`)
+``sim``        project image         ``swarm sim`` (the launcher's command); healthy once it
+                                     wrote ``nodes/sim.ready``, the file the launcher waits for
+``radio``      project image         ``swarm radio`` (idem, ``nodes/radio.ready``)
+``agent-K``    project image         ``swarm agent --id K`` for K = 0..N-1, started once the
+                                     sim and the radio are healthy, as the launcher does
+``telemetry``  project image         ``swarm telemetry --mqtt mosquitto:1883 --mqtt-auth ...``
+``collector``  project image         ``swarm collect`` once the sim has exited 0: the run's
+                                     ``metrics.json``, ``coverage.png``, ``animation.gif``
+=============  ====================  =========================================================
 
-Every project service is built from the repository's one ``Dockerfile`` (entrypoint
-``swarm``), so a service's ``command`` is the argument list after ``swarm``: exactly what the
-local launcher starts, plus ``--zenoh-mode client --connect tcp/router:7447`` in place of the
-launcher's loopback peer endpoints: the command lines come from the launcher's own
-:func:`swarm.launcher.node_commands` (:func:`service_commands`), minus ``--supervised``.
+Commands.  A project service's ``command`` is the argument list after ``swarm`` (the image's
+entrypoint) and comes from the launcher's own :func:`swarm.launcher.node_commands` and
+:func:`swarm.telemetry.telemetry_command` (:func:`service_commands`), less ``--supervised``
+(the container runtime supervises) and with the transport of the container network: every
+process a client of ``tcp/router:7447``.
 
-There is no secure variant: ``swarm run --secure`` (zenoh usrpwd + ACL, :mod:`swarm.acl`) is
-peer mode only, and here every process is a client of a stock router, which would have to
-hold the ACL itself; :func:`service_commands` therefore asks the launcher for its default,
-insecure commands.
+``--secure``: zenoh usrpwd + ACL (:mod:`swarm.acl`) is enforced by the processes that others
+dial, and a stock router would be an unauthenticated way around them, so a secure compose run
+has no router and uses the launcher's peer topology instead: the sim listens on
+``tcp/0.0.0.0:7447`` and the radio on ``:7448`` of their containers, the radio dials
+``tcp/sim:7447``, the agents and the telemetry dial both, every node gets ``--secure``.
 
-The committed ``compose.yaml`` at the repository root is ``swarm compose --agents 3`` (a test
-keeps them equal).  The YAML is written by a small deterministic emitter (no PyYAML needed).
+Restarts (``--restart-agents N``, default 3; 0: none): an agent container that exits non-zero
+is restarted by the container runtime (``restart: on-failure:N``) and, like the launcher's
+:class:`swarm.launcher.AgentRestarter`, runs its command plus ``--resume`` the second time: a
+one-line ``sh`` entrypoint adds it when the run's ``nodes/agent-K.started`` marker (made at the
+first start, cleared by ``setup`` for a new run) is there.  The ``command`` stays the launcher's.
+
+Host side.  Ports are published on 127.0.0.1 only, unless ``--public``.  ``--mavlink-udp`` to a
+loopback address means the user's machine, not the container: it is sent to
+``host.docker.internal`` (``extra_hosts: host-gateway``).  ``--map FILE`` is mounted read-only
+at ``/maps/NAME`` into the services that read it (setup, sim, agents).
+
+One image: only ``setup`` has a ``build`` section (with the ``TORCH_INDEX_URL`` build argument,
+default PyTorch's CPU wheels); every other project service names the image it builds.  The
+committed ``compose.yaml`` is ``swarm compose --agents 3`` (a test keeps them equal); the YAML
+comes from :mod:`swarm.compose_yaml` (no PyYAML needed).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import re
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
+
+from .compose_setup import write_run_dir
+from .compose_yaml import render_yaml
 
 __all__ = [
-    "ZENOH_IMAGE",
-    "MOSQUITTO_IMAGE",
-    "PROJECT_IMAGE",
-    "ROUTER_ENDPOINT",
-    "CLIENT_TRANSPORT",
-    "RUNS_DIR",
-    "DEFAULT_RUN_ID",
-    "service_commands",
-    "scenario_argv",
-    "compose_spec",
-    "render_yaml",
-    "compose_text",
-    "write_run_dir",
+    "ZENOH_IMAGE", "MOSQUITTO_IMAGE", "PROJECT_IMAGE", "ROUTER_ENDPOINT", "CLIENT_TRANSPORT", "RUNS_DIR",
+    "BROKER_DIR", "MAPS_DIR", "DEFAULT_RUN_ID", "DEFAULT_DEADLINE_S", "HOST_GATEWAY", "TORCH_CPU_INDEX",
+    "ComposeOptions", "service_commands", "scenario_argv", "map_target", "mavlink_target", "compose_spec",
+    "compose_text", "render_yaml", "write_run_dir",
 ]
 
 ZENOH_IMAGE = "eclipse/zenoh:1.10.2"      # the zenoh release of the python package we test with
 MOSQUITTO_IMAGE = "eclipse-mosquitto:2"
 PROJECT_IMAGE = "swarm-explore:local"
+IMAGE_USER = "1000:1000"                  # the project image's user (Dockerfile), the broker runs as it too
 ROUTER_PORT = 7447
+REST_PORT = 8000
 ROUTER_ENDPOINT = f"tcp/router:{ROUTER_PORT}"
 CLIENT_TRANSPORT = ("--zenoh-mode", "client", "--connect", ROUTER_ENDPOINT)
+SIM_PORT, RADIO_PORT = 7447, 7448          # the listeners of a --secure (peer) run
 MQTT_PORT = 1883
 RUNS_DIR = "/runs"
+BROKER_DIR = "/broker"
+MOSQUITTO_CONFIG = "/mosquitto/config"
+MAPS_DIR = "/maps"
 DEFAULT_RUN_ID = "compose"
 DEFAULT_DEADLINE_S = 10.0  # = swarm.nodes.common.DEFAULT_DEADLINE_S, the launcher's default
+DEFAULT_COLLECT_WAIT_S = 30.0
+HOST_GATEWAY = "host.docker.internal"
+TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
+_LOOPBACK = ("localhost", "::1", "ip6-localhost")
+
+
+def _default_restarts() -> int:
+    from .launcher import DEFAULT_AGENT_RESTARTS
+
+    return DEFAULT_AGENT_RESTARTS
+
+
+@dataclass(frozen=True)
+class ComposeOptions:
+    """What one compose file runs.  ``scenario``: the scenario flags as the ``setup`` service
+    passes them (a map as its path in the containers); ``map_source``: the host file mounted
+    there (as the compose file names it: relative to the file's folder, or absolute)."""
+
+    n_agents: int
+    scenario: tuple[str, ...] = ()
+    run_id: str = DEFAULT_RUN_ID
+    clock: str = "lockstep"
+    deadline: float | None = DEFAULT_DEADLINE_S
+    startup_timeout: float | None = 120.0
+    mavlink_udp: str | None = None
+    secure: bool = False
+    restart_agents: int = field(default_factory=_default_restarts)
+    public: bool = False
+    frame_every: int = 0
+    watch: int = 0
+    map_source: str | None = None
+    collect_wait: float = DEFAULT_COLLECT_WAIT_S
+
+    def __post_init__(self) -> None:
+        from .keys import MAX_ROBOT_ID, check_run_id
+
+        check_run_id(self.run_id)
+        if not 1 <= int(self.n_agents) <= MAX_ROBOT_ID + 1:
+            raise ValueError(f"--agents must be in 1..{MAX_ROBOT_ID + 1}, got {self.n_agents}")
+        if not 0 <= int(self.watch) < int(self.n_agents):
+            raise ValueError(f"--watch {self.watch} names no robot (robots are 0..{int(self.n_agents) - 1})")
+        if int(self.restart_agents) < 0 or int(self.frame_every) < 0:
+            raise ValueError("--restart-agents and --frame-every must be >= 0")
+
+    @property
+    def run_dir(self) -> str:
+        return f"{RUNS_DIR}/{self.run_id}"
+
+    @property
+    def hubs(self) -> tuple[str | None, str | None]:
+        """(sim, radio) endpoints the others dial: the peer topology of ``--secure``, else none."""
+        return (f"tcp/sim:{SIM_PORT}", f"tcp/radio:{RADIO_PORT}") if self.secure else (None, None)
+
+    @property
+    def telemetry_auth(self) -> str:
+        from .broker import TELEMETRY_AUTH_FILE
+
+        return f"{self.run_dir}/keys/{TELEMETRY_AUTH_FILE}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -82,27 +159,57 @@ def _strip(cmd: list[str]) -> list[str]:
     return cmd[3:]
 
 
-def service_commands(n_agents: int, run_id: str = DEFAULT_RUN_ID, clock: str = "lockstep",
-                     deadline: Optional[float] = DEFAULT_DEADLINE_S, startup_timeout: Optional[float] = 120.0,
-                     mqtt: Optional[str] = f"mosquitto:{MQTT_PORT}",
-                     mavlink_udp: Optional[str] = None) -> dict[str, list[str]]:
-    """The ``swarm`` argument lists of the run's processes, built by the launcher's own
-    :func:`swarm.launcher.node_commands` (and :func:`swarm.telemetry.telemetry_command`) as
-    zenoh clients of the router, not supervised (the container runtime supervises).
-
-    ``deadline`` / ``startup_timeout``: seconds, None = wait forever (written ``0``), as the
-    launcher writes them."""
-    from .launcher import node_commands
-    from .telemetry import telemetry_command
-
-    cmds = node_commands(Path(RUNS_DIR) / run_id, run_id, int(n_agents), None, [ROUTER_ENDPOINT], mode="client",
-                         clock=clock, deadline=deadline, startup_timeout=startup_timeout, supervised=False, python=_PY)
-    out = {name: _strip(cmd) for name, cmd in cmds.items()}
-    tel = telemetry_command(run_id, mqtt=mqtt, mavlink_udp=mavlink_udp, connect=[ROUTER_ENDPOINT], mode="client",
-                            supervised=False, exit_on_stop=False, python=_PY)
-    if tel is not None:
-        out["telemetry"] = _strip(tel)
+def _listen_anywhere(cmd: list[str]) -> list[str]:
+    """``--listen tcp/NAME:PORT`` -> ``tcp/0.0.0.0:PORT``: a container listens on its own
+    interfaces; the others dial it by its service name."""
+    out = list(cmd)
+    for i, a in enumerate(out[:-1]):
+        if a == "--listen":
+            out[i + 1] = "tcp/0.0.0.0:" + out[i + 1].rsplit(":", 1)[1]
     return out
+
+
+def service_commands(opts: ComposeOptions) -> dict[str, list[str]]:
+    """The ``swarm`` argument lists of the run's processes, built by the launcher's own
+    :func:`swarm.launcher.node_commands` and :func:`swarm.telemetry.telemetry_command`, not
+    supervised, as zenoh clients of the router (or, with ``secure``, as the launcher's peers
+    around the sim's and the radio's listeners, see the module docstring)."""
+    from .launcher import node_commands
+    from .telemetry.launch import telemetry_command
+
+    hub, radio_hub = opts.hubs
+    transport: dict[str, Any] = ({"hub": hub, "connect": [], "mode": None, "radio_hub": radio_hub} if opts.secure
+                                 else {"hub": None, "connect": [ROUTER_ENDPOINT], "mode": "client", "radio_hub": None})
+    cmds = node_commands(Path(opts.run_dir), opts.run_id, int(opts.n_agents), transport["hub"], transport["connect"],
+                         mode=transport["mode"], radio_hub=transport["radio_hub"], clock=opts.clock,
+                         deadline=opts.deadline, startup_timeout=opts.startup_timeout, frame_every=opts.frame_every,
+                         watch=opts.watch, supervised=False, python=_PY, secure=opts.secure)
+    out = {name: _listen_anywhere(_strip(cmd)) for name, cmd in cmds.items()}
+    tel_connect = ([radio_hub] if radio_hub else []) + transport["connect"]
+    tel = telemetry_command(opts.run_id, mqtt=f"mosquitto:{MQTT_PORT}", mavlink_udp=mavlink_target(opts.mavlink_udp)[0],
+                            hub=hub, connect=tel_connect, mode=transport["mode"], supervised=False,
+                            exit_on_stop=False, python=_PY, mqtt_auth=opts.telemetry_auth)
+    assert tel is not None
+    out["telemetry"] = _strip(tel) + (["--secure", "--keys", f"{opts.run_dir}/keys"] if opts.secure else [])
+    return out
+
+
+def mavlink_target(text: str | None) -> tuple[str | None, bool]:
+    """(the ground-station address the telemetry container sends to, whether that is the
+    host): a loopback address is the user's machine, so it becomes ``host.docker.internal``."""
+    if not text:
+        return None, False
+    from .gcs import parse_host_port
+
+    host, port = parse_host_port(text)
+    if host.lower() in _LOOPBACK or host.startswith("127."):
+        return f"{HOST_GATEWAY}:{port}", True
+    return text, host == HOST_GATEWAY
+
+
+def map_target(source: str) -> str:
+    """Where the map file ``source`` is mounted in the containers."""
+    return f"{MAPS_DIR}/{Path(source).name}"
 
 
 def scenario_argv(args: argparse.Namespace) -> list[str]:
@@ -137,159 +244,143 @@ def scenario_argv(args: argparse.Namespace) -> list[str]:
 # the compose file
 
 
-def _project(command: list[str], depends: dict[str, str], restart: str = "no") -> dict:
+def _dollars(script: str) -> str:
+    """A shell script as a compose value: ``$`` is compose's interpolation, ``$$`` a dollar."""
+    return script.replace("$", "$$")
+
+
+def _port(port: int, public: bool) -> str:
+    return f"{port}:{port}" if public else f"127.0.0.1:{port}:{port}"
+
+
+def _health(test: list[str], interval: str = "2s", retries: int = 30, start: str = "60s") -> dict:
+    return {"test": test, "interval": interval, "timeout": "5s", "retries": retries, "start_period": start}
+
+
+def _ready(path: str) -> dict:
+    return _health(["CMD", "test", "-f", path])
+
+
+def _after(**conditions: str) -> dict:
+    names = {"completed": "service_completed_successfully", "healthy": "service_healthy", "started": "service_started"}
+    return {name.replace("_", "-"): {"condition": names[c]} for name, c in conditions.items()}
+
+
+def _node_env() -> dict[str, str]:
+    """The environment the launcher gives a node process (:class:`swarm.launcher.ProcessGroup`)."""
+    from .launcher import NODE_ZENOH_RUNTIME
+
+    return {"PYTHONUNBUFFERED": "1", "ZENOH_RUNTIME": NODE_ZENOH_RUNTIME, "OMP_NUM_THREADS": "1",
+            "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _project(command: list[str], depends: dict, volumes: list, restart: str = "no", env: dict | None = None) -> dict:
+    return {"image": PROJECT_IMAGE, "pull_policy": "never", "command": command,
+            "environment": env if env is not None else {"PYTHONUNBUFFERED": "1"}, "volumes": volumes,
+            "depends_on": depends, "restart": restart}
+
+
+def _resume_entrypoint(marker: str) -> list[str]:
+    """``sh -c`` that runs ``swarm`` with the service's command, plus ``--resume`` when the
+    run's ``marker`` says this agent has started before (a restart by the container runtime)."""
+    script = f'm={marker}; if [ -e "$m" ]; then set -- "$@" --resume; fi; : > "$m" && exec swarm "$@"'
+    return ["sh", "-c", _dollars(script), "swarm"]
+
+
+def _broker(opts: ComposeOptions) -> dict:
+    from .broker import VIEWER_AUTH_FILE, VIEWER_USER
+
+    check = (f'mosquitto_sub -h 127.0.0.1 -p {MQTT_PORT} -u {VIEWER_USER} '
+             f'-P "$(cut -d: -f2- {MOSQUITTO_CONFIG}/{VIEWER_AUTH_FILE})" -t \'$SYS/broker/version\' -C 1 -W 5 >/dev/null')
     return {
-        "image": PROJECT_IMAGE,
-        "build": {"context": ".", "dockerfile": "Dockerfile"},
-        "command": command,
-        "environment": {"PYTHONUNBUFFERED": "1"},
-        "volumes": [f"runs:{RUNS_DIR}"],
-        "depends_on": {name: {"condition": cond} for name, cond in depends.items()},
-        "restart": restart,
-    }
-
-
-def compose_spec(n_agents: int, scenario: Sequence[str] = (), run_id: str = DEFAULT_RUN_ID, clock: str = "lockstep",
-                 deadline: Optional[float] = DEFAULT_DEADLINE_S, startup_timeout: Optional[float] = 120.0,
-                 mavlink_udp: Optional[str] = None) -> dict:
-    """The compose document (a dict in the order it is written)."""
-    from .keys import MAX_ROBOT_ID, check_run_id
-
-    check_run_id(run_id)
-    if not 1 <= int(n_agents) <= MAX_ROBOT_ID + 1:
-        raise ValueError(f"--agents must be in 1..{MAX_ROBOT_ID + 1}, got {n_agents}")
-    cmds = service_commands(n_agents, run_id, clock, deadline, startup_timeout, mavlink_udp=mavlink_udp)
-    run_dir = f"{RUNS_DIR}/{run_id}"
-    setup_cmd = ["compose", "--agents", str(int(n_agents)), *scenario, "--run-id", run_id, "--init-run-dir", run_dir]
-    ready = {"setup": "service_completed_successfully", "router": "service_started"}
-    services: dict[str, Any] = {
-        "router": {
-            "image": ZENOH_IMAGE,
-            "command": ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-multicast-scouting"],
-            "ports": [f"{ROUTER_PORT}:{ROUTER_PORT}"],
-            "restart": "unless-stopped",
-        },
-        "setup": {
-            "image": PROJECT_IMAGE,
-            "build": {"context": ".", "dockerfile": "Dockerfile"},
-            "command": setup_cmd,
-            "volumes": [f"runs:{RUNS_DIR}"],
-            "restart": "no",
-        },
-        "sim": _project(cmds["sim"], ready),
-        "radio": _project(cmds["radio"], ready),
-    }
-    for k in range(int(n_agents)):
-        services[f"agent-{k}"] = _project(cmds[f"agent-{k}"], ready)
-    tel = _project(cmds["telemetry"], {"router": "service_started", "mosquitto": "service_started"},
-                   restart="unless-stopped")
-    del tel["volumes"]
-    services["telemetry"] = tel
-    services["mosquitto"] = {
         "image": MOSQUITTO_IMAGE,
-        "command": ["mosquitto", "-c", "/mosquitto-no-auth.conf"],
-        "ports": [f"{MQTT_PORT}:{MQTT_PORT}"],
+        "user": IMAGE_USER,
+        "command": ["mosquitto", "-c", f"{MOSQUITTO_CONFIG}/mosquitto.conf"],
+        "volumes": [{"type": "volume", "source": "broker", "target": MOSQUITTO_CONFIG, "read_only": True,
+                     "volume": {"nocopy": True}}],
+        "ports": [_port(MQTT_PORT, opts.public)],
+        "depends_on": _after(setup="completed"),
+        "healthcheck": _health(["CMD-SHELL", _dollars(check)], retries=15, start="10s"),
         "restart": "unless-stopped",
     }
-    return {"services": services, "volumes": {"runs": {}}}
 
 
-# ---- a small YAML emitter (block mappings, flow lists of scalars, JSON-quoted strings) --------
-
-_PLAIN_KEY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*\Z")
-
-
-def _scalar(v: Any) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a valid YAML double-quoted scalar
-    raise TypeError(f"cannot write {type(v).__name__} as YAML")
-
-
-def _key(k: str) -> str:
-    return k if _PLAIN_KEY.match(k) and k not in ("true", "false", "null", "yes", "no", "on", "off") else json.dumps(k)
-
-
-def _emit(obj: Any, indent: int, lines: list[str]) -> None:
-    pad = "  " * indent
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if isinstance(v, dict):
-                if v:
-                    lines.append(f"{pad}{_key(k)}:")
-                    _emit(v, indent + 1, lines)
-                else:
-                    lines.append(f"{pad}{_key(k)}: {{}}")
-            elif isinstance(v, list):
-                if all(not isinstance(x, (dict, list)) for x in v):
-                    lines.append(f"{pad}{_key(k)}: [{', '.join(_scalar(x) for x in v)}]")
-                else:
-                    lines.append(f"{pad}{_key(k)}:")
-                    _emit(v, indent + 1, lines)
-            else:
-                lines.append(f"{pad}{_key(k)}: {_scalar(v)}")
-    elif isinstance(obj, list):
-        for v in obj:
-            if isinstance(v, (dict, list)):
-                sub: list[str] = []
-                _emit(v, indent + 1, sub)
-                lines.append(f"{pad}- {sub[0].lstrip()}")
-                lines.extend(sub[1:])
-            else:
-                lines.append(f"{pad}- {_scalar(v)}")
-    else:
-        lines.append(pad + _scalar(obj))
-
-
-def render_yaml(doc: dict, header: Sequence[str] = ()) -> str:
-    lines = [f"# {h}" if h else "#" for h in header]
-    _emit(doc, 0, lines)
-    return "\n".join(lines) + "\n"
+def compose_spec(opts: ComposeOptions) -> dict:
+    """The compose document (a dict in the order it is written)."""
+    cmds = service_commands(opts)
+    runs = f"runs:{RUNS_DIR}"
+    maps = [f"{opts.map_source}:{map_target(opts.map_source)}:ro"] if opts.map_source else []
+    nodes = f"{opts.run_dir}/nodes"
+    setup_cmd = ["compose", "--agents", str(int(opts.n_agents)), *opts.scenario, "--run-id", opts.run_id,
+                 *(["--secure"] if opts.secure else []), "--init-run-dir", opts.run_dir, "--init-broker-dir", BROKER_DIR]
+    services: dict[str, Any] = {}
+    if not opts.secure:
+        services["router"] = {
+            "image": ZENOH_IMAGE,
+            "command": ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-multicast-scouting",
+                        "--rest-http-port", f"127.0.0.1:{REST_PORT}"],
+            "ports": [_port(ROUTER_PORT, opts.public)],
+            "healthcheck": _health(["CMD", "wget", "-q", "-O", "/dev/null", f"http://127.0.0.1:{REST_PORT}/@/local/router"],
+                                   retries=15, start="10s"),
+            "restart": "unless-stopped",
+        }
+    services["setup"] = {
+        "image": PROJECT_IMAGE,
+        "build": {"context": ".", "dockerfile": "Dockerfile",
+                  "args": {"TORCH_INDEX_URL": f"${{TORCH_INDEX_URL:-{TORCH_CPU_INDEX}}}"}},
+        "command": setup_cmd,
+        "volumes": [runs, f"broker:{BROKER_DIR}", *maps],
+        "restart": "no",
+    }
+    services["mosquitto"] = _broker(opts)
+    env = _node_env()
+    ready = _after(setup="completed") if opts.secure else _after(setup="completed", router="healthy")
+    sim = _project(cmds["sim"], ready, [runs, *maps], env=env)
+    sim["healthcheck"] = _ready(f"{nodes}/sim.ready")
+    radio = _project(cmds["radio"], {**ready, **(_after(sim="healthy") if opts.secure else {})}, [runs], env=env)
+    radio["healthcheck"] = _ready(f"{nodes}/radio.ready")
+    if opts.secure:
+        sim["ports"] = [_port(SIM_PORT, opts.public)]
+        radio["ports"] = [_port(RADIO_PORT, opts.public)]
+    services["sim"], services["radio"] = sim, radio
+    hubs_up = {**ready, **_after(sim="healthy", radio="healthy")}
+    for k in range(int(opts.n_agents)):
+        agent = _project(cmds[f"agent-{k}"], hubs_up, [runs, *maps], env=env)
+        if opts.restart_agents:
+            agent["entrypoint"] = _resume_entrypoint(f"{nodes}/agent-{k}.started")
+            agent["restart"] = f"on-failure:{int(opts.restart_agents)}"
+        services[f"agent-{k}"] = agent
+    tel = _project(cmds["telemetry"], {**hubs_up, **_after(mosquitto="healthy")}, [f"{runs}:ro"],
+                   restart="unless-stopped")
+    if mavlink_target(opts.mavlink_udp)[1]:
+        tel["extra_hosts"] = [f"{HOST_GATEWAY}:host-gateway"]
+    services["telemetry"] = tel
+    collect = ["collect", "--run-dir", opts.run_dir, "--wait", f"{opts.collect_wait:g}"]
+    services["collector"] = _project(collect, _after(sim="completed"), [runs])
+    return {"services": services, "volumes": {"runs": {}, "broker": {}}}
 
 
-def compose_text(n_agents: int, scenario: Sequence[str] = (), run_id: str = DEFAULT_RUN_ID, clock: str = "lockstep",
-                 deadline: Optional[float] = DEFAULT_DEADLINE_S, startup_timeout: Optional[float] = 120.0,
-                 mavlink_udp: Optional[str] = None, argv: Optional[Sequence[str]] = None) -> str:
-    """What ``swarm compose --agents N [flags]`` writes (``argv``: the flags, for the header)."""
-    if argv is None:
-        argv = ["--agents", str(int(n_agents)), *scenario]
-    header = [
+def _header(opts: ComposeOptions, argv: list[str]) -> list[str]:
+    from .broker import VIEWER_AUTH_FILE
+
+    run = opts.run_dir
+    join = (f"--connect tcp/127.0.0.1:{SIM_PORT} --connect tcp/127.0.0.1:{RADIO_PORT} --secure --keys ./keys"
+            if opts.secure else f"--zenoh-mode client --connect tcp/127.0.0.1:{ROUTER_PORT}")
+    return [
         f"Generated by `swarm compose {' '.join(argv)}`: edit the generator (swarm/compose.py), not this file.",
         "",
-        "docker compose up --build       # router, sim, radio, agents, telemetry, mosquitto",
-        "docker compose logs -f sim      # progress; results in the 'runs' volume under " + f"{RUNS_DIR}/{run_id}/nodes/",
-        "mosquitto_sub -h 127.0.0.1 -t 'swarm/#' -v   # telemetry on the host's MQTT port",
-        "swarm telemetry --mavlink-udp 127.0.0.1:14550 --run-id " + run_id
-        + " --zenoh-mode client --connect tcp/127.0.0.1:7447   # a ground station on the host",
+        "docker compose up --build         # the run; TORCH_INDEX_URL=... picks another torch build (README)",
+        "docker compose logs -f sim        # progress",
+        f"docker compose cp collector:{run} ./{opts.run_id}   # metrics.json, coverage.png, animation.gif",
+        f"docker compose exec mosquitto cat {MOSQUITTO_CONFIG}/{VIEWER_AUTH_FILE}   # viewer:PASSWORD, then:",
+        "mosquitto_sub -h 127.0.0.1 -u viewer -P PASSWORD -t 'swarm/#' -v   # telemetry on the host's MQTT port",
+        *([f"docker compose cp setup:{run}/keys ./keys   # the run's credentials, for host tools"] if opts.secure else []),
+        f"swarm telemetry --mavlink-udp 127.0.0.1:14550 --run-id {opts.run_id} {join}   # a ground station on the host",
     ]
-    doc = compose_spec(n_agents, scenario, run_id, clock, deadline, startup_timeout, mavlink_udp)
-    return render_yaml(doc, header)
 
 
-# --------------------------------------------------------------------------------------------
-# the setup service
-
-
-def write_run_dir(run_dir: Path, sc, run_id: str) -> None:
-    """Write what the nodes of a compose run read (what the launcher writes before it starts
-    them): ``scenario.json``, ``endpoints.json`` (run id, router) and ``keys/robot-K.key``.
-
-    Existing keys are kept when all N are there (a re-run of ``setup`` while nodes hold them
-    must not change them); otherwise fresh ones are made for every robot."""
-    from .keystore import key_path, write_keys
-
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
-    endpoints = {"run_id": run_id, "mode": "client", "connect": [ROUTER_ENDPOINT]}
-    (run_dir / "endpoints.json").write_text(json.dumps(endpoints, indent=2) + "\n")
-    keys = run_dir / "keys"
-    if not all(key_path(keys, r).is_file() for r in range(sc.n_agents)):
-        write_keys(keys, sc.n_agents, overwrite=True)
+def compose_text(opts: ComposeOptions, argv: list[str] | None = None) -> str:
+    """What ``swarm compose`` writes (``argv``: its flags, for the header)."""
+    if argv is None:
+        argv = ["--agents", str(int(opts.n_agents)), *opts.scenario]
+    return render_yaml(compose_spec(opts), _header(opts, list(argv)))

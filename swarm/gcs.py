@@ -1,20 +1,27 @@
-"""Ground-control view of a run: every robot's MAVLink downlink forwarded to a UDP endpoint.
+"""Ground-control view of a run: every robot as one MAVLink vehicle at a UDP endpoint.
 
 The sim speaks for each robot's autopilot on ``robot/<k>/mavlink/down`` (system ``k + 1``,
-component 1: HEARTBEAT of a GROUND_ROVER and LOCAL_POSITION_NED, see :mod:`swarm.mavlink`).
-:class:`GcsForwarder` takes those zenoh payloads, keeps only the frames that the project's own
-:class:`~swarm.mavlink.MavlinkParser` accepts (bad bytes are dropped and counted, never sent
-on), and sends each good frame untouched -- same system id, sequence number and, when the sim
-signs, signature -- as one UDP datagram to ``HOST:PORT``.  A ground station listening there
+component 1: HEARTBEAT of a GROUND_ROVER and LOCAL_POSITION_NED in map pixels, see
+:mod:`swarm.mavlink`).  :class:`GcsForwarder` takes those zenoh payloads, keeps only the frames
+that the project's own :class:`~swarm.mavlink.MavlinkParser` accepts (bad bytes are dropped and
+counted, never sent on), and turns each robot's reports into the stream a ground station
+expects of a vehicle (:class:`~swarm.gcs_vehicle.GcsVehicle`: HEARTBEAT with a constant mode,
+SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED in metres, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN,
+HOME_POSITION), placed on Earth by :class:`~swarm.gcs_config.GeoOrigin`.  The frames of one
+report go out as one UDP datagram to ``HOST:PORT``.  A ground station listening there
 (``mavproxy.py --master=udpin:0.0.0.0:14550``, QGroundControl's default UDP link on 14550, or
-``mavutil.mavlink_connection("udpin:127.0.0.1:14550")``) sees one vehicle per robot.
+``mavutil.mavlink_connection("udpin:127.0.0.1:14550")``) sees one vehicle per robot on its map.
 
-Positions are the map's pixels in the local NED frame (north = map x, east = map y); there is
-no GPS origin, so a ground station shows them in its local-position / MAVLink-inspector views.
+The GCS link is a MAVLink link of its own: its own sequence numbers per vehicle and, with a
+link key (:class:`~swarm.gcs_config.GcsLinkConfig`, e.g. ``swarm telemetry --gcs-passphrase``,
+derived exactly as MAVProxy's ``signing setup PASSPHRASE`` does), its own signatures.  The run's
+per-robot keys never reach the ground station.
 
-The forwarder is view-only: what the ground station sends back (its own heartbeats) is read
-and counted (:attr:`UdpForwarder.received`), never passed into the run.  It runs inside
-``swarm telemetry --mavlink-udp HOST:PORT`` (:mod:`swarm.telemetry`).
+The view is read-only: what the ground station sends back is read and answered here
+(:mod:`swarm.gcs_requests`: version, an empty parameter list, no mission), never passed into
+the run; bad input is counted per kind (:attr:`GcsForwarder.gcs_rejects`).  The forwarder runs
+inside ``swarm telemetry --mavlink-udp HOST:PORT`` (:mod:`swarm.telemetry`), which calls
+:meth:`UdpForwarder.drain_incoming` every period.
 """
 
 from __future__ import annotations
@@ -22,10 +29,15 @@ from __future__ import annotations
 import argparse
 import logging
 import socket
-from typing import Optional, Union
+import time
+from collections.abc import Callable
 
-from .mavlink import Message, MavlinkParser
-from .wire import RejectCounter
+from .gcs_config import GcsLinkConfig
+from .gcs_requests import GcsReader, GcsResponder
+from .gcs_vehicle import GcsVehicle
+from .mavframe import cut_frames
+from .mavlink import Heartbeat, MavlinkParser, Message, PositionReport
+from .wire.rejects import RejectCounter
 
 __all__ = [
     "DEFAULT_GCS_PORT",
@@ -39,14 +51,10 @@ __all__ = [
 log = logging.getLogger("swarm.gcs")
 
 DEFAULT_GCS_PORT = 14550  # the port ground stations listen on by default
-
-_MAGIC_V2 = 0xFD
-_MAGIC_V1 = 0xFE
-_HDR = 10
-_SIG_LEN = 13
+MAX_DATAGRAMS_PER_DRAIN = 1000  # a flooding ground station cannot hold the event loop longer
 
 
-def parse_host_port(text: str, default_port: Optional[int] = None) -> tuple[str, int]:
+def parse_host_port(text: str, default_port: int | None = None) -> tuple[str, int]:
     """``"HOST:PORT"`` (``"[::1]:PORT"`` for IPv6) -> ``(host, port)``; ``ValueError`` if bad."""
     if not isinstance(text, str) or not text.strip():
         raise ValueError("expected HOST:PORT, got nothing")
@@ -82,13 +90,13 @@ def host_port_arg(text: str) -> str:
     return text
 
 
-def validated_frames(parser: MavlinkParser, payload: Union[bytes, bytearray, memoryview]) -> list[tuple[bytes, Message]]:
+def validated_frames(parser: MavlinkParser, payload: bytes | bytearray | memoryview) -> list[tuple[bytes, Message]]:
     """The good frames of one zenoh payload, each as ``(raw frame bytes, decoded message)``.
 
-    Frames are cut with MAVLink 2 framing and each one is handed to ``parser`` alone, so what
-    the parser rejects (garbage between frames, MAVLink 1, a truncated tail, bad CRC, wrong
-    system id, ...) is counted in ``parser.rejects`` exactly as :meth:`MavlinkParser.parse`
-    would, and never reaches the output.
+    Frames are cut with MAVLink 2 framing (:func:`~swarm.mavframe.cut_frames`) and each one is
+    handed to ``parser`` alone, so what the parser rejects (garbage between frames, MAVLink 1, a
+    truncated tail, bad CRC, wrong system id, ...) is counted in ``parser.rejects`` exactly as
+    :meth:`MavlinkParser.parse` would, and never reaches the output.
     """
     try:
         buf = bytes(payload)
@@ -96,30 +104,13 @@ def validated_frames(parser: MavlinkParser, payload: Union[bytes, bytearray, mem
         parser.parse(payload)  # counts it as garbage
         return []
     out: list[tuple[bytes, Message]] = []
-    i, n = 0, len(buf)
-    while i < n:
-        b = buf[i]
-        if b == _MAGIC_V2:
-            if n - i < _HDR:
-                parser.parse(buf[i:])  # "truncated"
-                break
-            size = _HDR + buf[i + 1] + 2 + (_SIG_LEN if buf[i + 2] & 0x01 else 0)
-            if n - i < size:
-                parser.parse(buf[i:])  # "truncated"
-                break
-            frame = buf[i:i + size]
-            i += size
-            msgs = parser.parse(frame)
-            if msgs:
-                out.append((frame, msgs[0]))
+    for cut in cut_frames(buf):
+        if cut.kind is not None:
+            parser.rejects.count(cut.kind, cut.detail)
             continue
-        if b == _MAGIC_V1 and i + 1 < n:
-            end = min(i + 8 + buf[i + 1], n)  # the parser skips a whole MAVLink 1 frame
-        else:
-            end = buf.find(b"\xfd", i + 1)
-            end = n if end < 0 else end
-        parser.parse(buf[i:end])  # "mavlink1" / "garbage"
-        i = end
+        msgs = parser.parse(cut.data)
+        if msgs:
+            out.append((cut.data, msgs[0]))
     return out
 
 
@@ -127,10 +118,12 @@ class UdpForwarder:
     """Sends datagrams to one ``HOST:PORT`` from an ephemeral, non-blocking UDP socket.
 
     Never raises on send: a full socket buffer or an unreachable host is counted in
-    :attr:`send_errors` (UDP is lossy by nature; the next heartbeat follows within a tick).
+    :attr:`send_errors` (UDP is lossy by nature; the next report follows within a tick).
+    ``on_datagram``: called with each datagram the ground station sends back (its heartbeats
+    and requests) when :meth:`drain_incoming` reads it.
     """
 
-    def __init__(self, host: str, port: int) -> None:
+    def __init__(self, host: str, port: int, on_datagram: Callable[[bytes], None] | None = None) -> None:
         try:
             infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
         except socket.gaierror as exc:
@@ -139,10 +132,11 @@ class UdpForwarder:
         self.target = addr
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        self.on_datagram = on_datagram
         self.sent = 0
         self.sent_bytes = 0
         self.send_errors = 0
-        self.received = 0  # datagrams the ground station sent back (its heartbeats)
+        self.received = 0  # datagrams the ground station sent back
         self._warned = False
 
     def send(self, datagram: bytes) -> bool:
@@ -158,17 +152,20 @@ class UdpForwarder:
         self.sent_bytes += len(datagram)
         return True
 
-    def drain_incoming(self) -> int:
-        """Read and discard what the ground station sent; returns how many datagrams."""
+    def drain_incoming(self, limit: int = MAX_DATAGRAMS_PER_DRAIN) -> int:
+        """Read what the ground station sent (at most ``limit`` datagrams), hand each to
+        :attr:`on_datagram`; returns how many datagrams."""
         n = 0
-        while True:
+        while n < limit:
             try:
-                self.sock.recv(65535)
+                data = self.sock.recv(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. an ICMP error queued on the socket: nothing more to read now
                 break
             n += 1
+            if self.on_datagram is not None:
+                self.on_datagram(data)
         self.received += n
         return n
 
@@ -185,18 +182,26 @@ class UdpForwarder:
 
 
 class GcsForwarder:
-    """Validates robots' downlink payloads and forwards their good frames over UDP.
+    """Validates robots' downlink payloads and sends each robot's GCS view over UDP.
 
     ``forward(robot, payload)`` returns the decoded good messages (so a caller such as the
-    telemetry bridge parses each payload once).  Rejects go to ``counter`` (shared with the
-    caller when given).  Use :meth:`send_frames` when the caller already validated.
+    telemetry bridge parses each payload once); :meth:`send_frames` takes frames the caller
+    already validated.  Downlink rejects go to ``counter`` (shared with the caller when
+    given); what the ground station sends is counted apart, in :attr:`gcs_rejects`.
     """
 
-    def __init__(self, host: str, port: int, counter: Optional[RejectCounter] = None) -> None:
-        self.udp = UdpForwarder(host, port)
+    def __init__(self, host: str, port: int, counter: RejectCounter | None = None,
+                 config: GcsLinkConfig | None = None, clock: Callable[[], float] = time.time) -> None:
+        self.config = config if config is not None else GcsLinkConfig()
+        self.udp = UdpForwarder(host, port, on_datagram=self._on_datagram)
         self.rejects = counter if counter is not None else RejectCounter("gcs")
+        self.gcs_rejects = RejectCounter("gcs.in")
+        self._clock = clock
         self._parsers: dict[int, MavlinkParser] = {}
-        self.forwarded = 0
+        self.vehicles: dict[int, GcsVehicle] = {}
+        self.reader = GcsReader(self.config.key, self.gcs_rejects, clock=clock)
+        self.responder = GcsResponder(self.vehicles)
+        self.forwarded = 0  # frames sent to the ground station
         self.systems: set[int] = set()
 
     def parser(self, robot: int) -> MavlinkParser:
@@ -205,25 +210,56 @@ class GcsForwarder:
             p = self._parsers[robot] = MavlinkParser(robot, expect_from="sim", counter=self.rejects)
         return p
 
-    def send_frames(self, robot: int, frames: list[bytes]) -> int:
-        sent = 0
-        for frame in frames:
-            if self.udp.send(frame):
-                sent += 1
-        if sent:
-            self.systems.add(robot + 1)
-        self.forwarded += sent
-        return sent
+    def vehicle(self, robot: int) -> GcsVehicle:
+        v = self.vehicles.get(robot)
+        if v is None:
+            v = self.vehicles[robot] = GcsVehicle(robot, self.config, clock=self._clock)
+        return v
 
-    def forward(self, robot: int, payload: Union[bytes, bytearray, memoryview]) -> list[Message]:
-        good = validated_frames(self.parser(robot), payload)
-        self.send_frames(robot, [f for f, _ in good])
-        return [m for _, m in good]
+    def _send(self, robot: int, frames: list[bytes]) -> int:
+        if not frames or not self.udp.send(b"".join(frames)):
+            return 0
+        self.systems.add(robot + 1)
+        self.forwarded += len(frames)
+        return len(frames)
+
+    def send_messages(self, robot: int, msgs: list[Message]) -> int:
+        """Send robot ``robot``'s GCS view of these decoded downlink messages; returns frames sent."""
+        v = self.vehicle(robot)
+        frames: list[bytes] = []
+        for m in msgs:
+            if isinstance(m, Heartbeat):
+                frames += v.on_heartbeat(m)
+            elif isinstance(m, PositionReport):
+                frames += v.on_position(m)
+        return self._send(robot, frames)
+
+    def send_frames(self, robot: int, frames: list[bytes]) -> int:
+        """Like :meth:`send_messages`, from raw downlink frames the caller already validated."""
+        p = self.parser(robot)
+        return self.send_messages(robot, [m for f in frames for m in p.parse(f)])
+
+    def forward(self, robot: int, payload: bytes | bytearray | memoryview) -> list[Message]:
+        msgs = [m for _, m in validated_frames(self.parser(robot), payload)]
+        self.send_messages(robot, msgs)
+        return msgs
+
+    def _on_datagram(self, data: bytes) -> None:
+        for msg in self.reader.read(data):
+            try:
+                answers = self.responder.answer(msg)
+            except Exception as exc:  # a request whose fields a reply cannot carry
+                self.gcs_rejects.count("bad_request", f"{msg.get_type()}: {exc}")
+                continue
+            for robot, frames in answers:
+                self._send(robot, frames)
 
     def stats(self) -> dict:
         out = self.udp.stats()
         out["frames"] = self.forwarded
         out["systems"] = sorted(self.systems)
+        out["requests"] = dict(self.responder.handled)
+        out["gcs_rejects"] = self.gcs_rejects.snapshot()
         return out
 
     def close(self) -> None:

@@ -29,7 +29,6 @@ from __future__ import annotations
 import operator
 import re
 from dataclasses import dataclass
-from typing import Optional
 
 __all__ = [
     "ROOT",
@@ -103,8 +102,8 @@ class ParsedKey:
     ``alive`` of a service the role (e.g. ``"sim"``)."""
 
     kind: str
-    robot: Optional[int] = None
-    name: Optional[str] = None
+    robot: int | None = None
+    name: str | None = None
 
 
 class Keys:

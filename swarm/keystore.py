@@ -7,25 +7,35 @@ agent only its own, so one agent process never needs another robot's key file (m
 
 Loading refuses, with a message naming the file and the fix: a missing file, a file that group
 or others may read or write (POSIX only), and content that is not exactly 64 hex digits.
+
+Keys are random (:func:`write_keys`), or derived from a passphrase (``passphrase=``) exactly as
+MAVProxy's ``signing setup PASSPHRASE`` derives its key: SHA-256 of the passphrase's ASCII
+bytes (:func:`passphrase_key`), so a ground station or a second host gets the same key from
+the same words without copying a file.  One passphrase gives every robot the same key; then
+any robot's process holds the key to sign as another, and only the system-id check tells
+them apart.  A passphrase with ``{id}`` in it is a template, ``{id}`` replaced by each robot's
+id, so each robot gets a key of its own (``signing setup robot3-secret`` for robot 3).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import secrets
 import stat
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable, Union
 
 from .keys import MAX_ROBOT_ID, check_robot_id
 
-__all__ = ["KEY_BYTES", "KeyStoreError", "key_path", "write_keys", "load_key", "load_keys", "KeyStore"]
+__all__ = ["KEY_BYTES", "KeyStoreError", "key_path", "passphrase_key", "write_keys", "load_key", "load_keys",
+           "KeyStore"]
 
 KEY_BYTES = 32
 _HEX = re.compile(r"[0-9a-fA-F]{64}\Z")
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 
 class KeyStoreError(Exception):
@@ -36,13 +46,36 @@ def key_path(directory: PathLike, robot: int) -> Path:
     return Path(directory) / f"robot-{check_robot_id(robot)}.key"
 
 
-def write_keys(directory: PathLike, agents: int, overwrite: bool = False) -> list[Path]:
-    """Make fresh random keys for robots ``0..agents-1`` in ``directory`` (created 0700).
+def passphrase_key(passphrase: str) -> bytes:
+    """The 32-byte MAVLink 2 signing key of ``passphrase``: ``sha256(passphrase.encode("ascii"))``,
+    as MAVProxy's ``signing setup`` / ``signing key`` make it.
+
+    Refused (:class:`KeyStoreError`): an empty passphrase, one with non-ASCII characters
+    (MAVProxy encodes as ASCII, so it could never derive the key) and one with whitespace
+    (MAVProxy's command line splits on it and would hash only the first word).
+    """
+    if not isinstance(passphrase, str) or not passphrase:
+        raise KeyStoreError("the signing passphrase is empty")
+    if any(c.isspace() for c in passphrase):
+        raise KeyStoreError("the signing passphrase has whitespace; MAVProxy's `signing setup` takes one word")
+    try:
+        raw = passphrase.encode("ascii")
+    except UnicodeEncodeError:
+        raise KeyStoreError("the signing passphrase has non-ASCII characters; MAVProxy derives keys "
+                            "from ASCII passphrases only") from None
+    return hashlib.sha256(raw).digest()
+
+
+def write_keys(directory: PathLike, agents: int, overwrite: bool = False,
+               passphrase: str | None = None) -> list[Path]:
+    """Make keys for robots ``0..agents-1`` in ``directory`` (created 0700): random ones, or
+    ``passphrase_key`` of ``passphrase`` (with ``{id}`` replaced by each robot's id).
 
     Refuses to replace an existing key file unless ``overwrite``.
     """
     if not 1 <= agents <= MAX_ROBOT_ID + 1:
         raise KeyStoreError(f"--agents must be in 1..{MAX_ROBOT_ID + 1}, got {agents}")
+    keys = None if passphrase is None else [passphrase_key(passphrase.replace("{id}", str(r))) for r in range(agents)]
     directory = Path(directory)
     try:
         directory.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -56,8 +89,8 @@ def write_keys(directory: PathLike, agents: int, overwrite: bool = False) -> lis
         if existing:
             raise KeyStoreError(f"{existing[0]} already exists ({len(existing)} key files would be replaced); "
                                 f"use --force to replace them")
-    for path in paths:
-        text = secrets.token_bytes(KEY_BYTES).hex() + "\n"
+    for r, path in enumerate(paths):
+        text = (secrets.token_bytes(KEY_BYTES) if keys is None else keys[r]).hex() + "\n"
         tmp = path.with_name(path.name + ".tmp")
         try:
             if tmp.exists():

@@ -23,10 +23,9 @@ each restart is logged and listed in ``DIR/restarts.json``.  Without it a crashe
 lost and the run goes on.
 
 Ctrl-C or the end: SIGTERM to every process group (each node writes what it has), SIGKILL
-after ``--grace`` seconds.  The outputs are those of the embedded run: the metrics of
-:meth:`agents.team.EmbeddedTeam.summary` rebuilt from the sim's per-tick record, the radio's
-bytes per tick and the agents' final maps (accuracy = the collective fused obstacle map against
-the ground truth within the collective fused exploration), plus a ``distributed`` section.
+after ``--grace`` seconds, and every exit code into ``DIR/processes.json``.  The outputs are
+those of the embedded run, built from the nodes' files by :func:`swarm.collect.collect_results`
+(``swarm collect --run-dir DIR`` writes the same ones without a launcher, e.g. after a compose run).
 """
 
 from __future__ import annotations
@@ -44,10 +43,9 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Optional
 
-import numpy as np
-
+from .collect import CollectError, collect_results, run_facts
+from .errors import UsageError
 from .scenario import Scenario
 
 __all__ = ["add_distributed_args", "run_distributed", "node_commands", "distributed_options", "collect_results",
@@ -99,7 +97,7 @@ def add_distributed_args(p: argparse.ArgumentParser) -> None:
                         "only its own keys; peer mode only (see docs/distributed.md, Security)")
     add_transport_args(p)
     try:  # --mqtt / --mavlink-udp: the launcher also starts `swarm telemetry`
-        from .telemetry import add_telemetry_run_args
+        from .telemetry.launch import add_telemetry_run_args
     except ImportError:  # pragma: no cover - telemetry not in this checkout
         return
     add_telemetry_run_args(p)
@@ -117,11 +115,11 @@ def distributed_options(**kw) -> argparse.Namespace:
     return argparse.Namespace(**base)
 
 
-def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: Optional[str], connect=(), *, mode: Optional[str] = None,
-                  radio_hub: Optional[str] = None, clock: str = "lockstep", deadline: Optional[float] = None,
-                  startup_timeout: Optional[float] = 120.0, record: bool = False, frame_every: int = 0, watch: int = 0,
-                  supervised: bool = True, python: Optional[str] = None,
-                  zenoh_config: Optional[str] = None, secure: bool = False) -> dict[str, list[str]]:
+def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: str | None, connect=(), *, mode: str | None = None,
+                  radio_hub: str | None = None, clock: str = "lockstep", deadline: float | None = None,
+                  startup_timeout: float | None = 120.0, record: bool = False, frame_every: int = 0, watch: int = 0,
+                  supervised: bool = True, python: str | None = None,
+                  zenoh_config: str | None = None, secure: bool = False) -> dict[str, list[str]]:
     """The command of every process of a run: ``{"sim": [...], "radio": [...], "agent-0": [...], ...}``.
 
     ``hub``: the endpoint the sim listens on; ``radio_hub``: the one the radio listens on.  The
@@ -187,17 +185,18 @@ class ProcessGroup:
             logf.close()
         self.procs[name] = proc
         self.cmds[name] = cmd
-        self._write_index()
+        self.write_index()
         return proc
 
-    def _write_index(self) -> None:
+    def write_index(self) -> None:
+        """``processes.json``: pid, command, log and exit code (None while running) per process."""
         from .nodes.common import write_json
 
         write_json(self.run_dir / "processes.json", {
-            name: {"pid": p.pid, "cmd": self.cmds[name], "log": str(self.logs / f"{name}.log")}
+            name: {"pid": p.pid, "cmd": self.cmds[name], "log": str(self.logs / f"{name}.log"), "returncode": p.poll()}
             for name, p in self.procs.items()})
 
-    def returncodes(self) -> dict[str, Optional[int]]:
+    def returncodes(self) -> dict[str, int | None]:
         return {name: p.poll() for name, p in self.procs.items()}
 
     def running(self) -> list[str]:
@@ -211,7 +210,7 @@ class ProcessGroup:
             time.sleep(0.05)
         return all(self.procs[n].poll() is not None for n in names)
 
-    def stop(self, grace: float = 5.0, names: Optional[list[str]] = None) -> None:
+    def stop(self, grace: float = 5.0, names: list[str] | None = None) -> None:
         """SIGTERM each process group, SIGKILL what is left after ``grace`` seconds."""
         names = [n for n in (names or list(self.procs)) if self.procs[n].poll() is None]
         for n in names:
@@ -244,13 +243,13 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
-def _telemetry_command(run_id: str, opt, hub, connect, mode) -> Optional[list[str]]:
+def _telemetry_command(run_id: str, opt, hub, connect, mode) -> list[str] | None:
     if not (opt("mqtt") or opt("mavlink_udp")):
         return None
-    from .telemetry import telemetry_command
+    from .telemetry.launch import telemetry_command
 
     return telemetry_command(run_id, mqtt=opt("mqtt"), mavlink_udp=opt("mavlink_udp"), hub=hub, connect=connect,
-                             mode=mode, zenoh_config=opt("zenoh_config"))
+                             mode=mode, zenoh_config=opt("zenoh_config"), mqtt_auth=opt("mqtt_auth"))
 
 
 def _wait_ready(group: ProcessGroup, role: str, flag: Path, timeout: float) -> bool:
@@ -264,11 +263,10 @@ def _wait_ready(group: ProcessGroup, role: str, flag: Path, timeout: float) -> b
     return False
 
 
-def _ensure_credentials(keys_dir: Path, n: int, mode: Optional[str]) -> Path:
+def _ensure_credentials(keys_dir: Path, n: int, mode: str | None) -> Path:
     """``--secure``: the service secret and the usrpwd dictionary of a run of ``n`` robots in
     ``keys_dir`` (the listeners rewrite the same dictionary; see :mod:`swarm.acl`)."""
     from . import acl
-    from .cli import UsageError
 
     if mode == "client":
         raise UsageError("--secure works in peer mode only (in client mode the router would have to hold the ACL)")
@@ -291,9 +289,9 @@ def _ensure_keys(out: Path, n: int) -> Path:
 def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_every: int = 0):
     """Run ``sc`` over processes; returns (grid, metrics, coverage curve, frames) like the
     embedded run (see the module docstring)."""
-    from .cli import UsageError
-    from .nodes.common import DEFAULT_DEADLINE_S, write_json
-    from .transport import tcp_endpoint, free_tcp_port
+    from .nodes.common import write_json
+    from .nodes.timing import DEFAULT_DEADLINE_S
+    from .transport import free_tcp_port, tcp_endpoint
 
     opt = lambda name, default=None: getattr(args, name, default)  # noqa: E731
     out = Path(out)
@@ -341,7 +339,7 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     t0 = time.monotonic()
     try:
         # the hubs first (the sim and the radio, at once): once they listen, the agents connect
-        def fresh(role: str) -> Optional[str]:
+        def fresh(role: str) -> str | None:
             if mode == "client":
                 return None
             return listen[0] if (listen and role == "sim") else tcp_endpoint(free_tcp_port())
@@ -396,13 +394,14 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
         group.stop(grace=float(opt("grace", 5.0)))
         raise
     group.stop(grace=float(opt("grace", 5.0)))
+    group.write_index()  # now with every exit code: run_facts reads them back
     if status != "ok":
         raise DistributedRunError(status)
-    result = collect_results(out, sc, frame_every=frame_every, watch=watch)
-    result[1]["distributed"]["processes"] = {k: v for k, v in group.returncodes().items()}
-    result[1]["distributed"]["run_id"] = run_id
-    result[1]["distributed"]["hub"] = hub
-    result[1]["distributed"]["radio_hub"] = radio_hub
+    try:
+        result = collect_results(out, sc, frame_every=frame_every, watch=watch)
+    except CollectError as exc:
+        raise DistributedRunError(str(exc)) from None
+    result[1]["distributed"].update(run_facts(out))
     return result
 
 
@@ -458,7 +457,8 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
 
         from .keys import Keys
         from .transport import Bridge, TransportSettings, open_session
-        from .wire import WireError, decode_progress
+        from .wire.rejects import WireError
+        from .wire.runtime import decode_progress
 
         keys = Keys(json.loads((out / "endpoints.json").read_text())["run_id"])
         limit = sc.preset.episode.max_steps
@@ -534,89 +534,3 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
         group.wait(others, 15.0)
     return status
 
-
-def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 0):
-    """(grid, metrics, curve, frames) from the files the nodes wrote into ``out/nodes``."""
-    from agents import bitmaps
-    from agents.team import Frame
-    from sim.metrics import EpisodeRecorder
-
-    from .nodes.common import read_json
-
-    nodes = Path(out) / "nodes"
-    if not (nodes / "sim.npz").is_file():
-        raise DistributedRunError(f"the sim wrote no results ({nodes}/sim.npz missing; see {out}/logs/sim.log)")
-    simz = dict(np.load(nodes / "sim.npz"))
-    simj = read_json(nodes / "sim.json") or {}
-    radj = read_json(nodes / "radio.json") or {}
-    grid = simz["grid"]
-    h, w = grid.shape
-    n = sc.n_agents
-    bytes_at: dict[int, int] = {}
-    if (nodes / "radio.npz").is_file():
-        radz = np.load(nodes / "radio.npz")
-        bytes_at = dict(zip(radz["tick"].tolist(), radz["bytes"].tolist()))
-    cfg = sc.preset
-    rec = EpisodeRecorder(n, cfg.world.dt, horizon_s=cfg.episode.max_steps * cfg.world.dt)
-    steps = len(simz["coverage"])
-    for k in range(steps):
-        rec.record(float(simz["coverage"][k]), simz["moved"][k], simz["obstacle_hit"][k], simz["robot_hit"][k],
-                   bytes_sent=int(bytes_at.get(k, 0)))
-    agents: dict[int, dict] = {}
-    agent_json: dict[int, dict] = {}
-    for r in range(n):
-        if (nodes / f"agent-{r}.npz").is_file():
-            agents[r] = dict(np.load(nodes / f"agent-{r}.npz"))
-            agent_json[r] = read_json(nodes / f"agent-{r}.json") or {}
-    wq = bitmaps.words_per_row(w)
-    fused_obs = np.zeros((h, wq), np.uint64)
-    fused_exp = np.zeros((h, wq), np.uint64)
-    for a in agents.values():
-        fused_obs |= a["fused_obs"][0]
-        fused_exp |= a["fused_exp"][0]
-    metrics = rec.summary(ground=grid, obstacles=bitmaps.unpack(fused_obs, w), explored=bitmaps.unpack(fused_exp, w),
-                          self_exp=bitmaps.unpack(simz["self_exp"], w))
-    metrics["rejected_messages"] = int(sum(sum(j.get("mind_rejected", {}).values()) for j in agent_json.values()))
-    metrics["radio"] = radj.get("totals", {})
-    metrics["rejected_commands"] = int(simj.get("rejected_commands", 0)) + int(
-        sum(j.get("nonfinite_setpoints", 0) for j in agent_json.values()))
-    metrics["distributed"] = {
-        "clock": simj.get("clock"), "stop_reason": simj.get("stop_reason"), "sim_status": simj.get("status"),
-        "ticks_per_s": simj.get("ticks_per_s"), "tick_ms_median": simj.get("tick_ms_median"),
-        "failsafe": simj.get("failsafe"), "failsafe_per_robot": simj.get("failsafe_per_robot"),
-        "lost_robots": simj.get("lost_robots", []), "events": simj.get("events", []),
-        "missing_maps": [r for r in range(n) if r not in agents],
-        "agent_status": {r: j.get("status") for r, j in agent_json.items()},
-        "radio_status": radj.get("status"),
-        "rejects": {"sim": simj.get("rejects", {}), "radio": radj.get("rejects", {}),
-                    **{f"agent-{r}": j.get("rejects", {}) for r, j in agent_json.items()}},
-        "wire_bytes_out": int(simj.get("bytes_out", 0)) + int(radj.get("bytes_out", 0))
-        + int(sum(j.get("bytes_out", 0) for j in agent_json.values())),
-        "faults_applied": len(radj.get("faults_applied", [])),
-        "restarts": (read_json(Path(out) / "restarts.json") or {}).get("events", []),
-        "agent_restarts": {r: j.get("restarts", 0) for r, j in agent_json.items()},
-        "restored_tick": {r: j.get("restored_tick") for r, j in agent_json.items() if j.get("restarts")},
-    }
-    frames = []
-    if frame_every and len(simz.get("frame_tick", [])):
-        targets = {r: dict(zip(a["ticks"].tolist(), a["targets"])) for r, a in agents.items()}
-        wa = agents.get(watch)
-        snaps = dict(zip(wa["snap_ticks"].tolist(), wa["snaps"])) if wa is not None and "snaps" in wa else {}
-        zero = np.zeros((h, w), bool)
-
-        def tgt(k: int) -> np.ndarray:
-            out_t = np.array(simz["pos"][min(k, steps)], dtype=np.float64)
-            for r, t in targets.items():
-                if k in t:
-                    out_t[r] = t[k]
-            return out_t
-
-        for i, k in enumerate(simz["frame_tick"].tolist()):
-            s = snaps.get(k)
-            maps = tuple(bitmaps.unpack(s[j], w) for j in range(4)) if s is not None else (zero,) * 4
-            frames.append(Frame(k, bitmaps.unpack(simz["frame_union"][i], w), simz["frame_pos"][i], tgt(k), maps))
-        if wa is not None:
-            final = tuple(bitmaps.unpack(wa[name][0], w) for name in ("fused_obs", "fused_exp", "self_obs", "self_exp"))
-            last = int(wa["ticks"][-1]) if len(wa["ticks"]) else 0
-            frames.append(Frame(steps, bitmaps.unpack(fused_exp, w), simz["pos"][-1], tgt(last), final))
-    return grid, metrics, list(rec.curve), frames

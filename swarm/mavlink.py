@@ -4,8 +4,7 @@ Who is who
     Robot ``k`` is MAVLink system ``k + 1`` (system ids are one byte, 0 means broadcast, so
     ``k <= 254``).  Its agent process is the vehicle's companion computer (component
     ``MAV_COMP_ID_ONBOARD_COMPUTER`` = 191); the sim plays the vehicle's autopilot (component
-    ``MAV_COMP_ID_AUTOPILOT1`` = 1) and speaks for system ``k + 1`` on ``robot/<k>/mavlink/down``,
-    so a ground station that gets the downlink sees each robot as one vehicle.
+    ``MAV_COMP_ID_AUTOPILOT1`` = 1) and speaks for system ``k + 1`` on ``robot/<k>/mavlink/down``.
 
 What travels
     up (agent -> sim): HEARTBEAT (type ONBOARD_CONTROLLER) and SET_POSITION_TARGET_LOCAL_NED
@@ -13,11 +12,14 @@ What travels
     afz`` are used; ``afz`` is always 0 for these ground robots), ``coordinate_frame =
     MAV_FRAME_LOCAL_NED``, ``target_system = k + 1``, ``target_component = 1``.
     down (sim -> agent): HEARTBEAT (type GROUND_ROVER) and LOCAL_POSITION_NED (x, y, vx, vy; z = vz = 0).
+    A ground station gets its own view of the downlink from :mod:`swarm.gcs`.
 
-The tick
+The tick and the mode
     ``time_boot_ms = tick * 100`` (dt = 0.1 s) in SET_POSITION_TARGET_LOCAL_NED and
-    LOCAL_POSITION_NED; HEARTBEAT carries the tick in ``custom_mode``.  A ``time_boot_ms`` that
-    is not a multiple of 100 is rejected (``bad_tick``).  Ticks go up to ``MAX_TICK``.
+    LOCAL_POSITION_NED: the tick travels only there.  A ``time_boot_ms`` that is not a multiple
+    of 100 is rejected (``bad_tick``).  Ticks go up to ``MAX_TICK``.  HEARTBEAT has no time
+    field; its ``custom_mode`` is a constant (:data:`SIM_CUSTOM_MODE` from the sim, 0 from an
+    agent), so a ground station that names modes from it reports one mode, not a change per beat.
 
 Frame: map px <-> NED
     The identity: NED ``x`` (north) = map ``x`` (column, px), NED ``y`` (east) = map ``y`` (row,
@@ -35,12 +37,11 @@ Precision
 Signing (MAVLink 2, per-robot 32-byte key, see :mod:`swarm.keystore`)
     The encoder signs every frame when given a key (timestamp: 10 us units since 2015-01-01 from
     the wall clock, strictly increasing per encoder, so a restarted robot continues above its old
-    stream).  The parser given a key verifies: an unsigned frame is ``unsigned`` (when
-    ``require_signed``, the default with a key), a wrong signature is ``bad_signature``, a
-    timestamp not above the last accepted one on the same ``(link_id, system, component)`` stream
-    is ``replay``, and so is a new stream older than ``new_stream_window_s``.  The signature is
-    checked before the stream timestamp is advanced (pymavlink's own ``check_signature`` advances
-    it first, so one forged frame with a huge timestamp would lock the stream out; we don't use it).
+    stream).  The parser given a key verifies (:class:`~swarm.mavframe.SignatureCheck`): an
+    unsigned frame is ``unsigned`` (when ``require_signed``, the default with a key), a wrong
+    signature is ``bad_signature``, a timestamp not above the last accepted one on the same
+    ``(link_id, system, component)`` stream is ``replay``, and so is a new stream older than
+    ``new_stream_window_s``.
 
 Parsing never raises: :meth:`MavlinkParser.parse` takes one zenoh payload (one or more whole
 frames), returns the good messages, and counts everything else per kind in a
@@ -49,30 +50,31 @@ frames), returns the good messages, and counts everything else per kind in a
 
 from __future__ import annotations
 
-import binascii
-import hashlib
-import hmac
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .keys import check_robot_id
-from .wire import RejectCounter
+from .mavframe import HDR_V2 as _HDR
+from .mavframe import IFLAG_SIGNED, SignatureCheck, check_key, cut_frames, signing_timestamp_now
+from .mavframe import x25 as _x25
+from .wire.rejects import RejectCounter
 
 __all__ = [
     "ACCEL_TYPE_MASK",
     "MAX_TICK",
     "COMP_AGENT",
     "COMP_SIM",
+    "SIM_CUSTOM_MODE",
+    "SIM_BASE_MODE",
     "LINK_UP",
     "LINK_DOWN",
     "REJECT_KINDS",
     "sysid_of",
-    "robot_of_sysid",
     "quantize_accel",
     "Heartbeat",
     "Setpoint",
@@ -89,6 +91,14 @@ COMP_AGENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 COMP_SIM = mavlink2.MAV_COMP_ID_AUTOPILOT1  # 1
 LINK_UP = 1    # signing link id of agent -> sim frames
 LINK_DOWN = 2  # signing link id of sim -> agent frames
+
+SIM_CUSTOM_MODE = 10
+"""``custom_mode`` of the sim's HEARTBEAT: the robot explores on its own, which is ArduPilot
+Rover's AUTO (10); MAVProxy and pymavlink name a GROUND_ROVER's custom modes from Rover's table,
+so they print ``AUTO``."""
+SIM_BASE_MODE = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+                 | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+"""``base_mode`` of the sim's HEARTBEAT: armed (the robot moves), driven by its own planner."""
 
 REJECT_KINDS = (
     "garbage",         # bytes that do not start a frame (skipped up to the next start marker)
@@ -110,12 +120,6 @@ REJECT_KINDS = (
     "not_finite",      # NaN / inf in a used field
 )
 
-_MAGIC_V2 = 0xFD
-_MAGIC_V1 = 0xFE
-_HDR = 10
-_SIG_LEN = 13
-_IFLAG_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
-_EPOCH_2015 = 1420070400
 _MAV_MAP = mavlink2.mavlink_map
 
 
@@ -124,34 +128,9 @@ def sysid_of(robot: int) -> int:
     return check_robot_id(robot) + 1
 
 
-def robot_of_sysid(sysid: int) -> int:
-    if not 1 <= sysid <= 255:
-        raise ValueError(f"system id {sysid} names no robot")
-    return sysid - 1
-
-
 def quantize_accel(accel: np.ndarray) -> np.ndarray:
     """What an acceleration becomes after a MAVLink setpoint: ``float64(float32(a))``."""
     return np.asarray(accel, dtype=np.float64).astype(np.float32).astype(np.float64)
-
-
-def signing_timestamp_now(clock: Callable[[], float] = time.time) -> int:
-    """MAVLink 2 signing timestamp of now: 10 us units since 2015-01-01 UTC."""
-    return max(0, int((clock() - _EPOCH_2015) * 100_000))
-
-
-# ---- CRC-16/MCRF4XX (MAVLink's "X.25") at C speed -------------------------------------------
-# binascii.crc_hqx is the non-reflected CCITT CRC; the reflected one is obtained by feeding
-# bit-reversed bytes and bit-reversing the 16-bit result (init 0xFFFF is its own reverse).
-_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def _rev16(v: int) -> int:
-    return (_REV8[v & 0xFF] << 8) | _REV8[v >> 8]
-
-
-def _x25(data: bytes) -> int:
-    return _rev16(binascii.crc_hqx(data.translate(_REV8), 0xFFFF))
 
 
 # ---- decoded messages ------------------------------------------------------------------------
@@ -159,11 +138,13 @@ def _x25(data: bytes) -> int:
 
 @dataclass
 class Heartbeat:
+    """A HEARTBEAT: who is alive and in which state.  It carries no tick (see the module doc)."""
+
     robot: int
-    tick: int          # from custom_mode
     component: int
     mav_type: int
-    system_status: int
+    system_status: int   # MAV_STATE
+    custom_mode: int
     signed: bool
 
 
@@ -186,7 +167,7 @@ class PositionReport:
     signed: bool
 
 
-Message = Union[Heartbeat, Setpoint, PositionReport]
+Message = Heartbeat | Setpoint | PositionReport
 
 
 class _Sink:
@@ -212,8 +193,8 @@ class MavlinkEncoder:
     Each method returns one frame as bytes; concatenate frames to send them in one payload.
     """
 
-    def __init__(self, robot: int, side: str = "robot", key: Optional[bytes] = None,
-                 link_id: Optional[int] = None, clock: Callable[[], float] = time.time) -> None:
+    def __init__(self, robot: int, side: str = "robot", key: bytes | None = None,
+                 link_id: int | None = None, clock: Callable[[], float] = time.time) -> None:
         if side not in ("robot", "sim"):
             raise ValueError(f"side must be 'robot' or 'sim', got {side!r}")
         self.robot = check_robot_id(robot)
@@ -223,11 +204,8 @@ class MavlinkEncoder:
         self._mav = mavlink2.MAVLink(_Sink(), srcSystem=self.sysid, srcComponent=comp)
         self._clock = clock
         if key is not None:
-            key = bytes(key)
-            if len(key) != 32:
-                raise ValueError(f"a MAVLink 2 signing key has 32 bytes, got {len(key)}")
             s = self._mav.signing
-            s.secret_key = key
+            s.secret_key = check_key(key)
             s.sign_outgoing = True
             s.link_id = (LINK_UP if side == "robot" else LINK_DOWN) if link_id is None else int(link_id)
             s.timestamp = signing_timestamp_now(clock)
@@ -241,13 +219,21 @@ class MavlinkEncoder:
         mav.seq = (mav.seq + 1) & 0xFF
         return bytes(buf)
 
-    def heartbeat(self, tick: int, system_status: int = mavlink2.MAV_STATE_ACTIVE) -> bytes:
+    def heartbeat(self, tick: int | None = None, system_status: int = mavlink2.MAV_STATE_ACTIVE) -> bytes:
+        """HEARTBEAT with a constant mode.
+
+        ``tick``: the tick this beat goes with, range-checked so a caller's bad tick still fails
+        here, but not sent: HEARTBEAT has no time field, and ``custom_mode`` holds the mode.
+        """
+        if tick is not None:
+            _check_tick(tick)
         if self.side == "robot":
-            mtype, autopilot, base_mode = mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0
+            mtype, autopilot, base_mode, mode = (mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
+                                                 0, 0)
         else:
             mtype, autopilot = mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_AUTOPILOT_GENERIC
-            base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
-        return self._pack(self._mav.heartbeat_encode(mtype, autopilot, base_mode, _check_tick(tick), int(system_status)))
+            base_mode, mode = SIM_BASE_MODE, SIM_CUSTOM_MODE
+        return self._pack(self._mav.heartbeat_encode(mtype, autopilot, base_mode, mode, int(system_status)))
 
     def setpoint(self, tick: int, accel: Sequence[float]) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED, acceleration only: ``afx, afy = accel`` (px/s^2)."""
@@ -296,9 +282,9 @@ class MavlinkParser:
     ``counter``: where rejects are counted (a new :class:`RejectCounter` when omitted).
     """
 
-    def __init__(self, robot: int, expect_from: str = "robot", key: Optional[bytes] = None,
-                 require_signed: Optional[bool] = None, counter: Optional[RejectCounter] = None,
-                 new_stream_window_s: Optional[float] = 60.0, clock: Callable[[], float] = time.time) -> None:
+    def __init__(self, robot: int, expect_from: str = "robot", key: bytes | None = None,
+                 require_signed: bool | None = None, counter: RejectCounter | None = None,
+                 new_stream_window_s: float | None = 60.0, clock: Callable[[], float] = time.time) -> None:
         if expect_from not in ("robot", "sim"):
             raise ValueError(f"expect_from must be 'robot' or 'sim', got {expect_from!r}")
         self.robot = check_robot_id(robot)
@@ -306,22 +292,16 @@ class MavlinkParser:
         self.expect_from = expect_from
         self.compid = COMP_AGENT if expect_from == "robot" else COMP_SIM
         self.accepted_ids = {_HB.id, _SP.id} if expect_from == "robot" else {_HB.id, _LP.id}
-        if key is not None:
-            key = bytes(key)
-            if len(key) != 32:
-                raise ValueError(f"a MAVLink 2 signing key has 32 bytes, got {len(key)}")
-        self.key = key
+        self.key = None if key is None else check_key(key)
         self.require_signed = (key is not None) if require_signed is None else bool(require_signed)
         if self.require_signed and key is None:
             raise ValueError("require_signed needs a key")
         self.rejects = counter if counter is not None else RejectCounter(f"mavlink.{expect_from}.{robot}")
-        self.window = None if new_stream_window_s is None else int(new_stream_window_s * 100_000)
-        self._clock = clock
-        self._streams: dict[tuple[int, int, int], int] = {}
+        self._signatures = None if self.key is None else SignatureCheck(self.key, new_stream_window_s, clock)
         self.accepted = 0
 
     # -- framing ---------------------------------------------------------------------------
-    def parse(self, data: Union[bytes, bytearray, memoryview]) -> list[Message]:
+    def parse(self, data: bytes | bytearray | memoryview) -> list[Message]:
         """All good messages in ``data`` (one zenoh payload: whole frames, back to back)."""
         try:
             buf = bytes(data)
@@ -329,37 +309,20 @@ class MavlinkParser:
             self.rejects.count("garbage", f"payload of type {type(data).__name__}")
             return []
         out: list[Message] = []
-        i, n = 0, len(buf)
-        while i < n:
-            b = buf[i]
-            if b != _MAGIC_V2:
-                if b == _MAGIC_V1 and i + 1 < n:
-                    self.rejects.count("mavlink1", "MAVLink 1 frame")
-                    i += min(6 + buf[i + 1] + 2, n - i)
-                    continue
-                j = buf.find(b"\xfd", i + 1)
-                self.rejects.count("garbage", f"{(j if j >= 0 else n) - i} bytes outside any frame")
-                i = j if j >= 0 else n
+        for cut in cut_frames(buf):
+            if cut.kind is not None:
+                self.rejects.count(cut.kind, cut.detail)
                 continue
-            if n - i < _HDR:
-                self.rejects.count("truncated", f"{n - i} bytes, a header needs {_HDR}")
-                break
-            mlen, iflags = buf[i + 1], buf[i + 2]
-            size = _HDR + mlen + 2 + (_SIG_LEN if iflags & _IFLAG_SIGNED else 0)
-            if n - i < size:
-                self.rejects.count("truncated", f"{n - i} bytes of a {size}-byte frame")
-                break
-            frame = buf[i:i + size]
-            i += size
-            msg = self._frame(frame, mlen, iflags)
+            msg = self._frame(cut.data)
             if msg is not None:
                 out.append(msg)
                 self.accepted += 1
         return out
 
-    def _frame(self, frame: bytes, mlen: int, iflags: int) -> Optional[Message]:
+    def _frame(self, frame: bytes) -> Message | None:
         rej = self.rejects.count
-        if iflags & ~_IFLAG_SIGNED:
+        mlen, iflags = frame[1], frame[2]
+        if iflags & ~IFLAG_SIGNED:
             rej("bad_flags", f"incompat flags 0x{iflags:02x}")
             return None
         sysid, compid = frame[5], frame[6]
@@ -379,9 +342,11 @@ class MavlinkParser:
         if compid != self.compid:
             rej("wrong_compid", f"component {compid}, expected {self.compid}")
             return None
-        signed = bool(iflags & _IFLAG_SIGNED)
-        if signed and self.key is not None:
-            if not self._verify(frame, sysid, compid):
+        signed = bool(iflags & IFLAG_SIGNED)
+        if signed and self._signatures is not None:
+            bad = self._signatures.check(frame)
+            if bad is not None:
+                rej(*bad)
                 return None
         elif not signed and self.require_signed:
             rej("unsigned", f"unsigned {cls.msgname}")
@@ -396,33 +361,12 @@ class MavlinkParser:
         values = cls.unpacker.unpack(payload[:size])
         return self._message(msgid, values, signed)
 
-    def _verify(self, frame: bytes, sysid: int, compid: int) -> bool:
-        key = self.key
-        assert key is not None
-        sig = hashlib.sha256(key + frame[:-6]).digest()[:6]
-        if not hmac.compare_digest(sig, frame[-6:]):
-            self.rejects.count("bad_signature", f"system {sysid} component {compid}")
-            return False
-        link_id = frame[-13]
-        stamp = int.from_bytes(frame[-12:-6], "little")
-        stream = (link_id, sysid, compid)
-        last = self._streams.get(stream)
-        if last is not None:
-            if stamp <= last:
-                self.rejects.count("replay", f"timestamp {stamp} <= {last} on link {link_id}")
-                return False
-        elif self.window is not None and stamp + self.window < signing_timestamp_now(self._clock):
-            self.rejects.count("replay", f"new stream on link {link_id} starts {stamp}, older than the window")
-            return False
-        self._streams[stream] = stamp
-        return True
-
     # -- fields ------------------------------------------------------------------------------
-    def _message(self, msgid: int, v: tuple, signed: bool) -> Optional[Message]:
+    def _message(self, msgid: int, v: tuple, signed: bool) -> Message | None:
         rej = self.rejects.count
         ix = _IDX[msgid]
         if msgid == _HB.id:
-            return Heartbeat(self.robot, v[ix["custom_mode"]], self.compid, v[ix["type"]], v[ix["system_status"]], signed)
+            return Heartbeat(self.robot, self.compid, v[ix["type"]], v[ix["system_status"]], v[ix["custom_mode"]], signed)
         ms = v[ix["time_boot_ms"]]
         if ms % MS_PER_TICK:
             rej("bad_tick", f"time_boot_ms {ms} is not a multiple of {MS_PER_TICK}")

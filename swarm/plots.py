@@ -5,8 +5,8 @@ matplotlib with the Agg backend (no screen needed); animations through imageio (
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import matplotlib
 
@@ -63,11 +63,13 @@ def write_animation(grid: np.ndarray, frames: Sequence, path: str | Path, sensin
         imageio.mimsave(path, images, duration=1.0 / fps, loop=0)
 
 
-def plot_grid_tables(table: dict[tuple[int, float], dict[str, float]], agents: Sequence[int], difficulties: Sequence[float], out_dir: str | Path, label: str) -> None:
+def plot_grid_tables(table: dict[tuple[int, float], dict[str, float]], agents: Sequence[int], difficulties: Sequence[float],
+    out_dir: str | Path, label: str) -> None:
     """Fig. 10-12 style plots: time and distance vs number of agents (one line per d), and
     contour plots over (N, d).  ``table[(N, d)]`` holds ``time_mean``, ``distance_mean``."""
     out_dir = Path(out_dir)
-    for key, ylabel, fname in (("time_mean", "time to 80 % (s)", "time_vs_agents.png"), ("distance_mean", "summed distance (px)", "distance_vs_agents.png")):
+    for key, ylabel, fname in (("time_mean", "time to 80 % (s)", "time_vs_agents.png"), ("distance_mean", "summed distance (px)",
+        "distance_vs_agents.png")):
         fig, ax = plt.subplots(figsize=(5.5, 3.5), dpi=110)
         for d in difficulties:
             ax.plot(agents, [table[(n, d)][key] for n in agents], marker="o", label=f"d = {d:g}")

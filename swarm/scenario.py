@@ -6,18 +6,34 @@ overrides, the ground map, the codec and the controller.  Both runtimes and ever
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from sim.config import Preset, get_preset
 
-__all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS"]
+from .errors import UsageError
+
+__all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS",
+           "planner_list", "small_scenario"]
 
 PLANNERS = ("frontier", "utility", "learned", "learned-shield", "frontier-learned-nav", "random")
 """``frontier-learned-nav``: nearest-frontier waypoints flown by the learned navigation policy
 behind the shield, an ablation that sets the navigation policy apart from the exploration one."""
 CODECS = ("lossless", "latent")
+
+
+def planner_list(text: str) -> list[str]:
+    """``"learned-shield,utility"`` -> the named planners of :data:`PLANNERS`, in that order
+    (an argparse type: unknown, repeated or no names are one-line errors)."""
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in PLANNERS]
+    if bad or not names or len(set(names)) != len(names):
+        unknown = f"unknown planner(s) {', '.join(bad)}: " if bad else ""
+        raise argparse.ArgumentTypeError(f"{unknown}expected distinct planners out of {', '.join(PLANNERS)}, got {text!r}")
+    return names
 
 
 @dataclass(frozen=True)
@@ -39,11 +55,44 @@ class Scenario:
             "preset": p.name, "difficulty": self.difficulty, "seed": self.seed, "n_agents": self.n_agents,
             "planner": self.planner, "codec": self.codec, "map_path": self.map_path, "unfamiliar": self.unfamiliar,
             "radio": {"loss": p.radio.loss, "latency_ticks": p.radio.latency_ticks, "noise_sigma": p.radio.noise_sigma},
-            "trust": p.mind.trust, "soft_fusion": p.mind.soft_fusion, "line_of_sight": p.world.line_of_sight, "max_steps": p.episode.max_steps,
+            "trust": p.mind.trust, "soft_fusion": p.mind.soft_fusion, "line_of_sight": p.world.line_of_sight,
+                "max_steps": p.episode.max_steps,
         }
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_agents, int) or self.n_agents < 1:
+            raise ValueError(f"n_agents must be an integer >= 1, got {self.n_agents!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not 0.0 <= float(self.difficulty) <= 1.0:
+            raise ValueError(f"difficulty must be in [0, 1], got {self.difficulty!r}")
+        if self.planner not in PLANNERS:
+            raise ValueError(f"unknown planner {self.planner!r} (known: {', '.join(PLANNERS)})")
+        if self.codec not in CODECS:
+            raise ValueError(f"unknown codec {self.codec!r} (known: {', '.join(CODECS)})")
+
     @classmethod
-    def from_dict(cls, d: dict) -> "Scenario":
+    def from_file(cls, path: str | Path) -> Scenario:
+        """The scenario a run wrote (``RUN_DIR/scenario.json``, :meth:`to_dict`); a ValueError
+        naming the file and what is wrong with it otherwise."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such scenario file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not a scenario file ({exc})") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: not a scenario file (a JSON object is expected, got {type(d).__name__})")
+        try:
+            return cls.from_dict(d)
+        except KeyError as exc:
+            raise ValueError(f"{path}: the scenario lacks the key {exc}") from None
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Scenario:
         preset = get_preset(d["preset"]).with_overrides(
             radio={"loss": d["radio"]["loss"], "latency_ticks": d["radio"]["latency_ticks"], "noise_sigma": d["radio"]["noise_sigma"]},
             mind={"trust": d["trust"], "soft_fusion": bool(d.get("soft_fusion", True))},
@@ -53,10 +102,19 @@ class Scenario:
         return cls(preset, d["difficulty"], d["seed"], d["n_agents"], d["planner"], d["codec"], d["map_path"], d["unfamiliar"])
 
 
+def small_scenario(n: int = 3, steps: int = 300, planner: str = "utility", seed: int = 1, difficulty: float = 0.3,
+                   **radio: float | int) -> Scenario:
+    """A short run on the ``small`` preset: ``n`` robots, ``steps`` ticks, ``radio`` overrides
+    (e.g. ``loss=0.2``).  Benchmarks and tests use it for runs that end in seconds."""
+    overrides: dict[str, dict] = {"episode": {"max_steps": steps}}
+    if radio:
+        overrides["radio"] = radio
+    preset = get_preset("small").with_overrides(**overrides)
+    return Scenario(preset=preset, difficulty=difficulty, seed=seed, n_agents=n, planner=planner)
+
+
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """Build a scenario from the options of :func:`swarm.args.add_scenario_args` and run flags."""
-    from .cli import UsageError
-
     preset = get_preset(args.preset)
     overrides: dict[str, dict] = {
         "radio": {"loss": args.loss, "latency_ticks": args.latency, "noise_sigma": float(args.noise)},
@@ -85,7 +143,6 @@ def build_grid(sc: Scenario) -> np.ndarray:
     size = sc.preset.world.size
     clearing = sc.preset.world.clearing_radius
     if sc.map_path:
-        from .cli import UsageError
         from .mapio import MapFileError, load_grid
 
         try:
@@ -98,8 +155,6 @@ def build_grid(sc: Scenario) -> np.ndarray:
         if sc.unfamiliar == "random":
             return unfamiliar.random_unfamiliar_map(size, rng, clearing_radius=clearing)
         if sc.unfamiliar not in unfamiliar.UNFAMILIAR_KINDS:
-            from .cli import UsageError
-
             raise UsageError(f"unknown unfamiliar map kind {sc.unfamiliar!r} (known: random, {', '.join(unfamiliar.UNFAMILIAR_KINDS)})")
         return unfamiliar.unfamiliar_map(sc.unfamiliar, size, rng, clearing_radius=clearing)
     from sim.mapgen import generate_map
@@ -109,8 +164,6 @@ def build_grid(sc: Scenario) -> np.ndarray:
 
 def make_codec(sc: Scenario):
     """The map codec of a scenario; ``latent`` needs the preset's trained autoencoder."""
-    from .cli import UsageError
-
     if sc.codec == "lossless":
         from agents.codec import LosslessCodec
 
@@ -130,8 +183,6 @@ def make_codec(sc: Scenario):
 
 def make_controller(sc: Scenario):
     """The controller of a scenario's planner (classical, or the learned policy's files)."""
-    from .cli import UsageError
-
     if sc.planner in ("frontier", "utility"):
         from agents.planning.controller import make_controller as make_classical
 

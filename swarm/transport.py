@@ -40,9 +40,10 @@ import logging
 import os
 import re
 import socket
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Optional, Sequence, Union
+from typing import Any
 
 import zenoh
 
@@ -95,11 +96,11 @@ class TransportError(Exception):
 class TransportSettings:
     """Where this process meets the others.  ``None`` = not given (file or default decides)."""
 
-    mode: Optional[str] = None
-    connect: Optional[tuple[str, ...]] = None
-    listen: Optional[tuple[str, ...]] = None
-    config_file: Optional[str] = None
-    multicast_scouting: Optional[bool] = None
+    mode: str | None = None
+    connect: tuple[str, ...] | None = None
+    listen: tuple[str, ...] | None = None
+    config_file: str | None = None
+    multicast_scouting: bool | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -122,13 +123,13 @@ class TransportSettings:
                 "config_file": self.config_file, "multicast_scouting": bool(self.multicast_scouting)}
 
 
-def _split(text: Optional[str]) -> Optional[tuple[str, ...]]:
+def _split(text: str | None) -> tuple[str, ...] | None:
     if text is None or not text.strip():
         return None
     return tuple(p.strip() for p in text.split(",") if p.strip())
 
 
-def settings_from(args: Optional[argparse.Namespace] = None, env: Optional[Mapping[str, str]] = None,
+def settings_from(args: argparse.Namespace | None = None, env: Mapping[str, str] | None = None,
                   **explicit: Any) -> TransportSettings:
     """Merge keyword arguments > ``args`` (from :func:`add_transport_args`) > ``env`` (default
     ``os.environ``) into settings.  Keywords: ``mode``, ``connect``, ``listen``, ``config_file``,
@@ -189,7 +190,7 @@ def _is_loopback(endpoint: str) -> bool:
         return False  # a host name: assume another machine
 
 
-_DEFAULT_CONFIG: Optional[zenoh.Config] = None
+_DEFAULT_CONFIG: zenoh.Config | None = None
 
 
 def _is_unset(cfg: zenoh.Config, key: str) -> bool:
@@ -199,7 +200,7 @@ def _is_unset(cfg: zenoh.Config, key: str) -> bool:
     return cfg.get_json(key) == _DEFAULT_CONFIG.get_json(key)
 
 
-def build_config(settings: Optional[TransportSettings] = None) -> zenoh.Config:
+def build_config(settings: TransportSettings | None = None) -> zenoh.Config:
     """A :class:`zenoh.Config` for ``settings`` (default: :func:`settings_from` with no args)."""
     s = settings_from() if settings is None else settings
     if s.config_file:
@@ -253,7 +254,7 @@ _OPENED_IN: dict[int, int] = {}  # id(session) -> pid that opened it
 
 
 @contextlib.contextmanager
-def open_session(settings: Union[TransportSettings, zenoh.Config, None] = None) -> Iterator[zenoh.Session]:
+def open_session(settings: TransportSettings | zenoh.Config | None = None) -> Iterator[zenoh.Session]:
     """Open a zenoh session for the ``with`` block and close it after (even on errors)."""
     cfg = settings if isinstance(settings, zenoh.Config) else build_config(settings)
     try:
@@ -373,7 +374,7 @@ class Inbox:
     def qsize(self) -> int:
         return self.queue.qsize()
 
-    def __aiter__(self) -> "Inbox":
+    def __aiter__(self) -> Inbox:
         return self
 
     async def __anext__(self) -> Any:
@@ -397,7 +398,7 @@ class Bridge:
     ``close()`` undeclares everything it declared; closing the session does too.
     """
 
-    def __init__(self, session: zenoh.Session, loop: Optional[asyncio.AbstractEventLoop] = None,
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop | None = None,
                  congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.BLOCK,
                  express: bool = True) -> None:
         self.session = session
@@ -458,7 +459,7 @@ class Bridge:
             self._publishers[key] = pub
         return pub
 
-    def put(self, key: str, payload: Union[bytes, bytearray, memoryview]) -> None:
+    def put(self, key: str, payload: bytes | bytearray | memoryview) -> None:
         """Publish ``payload`` on ``key`` through its (cached) publisher."""
         pub = self._publishers.get(key)
         if pub is None:
@@ -503,7 +504,7 @@ class Bridge:
         self._publishers.clear()
         self._tokens.clear()
 
-    def __enter__(self) -> "Bridge":
+    def __enter__(self) -> Bridge:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -80,7 +80,7 @@ class Others:
     gives_way: np.ndarray
 
 
-def known_others(view: "MindView", peer_window: int, dt: float) -> Others:
+def known_others(view: MindView, peer_window: int, dt: float) -> Others:
     """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
     (column r = robot r) then this tick's real neighbours not in that memory,
     extrapolated to now at their reported velocity (``dt`` s per tick)."""
@@ -166,7 +166,7 @@ def nearest_others(pos: np.ndarray, others: Others, radius: float, keep: int) ->
 def _evaluate(
     cands: np.ndarray, pos: np.ndarray, vel: np.ndarray, v_des: np.ndarray, clear: BatchClearance,
     others: Others, p: AvoidParams,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per row and candidate (n, k): admissible for obstacles, for robots, the cost, and
     the closest approach (px) of the brake trajectories to any other robot."""
     brake_h = int(math.ceil(p.max_velocity / (p.max_acceleration * p.dt))) + 2
@@ -255,5 +255,5 @@ def select_velocities(
     score = np.where(has_both[:, None], cost, -closest)
     pick = np.argmin(np.where(admissible, score, np.inf), axis=1)
     chosen = cands[np.arange(rows.size), pick]
-    out[rows] = np.where(admissible.any(axis=1)[:, None], chosen, 0.0)
+    out[rows] = np.where(np.any(admissible, axis=1)[:, None], chosen, 0.0)
     return out

@@ -118,7 +118,7 @@ class HierarchicalController:
         new_target = np.zeros(n, dtype=bool)
         if which.any():
             chosen = np.asarray(self.planner.choose(view, which), dtype=np.float64).reshape(n, 2)
-            for i in np.flatnonzero(which):
+            for i in np.flatnonzero(which).tolist():
                 rob = robots[i]
                 fresh = rob.target is None or rob.stuck or not np.array_equal(chosen[i], rob.target)
                 new_target[i] = fresh
@@ -134,7 +134,7 @@ class HierarchicalController:
             notify = getattr(self.planner, "notify_stuck", None)
             if callable(notify):
                 notify(view.ids[stuck], targets[stuck], tick)
-            for i in np.flatnonzero(stuck):
+            for i in np.flatnonzero(stuck).tolist():
                 robots[i].stuck = True
         return np.asarray(accel, dtype=np.float64).reshape(n, 2), targets
 

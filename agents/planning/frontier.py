@@ -56,7 +56,7 @@ class FrontierParams:
     cheapest ones; ~4 ms of Dijkstra here), and search everything only if that found none."""
 
     @classmethod
-    def from_world(cls, world: WorldConfig, **overrides: Any) -> "FrontierParams":
+    def from_world(cls, world: WorldConfig, **overrides: Any) -> FrontierParams:
         grid = overrides.pop("grid", GridParams())
         grid = replace(grid, collision_radius=float(world.collision_radius))
         rs = float(world.sensing_radius)
@@ -92,9 +92,9 @@ def least_explored_target(scene: Scene, cost: CostField, radius: float, banned: 
     if unknown.shape != (hc * s, wc * s):
         unknown = np.pad(unknown, ((0, hc * s - unknown.shape[0]), (0, wc * s - unknown.shape[1])))
     counts = np.zeros((hc, wc), dtype=np.int64)
-    for r in range(s):
-        for c in range(s):
-            counts += unknown[r::s, c::s]
+    for dr in range(s):
+        for dc in range(s):
+            counts += unknown[dr::s, dc::s]
     k = max(int(round(radius / s)), 1)
     integ = np.pad(counts.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
     r = np.arange(hc)
@@ -217,7 +217,8 @@ class FrontierPlannerBase:
         g = scene.grid
         hc, wc = g.blocked.shape
         centres = g.centre_of(np.stack(np.unravel_index(np.arange(hc * wc), (hc, wc)), axis=1))
-        banned = self.banned_mask(centres, int(view.ids[i]), int(view.tick)) if self._blacklist.get(int(view.ids[i])) else np.zeros(hc * wc, dtype=bool)
+        banned = self.banned_mask(centres, int(view.ids[i]),
+            int(view.tick)) if self._blacklist.get(int(view.ids[i])) else np.zeros(hc * wc, dtype=bool)
         target = least_explored_target(scene, cost, self.params.sensing_radius, banned) if cost.ok else None
         return np.array(view.pos[i], dtype=np.float64) if target is None else target
 

@@ -189,7 +189,7 @@ def snap_targets(frontiers: Frontiers, ok: np.ndarray) -> np.ndarray:
     return out
 
 
-def plan_grid_of(view: "MindView", i: int, params: GridParams) -> PlanGrid:
+def plan_grid_of(view: MindView, i: int, params: GridParams) -> PlanGrid:
     """:func:`build_plan_grid` of batch row ``i``'s fused obstacles, computed once per view:
     the planner and the navigator of a tick share it (kept in the view's derived-data cache)."""
     cache = getattr(view, "_cache", None)
@@ -202,7 +202,7 @@ def plan_grid_of(view: "MindView", i: int, params: GridParams) -> PlanGrid:
     return grid
 
 
-def offer_path(view: "MindView", i: int, target: np.ndarray, path: np.ndarray | None) -> None:
+def offer_path(view: MindView, i: int, target: np.ndarray, path: np.ndarray | None) -> None:
     """Leave the path (K, 2) a planner found to its chosen ``target`` for batch row ``i`` in
     the view, so the navigator of the same tick need not search it again."""
     cache = getattr(view, "_cache", None)
@@ -210,7 +210,7 @@ def offer_path(view: "MindView", i: int, target: np.ndarray, path: np.ndarray | 
         cache[("path_hint", int(i))] = (np.array(target, dtype=np.float64), path)
 
 
-def take_path(view: "MindView", i: int, target: np.ndarray) -> np.ndarray | None:
+def take_path(view: MindView, i: int, target: np.ndarray) -> np.ndarray | None:
     """The path :func:`offer_path` left for row ``i`` if it leads to ``target``, else None."""
     cache = getattr(view, "_cache", None)
     hint = cache.get(("path_hint", int(i))) if cache is not None else None
@@ -335,6 +335,7 @@ class CostField:
         self.cum = np.full((hc, wc), np.inf)
         if not self.ok:
             return
+        assert start_block is not None
         self._mcp = MCP_Geometric(grid.cost[r0:r1, c0:c1], fully_connected=True)
         starts = [(int(start_block[0]) - r0, int(start_block[1]) - c0)]
         local_ends = None

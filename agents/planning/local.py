@@ -120,7 +120,7 @@ class BatchClearance:
         self.origin = np.stack([w.origin for w in windows]) - 1
         self.empty = np.array([w.empty for w in windows], dtype=bool)
 
-    def select(self, rows: np.ndarray) -> "BatchClearance":
+    def select(self, rows: np.ndarray) -> BatchClearance:
         """The sub-batch of ``rows`` (k,) int."""
         out = BatchClearance.__new__(BatchClearance)
         out.dist, out.origin, out.empty = self.dist[rows], self.origin[rows], self.empty[rows]

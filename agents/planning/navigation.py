@@ -31,8 +31,8 @@ import numpy as np
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .grid import CostField, GridParams, plan_grid_of, take_path
 from .avoidance import AvoidParams, Others, known_others, select_velocities
+from .grid import CostField, GridParams, plan_grid_of, take_path
 from .local import BatchClearance, ClearanceCache, LocalClearance
 from .path import Polyline, shortcut_path
 
@@ -81,7 +81,7 @@ class NavParams:
     """Keep clear of the paper's predicted collisions too (:class:`AvoidParams.paper_rule`)."""
 
     @classmethod
-    def from_world(cls, world: WorldConfig, **overrides: Any) -> "NavParams":
+    def from_world(cls, world: WorldConfig, **overrides: Any) -> NavParams:
         """Physics from a :class:`sim.config.WorldConfig`, tuning from ``overrides``."""
         grid = overrides.pop("grid", GridParams())
         grid = replace(grid, collision_radius=float(world.collision_radius))
@@ -238,7 +238,9 @@ class PathNavigator:
         if not reached:
             return
         goal = tr.target if np.array_equal(grid.block_of(tr.target), goal_block) else grid.centre_of(goal_block)
-        path = shortcut_path(cost.path_to(goal_block, goal), grid)
+        route = cost.path_to(goal_block, goal)
+        assert route is not None  # reached: the cost to goal_block is finite
+        path = shortcut_path(route, grid)
         tr.line = Polyline(path, p.max_velocity, p.turn_speed, p.min_speed)
         tr.failed = False
 

@@ -40,7 +40,13 @@ from ..types import MindView
 from .avoidance import AvoidParams, Others, known_others, select_velocities
 from .local import BatchClearance, ClearanceCache
 
-__all__ = ["ShieldParams", "SafetyShield"]
+__all__ = ["ShieldParams", "SafetyShield", "STEERING"]
+
+STEERING = ("goal_pull", "slide_ticks", "stall_ticks")
+"""The :class:`ShieldParams` fields that steer a replaced proposal (the rest is the check).
+Training configurations and weights' metadata carry them as ``shield_<name>``
+(:class:`policies.sac.args.SacArgs`, :class:`policies.envs.NavEnvConfig`), with these
+fields' defaults."""
 
 _AT_REST = 1e-6
 """Speeds (px/s) below this are rest: a robot held there by the check would stay for good."""
@@ -83,14 +89,20 @@ class ShieldParams:
     """Distance (px) a robot must move within ``stall_ticks`` not to count as stalled."""
 
     @classmethod
-    def from_world(cls, world: WorldConfig, goal_pull: float = 0.0, slide_ticks: int = 0, stall_ticks: int = 0,
-                   **avoid: Any) -> "ShieldParams":
-        """Physics from a :class:`sim.config.WorldConfig`; ``goal_pull``/``slide_ticks``/
-        ``stall_ticks`` as the fields; ``avoid`` overrides the check's tuning."""
+    def from_world(cls, world: WorldConfig, **overrides: Any) -> ShieldParams:
+        """Physics from a :class:`sim.config.WorldConfig`; the :data:`STEERING` fields
+        (``goal_pull``, ``slide_ticks``, ``stall_ticks``) given in ``overrides`` set those
+        fields (the others keep their defaults above), the rest overrides the check's tuning
+        (:class:`agents.planning.avoidance.AvoidParams`)."""
+        steer = {k: type(getattr(cls, k))(overrides.pop(k)) for k in STEERING if k in overrides}
         check = AvoidParams(max_velocity=float(world.max_velocity), max_acceleration=float(world.max_acceleration),
                             dt=float(world.dt), collision_radius=float(world.collision_radius),
-                            **{"paper_rule": True, **avoid})
-        return cls(avoid=check, goal_pull=float(goal_pull), slide_ticks=int(slide_ticks), stall_ticks=int(stall_ticks))
+                            **{"paper_rule": True, **overrides})
+        return cls(avoid=check, **steer)
+
+    def steering(self) -> dict[str, float | int]:
+        """The :data:`STEERING` fields by name: what a configuration stores as ``shield_<name>``."""
+        return {k: getattr(self, k) for k in STEERING}
 
 
 class SafetyShield:
@@ -142,6 +154,7 @@ class SafetyShield:
         v_des = kinematics.clip_norm(view.vel + a * a_p.dt, a_p.max_velocity)
         rescue = self._stalled(view, goals)
         if rescue.any():
+            assert goals is not None  # _stalled rescues nobody without goals
             pull = p.goal_pull * a_p.max_velocity * _toward(goals, view.pos)
             v_des[rescue] = pull[rescue]
         clear = BatchClearance(windows)
@@ -188,10 +201,10 @@ class SafetyShield:
         ids = view.ids.tolist()
         way = kinematics.clip_norm(goals - view.pos, 1.0)
         sliding = np.zeros(view.n, dtype=bool)
-        for i in np.flatnonzero(replaced):
-            slide = self._slides.get(int(ids[i]))
-            if slide is not None and tick - slide[1] < p.slide_ticks and np.array_equal(slide[2], goals[i]):
-                way[i], sliding[i] = slide[0], True
+        for i in np.flatnonzero(replaced).tolist():
+            active = self._slides.get(int(ids[i]))
+            if active is not None and tick - active[1] < p.slide_ticks and np.array_equal(active[2], goals[i]):
+                way[i], sliding[i] = active[0], True
         v_alt = kinematics.clip_norm(v_des + p.goal_pull * a_p.max_velocity * way, a_p.max_velocity)
         plain = v_cmd
         v_cmd = v_cmd.copy()

@@ -52,7 +52,7 @@ class UtilityParams:
     claim_window: int = 50
 
     @classmethod
-    def from_world(cls, world: WorldConfig, **overrides: Any) -> "UtilityParams":
+    def from_world(cls, world: WorldConfig, **overrides: Any) -> UtilityParams:
         front = overrides.pop("frontier", None) or FrontierParams.from_world(world)
         return cls(frontier=front, **overrides)
 
@@ -148,8 +148,9 @@ class UtilityPlanner(FrontierPlannerBase):
         box, _ = self.local_window(sc, pos)
         # Stages: near the robot, then the explored area (both bounded), then everything.
         stages = [(box, self.params.search_nodes), (sc.window, self.params.search_nodes), (sc.window, None)]
+        field_: CostField | None = None
         for k, (window, nodes) in enumerate(stages):
-            if k and window == stages[k - 1][0] and not field_.bounded:
+            if field_ is not None and window == stages[k - 1][0] and not field_.bounded:
                 continue  # the previous stage already searched all of this
             field_ = CostField(sc.grid, pos, window=window, max_nodes=nodes)
             if not field_.ok:
@@ -163,6 +164,7 @@ class UtilityPlanner(FrontierPlannerBase):
             # A partial search that found only second-rate targets may miss first-rate ones.
             if usable.any() and tier[usable].min() == 1:
                 break
+        assert field_ is not None
         if not usable.any():
             return self.fallback(view, i, sc, field_)
         best_tier = int(tier[usable].min())

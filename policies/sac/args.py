@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from agents.planning.shield import ShieldParams
+
 PAPER_NETS = {"navigation": [1024, 512, 512, 128], "exploration": [1024, 256, 64]}
 SMALL_NETS = {"navigation": [256, 256], "exploration": [256, 256]}
 NAV_EVAL_SEEDS = (90001, 90002, 90003)
@@ -65,17 +67,24 @@ class SacArgs:
     teacher_sight: int = 0
     """Navigation teacher: plan on the crop's window only (cells of half side; 0: whole map;
     :class:`policies.envs.NavEnvConfig`)."""
+    safety_weight: float = 0.0
+    """Navigation warm start: weight of the braking-safety term beside the imitation MSE
+    (:mod:`policies.sac.safety`: pay for actions from which the robot could no longer stop
+    clear of the paper's collision rule); 0: the plain clone."""
+    safety_margin: float = 0.5
+    """With ``safety_weight``: clearance (px) the term keeps beyond the forbidden cells and
+    beyond two collision radii from another robot."""
     shield: bool = False
     """Navigation: the policy's actions pass the classical safety shield in training and in the
     evaluations (:class:`agents.planning.shield.SafetyShield`; a change of design on top of the paper).
     Exploration: the frozen ``nav_policy`` flies behind that shield, tuned as ``learned-shield``."""
-    shield_goal_pull: float = 0.0
+    shield_goal_pull: float = ShieldParams.goal_pull
     """With ``shield``: how strongly a replaced action is steered toward the target
     (:attr:`agents.planning.shield.ShieldParams.goal_pull`)."""
-    shield_slide_ticks: int = 0
+    shield_slide_ticks: int = ShieldParams.slide_ticks
     """With ``shield_goal_pull``: ticks a robot held at rest slides along the wall
     (:attr:`agents.planning.shield.ShieldParams.slide_ticks`)."""
-    shield_stall_ticks: int = 0
+    shield_stall_ticks: int = ShieldParams.stall_ticks
     """With ``shield_goal_pull``: ticks a robot may barely move, its target still away, before
     the shield steers it toward the target for as long
     (:attr:`agents.planning.shield.ShieldParams.stall_ticks`)."""
@@ -151,7 +160,7 @@ def net_arch_for(task: str, preset_name: str) -> list[int]:
     return list((PAPER_NETS if preset_name == "paper" else SMALL_NETS)[task])
 
 
-def features_for(args: "SacArgs", preset) -> str:
+def features_for(args: SacArgs, preset) -> str:
     """The network input layer of a run: ``args.features`` or the preset's default."""
     f = args.features or ("flat" if preset.name == "paper" else "relative")
     if f not in ("flat", "relative"):

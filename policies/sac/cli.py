@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from agents.planning.controller import CONTROLLERS
 
@@ -45,6 +45,10 @@ def _add_arguments(p: argparse.ArgumentParser, task: str) -> None:
                        help="read the latent through the autoencoder's frozen decoder + a CNN (instead of --probe-side)")
         p.add_argument("--teacher-margin", type=float, default=d.teacher_margin,
                        help="extra obstacle clearance (px) of the classical teacher")
+        p.add_argument("--safety-weight", type=float, default=d.safety_weight,
+                       help="weight of the braking-safety term in the clone's loss (0: plain imitation)")
+        p.add_argument("--safety-margin", type=float, default=d.safety_margin,
+                       help="clearance (px) the braking-safety term keeps beyond the collision rule")
         p.add_argument("--teacher-sight", type=int, default=d.teacher_sight,
                        help="the teacher plans on this many cells around the robot only (18 = the crop; 0: whole map)")
         p.add_argument("--shield", action="store_true",
@@ -152,6 +156,13 @@ def args_from_namespace(ns: argparse.Namespace, task: str) -> SacArgs:
             raise ValueError("--crop-decoder and --probe-side are two ways to read the crop: give one")
         if not (0.0 <= a.teacher_margin <= 5.0):
             raise ValueError(f"--teacher-margin must be in [0, 5] px, got {a.teacher_margin}")
+        a.safety_weight, a.safety_margin = float(ns.safety_weight), float(ns.safety_margin)
+        if not (0.0 <= a.safety_weight < math.inf):
+            raise ValueError(f"--safety-weight must be a finite number >= 0, got {ns.safety_weight}")
+        if not (0.0 <= a.safety_margin <= 5.0):
+            raise ValueError(f"--safety-margin must be in [0, 5] px, got {ns.safety_margin}")
+        if a.safety_weight and not a.bc_steps:
+            raise ValueError("--safety-weight shapes the imitation warm start: it needs --bc-steps")
     else:
         a.nav_policy, a.expl_max_ticks, a.label_every = ns.nav_policy, ns.max_ticks, max(0, ns.label_every)
         a.shield = bool(ns.nav_shield)

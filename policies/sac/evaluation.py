@@ -3,7 +3,8 @@ exploration coverage and T80, and the one score by which the best round is kept.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -58,7 +59,9 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
     seeds = tuple(args.eval_seeds if seeds is None else seeds)
     ticks = int(ticks or args.eval_ticks)
     run = ticks + (int(args.target_timeout) if drain else 0)
-    out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0, "ticks_to_arrive": [], "return": []}
+    out = {"arrived": 0, "collided": 0, "world_collided": 0, "timeout": 0, "unfinished": 0}
+    ticks_to_arrive: list[int] = []
+    returns: list[float] = []
     steps = shielded = 0
     kinds: dict[str, int] = {}
     for s in seeds:
@@ -79,7 +82,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
                     continue
                 if info.get("arrived"):
                     out["arrived"] += 1
-                    out["ticks_to_arrive"].append(info["ticks"])
+                    ticks_to_arrive.append(info["ticks"])
                 elif info.get("collided"):
                     out["collided"] += 1
                     out["world_collided"] += int(bool(info.get("world_collision")))
@@ -88,7 +91,7 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
                     out["timeout"] += 1
                 else:
                     out["unfinished"] += 1
-                out["return"].append(float(ret[i]))
+                returns.append(float(ret[i]))
                 ret[i] = 0.0
     fin = out["arrived"] + out["collided"] + out["timeout"]
     return {
@@ -97,8 +100,8 @@ def evaluate_navigation(predict: Callable[[np.ndarray], np.ndarray] | None, args
         "timeout": out["timeout"], "unfinished": out["unfinished"],
         "success_rate": out["arrived"] / fin if fin else 0.0, "collision_rate": out["collided"] / fin if fin else 0.0,
         "world_collision_rate": out["world_collided"] / fin if fin else 0.0,
-        "mean_ticks_to_arrive": float(np.mean(out["ticks_to_arrive"])) if out["ticks_to_arrive"] else None,
-        "mean_return": float(np.mean(out["return"])) if out["return"] else 0.0,
+        "mean_ticks_to_arrive": float(np.mean(ticks_to_arrive)) if ticks_to_arrive else None,
+        "mean_return": float(np.mean(returns)) if returns else 0.0,
         "shielded_share": shielded / steps if steps else 0.0,
     }
 

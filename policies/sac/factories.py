@@ -33,10 +33,11 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
     from ..envs import ExplEnvConfig, ExplorationVecEnv, NavEnvConfig, NavigationVecEnv
 
     n = int(n_agents or args.n_agents)
+    d_lo, d_hi = args.difficulty
     if args.task == "navigation":
         cfg = NavEnvConfig(n_agents=n, world_ticks=int(world_ticks or args.world_ticks), target_timeout=args.target_timeout,
                            target_max_px=args.target_max_px, teacher=teacher, teacher_margin=float(args.teacher_margin),
-                           difficulty=tuple(args.difficulty), shield=bool(args.shield),
+                           difficulty=(d_lo, d_hi), shield=bool(args.shield),
                            teacher_sight=int(args.teacher_sight), shield_goal_pull=float(args.shield_goal_pull),
                            shield_slide_ticks=int(args.shield_slide_ticks), shield_stall_ticks=int(args.shield_stall_ticks),
                            guide_ahead=float(args.guide_ahead))
@@ -47,9 +48,9 @@ def make_env(args: SacArgs, preset, encoder, seed: int, n_agents: int | None = N
             from ..controllers import LearnedNavigator
 
             nav = LearnedNavigator.from_file(args.nav_policy, preset, encoder, shield=bool(args.shield))
-        cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=tuple(args.difficulty), teacher=teacher,
-                            teacher_planner=args.expl_teacher, label_every=args.label_every if teacher else 0)
-        return ExplorationVecEnv(preset, encoder, cfg, seed=seed, navigator=nav)
+        expl_cfg = ExplEnvConfig(n_agents=n, max_ticks=args.expl_max_ticks, difficulty=(d_lo, d_hi), teacher=teacher,
+                                 teacher_planner=args.expl_teacher, label_every=args.label_every if teacher else 0)
+        return ExplorationVecEnv(preset, encoder, expl_cfg, seed=seed, navigator=nav)
     raise ValueError(f"unknown task {args.task!r} (navigation or exploration)")
 
 
@@ -101,8 +102,12 @@ def make_model(args: SacArgs, env, preset, encoder=None):
         policy_kwargs=policy_kwargs,
     )
     if (args.crop_decoder and args.task == "navigation") or (args.map_decoder and args.task == "exploration"):
+        from ..features import RelativeFeatures
+
         for net in (model.actor, model.critic, model.critic_target):
-            net.features_extractor.crop.load_from(encoder)
+            fe = net.features_extractor
+            assert isinstance(fe, RelativeFeatures) and fe.crop is not None  # the decoder read-outs are relative features
+            fe.crop.load_from(encoder)
         share_frozen_decoder(model)
     return model, arch, buf
 

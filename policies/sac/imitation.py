@@ -4,7 +4,8 @@ cloning of the actor, DAgger rounds, the crop probe, critic-only updates after c
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -22,10 +23,11 @@ def _next_obs(next_obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.
 
 def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.Generator, log: Callable[[str], None],
                            actor: Callable[[np.ndarray], np.ndarray] | None = None, beta: float = 1.0,
-                           crops: list | None = None):
+                           crops: list | None = None, contexts: Any = None):
     """Run ``steps`` VecEnv steps and label every visited state with the teacher's action.
 
-    Round 1 (``actor`` None) executes the teacher; a DAgger round executes, per robot and
+    ``contexts``: a :class:`policies.sac.safety.ContextRecorder` that also records each
+    labelled state for the braking-safety term.  Round 1 (``actor`` None) executes the teacher; a DAgger round executes, per robot and
     step, the teacher with probability ``beta`` and ``actor`` otherwise; Gaussian ``noise``
     is added to what is executed.  Every transition also goes into the replay buffer.
     Returns (obs, teacher labels, outcome counts)."""
@@ -41,6 +43,8 @@ def collect_demonstrations(model, env, steps: int, noise: float, rng: np.random.
         act = np.clip(base + rng.normal(0.0, noise, label.shape), -1.0, 1.0).astype(np.float32)
         if crops is not None:
             crops.append(env.builder.crops(env.view))
+        if contexts is not None:
+            contexts.record(env)
         nxt, rew, dones, infos = env.step(act)
         model.replay_buffer.add(obs, _next_obs(nxt, dones, infos), act, rew, dones, infos)
         xs.append(obs.astype(np.float32))
@@ -96,7 +100,8 @@ def decode_crops(model, x: np.ndarray, batch: int = 256) -> np.ndarray | None:
 
 
 def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int, seed: int, log: Callable[[str], None],
-                    std: float = 0.2, occupancy: np.ndarray | None = None, lr: float = 1e-3) -> list[float]:
+                    std: float = 0.2, occupancy: np.ndarray | None = None, lr: float = 1e-3,
+                    safety: tuple[dict[str, np.ndarray], Any, Any] | None = None) -> list[float]:
     """MSE of the actor's deterministic (tanh-squashed) action against the teacher's labels.
 
     The Gaussian's log std (which MSE never sees) is pulled toward ``log(std)`` at the same
@@ -104,7 +109,9 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     modest noise rather than from a near-uniform one (SB3 initialises log std at 0, i.e. std 1
     before the tanh).  ``occupancy``: :func:`decode_crops` of ``x``, for a crop-decoder actor.
     An exploration map read-out (``--map-decoder``) also learns its waypoint proposal: the
-    cross-entropy of its cell scores against the teacher's waypoint cell is added to the loss."""
+    cross-entropy of its cell scores against the teacher's waypoint cell is added to the loss.
+    ``safety``: (contexts of ``x``, :class:`policies.sac.safety.SafetyLossConfig`, the world
+    config) adds ``weight`` x the braking-safety penalty of the deterministic action."""
     import torch
 
     actor = model.actor
@@ -115,10 +122,16 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
     xt, yt = torch.as_tensor(x), torch.as_tensor(np.clip(y, -0.995, 0.995))
     losses = []
     propose = bool(getattr(fe, "has_proposal", False))
+    if safety is not None:
+        from .safety import braking_penalty
+
+        ctx_all, safe_cfg, world = safety
+        if len(next(iter(ctx_all.values()))) != len(x):
+            raise ValueError("safety contexts and states differ in number")
     actor.train()
     for ep in range(int(epochs)):
         perm = torch.randperm(len(xt), generator=g)
-        total = total_ce = 0.0
+        total = total_ce = total_pen = 0.0
         for k in range(0, len(xt), batch):
             idx = perm[k: k + batch]
             if occ is not None:
@@ -127,9 +140,15 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
                 mean, log_std, _ = actor.get_action_dist_params(xt[idx])
             finally:
                 fe.occupancy_override = None
-            loss = torch.nn.functional.mse_loss(torch.tanh(mean), yt[idx])
+            act = torch.tanh(mean)
+            loss = torch.nn.functional.mse_loss(act, yt[idx])
             reg = ((log_std - math.log(std)) ** 2).mean()
             loss_all = loss + 0.1 * reg
+            if safety is not None:
+                rows = idx.numpy()
+                pen = braking_penalty(act, {k: torch.as_tensor(v[rows]) for k, v in ctx_all.items()}, world, safe_cfg).mean()
+                loss_all = loss_all + float(safe_cfg.weight) * pen
+                total_pen += float(pen.detach()) * len(idx)
             if propose:
                 ce = fe.proposal_loss(xt[idx][:, fe.d:fe.d + 2], yt[idx])
                 loss_all = loss_all + ce
@@ -140,7 +159,8 @@ def behaviour_clone(model, x: np.ndarray, y: np.ndarray, epochs: int, batch: int
             total += float(loss.detach()) * len(idx)
         losses.append(total / len(xt))
         log(f"behaviour cloning epoch {ep + 1}/{epochs}: mse {losses[-1]:.4f}"
-            + (f", waypoint-cell cross-entropy {total_ce / len(xt):.3f}" if propose else ""))
+            + (f", waypoint-cell cross-entropy {total_ce / len(xt):.3f}" if propose else "")
+            + (f", braking-safety penalty {total_pen / len(xt):.4f}" if safety is not None else ""))
     actor.train(False)
     return losses
 
@@ -158,6 +178,12 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
     rng = np.random.default_rng(args.seed)
     rounds = max(1, int(args.bc_rounds))
     xs, ys, occs, stats, losses, scores = [], [], [], [], [], []
+    recorder, safety = None, None
+    if args.task == "navigation" and float(args.safety_weight) > 0:
+        from .safety import ContextRecorder, SafetyLossConfig
+
+        recorder = ContextRecorder(SafetyLossConfig(weight=float(args.safety_weight), margin_px=float(args.safety_margin),
+                                                    robot_margin_px=float(args.safety_margin)))
     best: tuple[float, int, Any] | None = None
     bar = progress_bar(rounds, "DAgger rounds", args.progress)
     for r in range(rounds):
@@ -166,8 +192,11 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
         noise = args.bc_noise if r == 0 else args.bc_noise / 4.0
         want_crops = r == 0 and args.task == "navigation" and int(args.probe_side) > 0
         crops: list | None = [] if want_crops else None
-        x, y, st = collect_demonstrations(model, env, args.bc_steps, noise, rng, log, actor=actor, beta=beta, crops=crops)
-        if want_crops:
+        x, y, st = collect_demonstrations(model, env, args.bc_steps, noise, rng, log, actor=actor, beta=beta, crops=crops,
+                                          contexts=recorder)
+        if recorder is not None:
+            safety = (recorder.arrays(), recorder.cfg, preset.world)
+        if crops is not None:
             install_probe(model, x, np.concatenate(crops), int(args.probe_side), log)
         xs.append(x)
         ys.append(y)
@@ -175,7 +204,8 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
         if occ is not None:
             occs.append(occ)
         losses += behaviour_clone(model, np.concatenate(xs), np.concatenate(ys), args.bc_epochs, args.batch_size,
-                                  args.seed + r, log, std=args.bc_std, occupancy=np.concatenate(occs) if occs else None)
+                                  args.seed + r, log, std=args.bc_std, occupancy=np.concatenate(occs) if occs else None,
+                                  safety=safety)
         ev = quick_eval(model, args, preset, encoder)
         st["eval"] = ev
         stats.append(st)
@@ -187,11 +217,12 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
         bar.update(1)
         bar.set_postfix_str(f"score {sc:.3f}, best {best[0]:.3f}")
     bar.close()
+    assert best is not None  # rounds >= 1
     polished = None
     if int(args.bc_final_epochs) > 0:
         losses += behaviour_clone(model, np.concatenate(xs), np.concatenate(ys), args.bc_final_epochs, args.batch_size,
                                   args.seed + rounds, log, std=args.bc_std,
-                                  occupancy=np.concatenate(occs) if occs else None, lr=3e-4)
+                                  occupancy=np.concatenate(occs) if occs else None, lr=3e-4, safety=safety)
         polished = quick_eval(model, args, preset, encoder)
         sc = score_of(args.task, polished)
         log(f"final fit on all {sum(len(x) for x in xs)} states, {args.bc_final_epochs} epochs: score {sc:.3f}")
@@ -208,6 +239,9 @@ def dagger(model, env, args: SacArgs, preset, encoder, log: Callable[[str], None
             "epochs": args.bc_epochs, "mse": losses, "round_outcomes": stats, "round_scores": scores,
             "kept_round": best[1] + 1, "critic_warmup_updates": int(args.critic_warmup),
             "final_epochs": int(args.bc_final_epochs), "final_eval": polished,
+            "safety_loss": None if recorder is None else {"weight": recorder.cfg.weight, "margin_px": recorder.cfg.margin_px,
+                                                          "robot_margin_px": recorder.cfg.robot_margin_px,
+                                                          "horizon_ticks": recorder.cfg.horizon},
             "kept": "final fit" if best[1] == rounds else f"round {best[1] + 1}"}
 
 

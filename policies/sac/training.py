@@ -13,12 +13,12 @@
 Networks: the paper's ([1024, 512, 512, 128] navigation, [1024, 256, 64] exploration, LeakyReLU,
 actor and critics alike) for the paper preset.  Small preset: [256, 256] LeakyReLU for both:
 one SB3 update of the paper's navigation net costs ~150 ms on 2 cores, [256, 256] ~46 ms
-(DESIGN.md), so in a two-hour CPU budget the small net gets ~3x the updates, and the input
+(docs/design.md "Learning on CPUs"), so in a two-hour CPU budget the small net gets ~3x the updates, and the input
 (2066 floats) is dominated by the 2048-d latent, whose first layer sets most of the cost
 anyway.  The replay buffer is sized for 24 GiB (obs + next obs float32) and capped at the
 number of transitions the run can produce.
 
-CPU tricks (DESIGN.md "Learning on CPUs", all optional, all recorded in the metadata):
+CPU tricks (docs/design.md "Learning on CPUs", all optional, all recorded in the metadata):
 ``--bc-steps`` runs the classical :class:`agents.planning.navigation.PathNavigator` as a
 teacher (DART-style: its action plus Gaussian noise is executed, the clean action is the
 label), pre-fills the replay buffer with those transitions and warm-starts the actor by
@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import fields
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

@@ -9,7 +9,6 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -95,7 +94,7 @@ def write_checkpoint(path: Path, ckpt: Checkpoint) -> int:
     return len(data)
 
 
-def decode_checkpoint(data: bytes, run_id: Optional[str] = None, robot: Optional[int] = None,
+def decode_checkpoint(data: bytes, run_id: str | None = None, robot: int | None = None,
                       where: str = "checkpoint") -> Checkpoint:
     """Parse checkpoint bytes; with ``run_id`` / ``robot``, one of another run or robot is
     refused.  Raises :class:`CheckpointError` with a one-line reason."""
@@ -126,7 +125,7 @@ def decode_checkpoint(data: bytes, run_id: Optional[str] = None, robot: Optional
                       restarts=int(meta.get("restarts", 0)), restores=list(meta.get("restores") or []))
 
 
-def read_checkpoint(path: Path, run_id: Optional[str] = None, robot: Optional[int] = None) -> Checkpoint:
+def read_checkpoint(path: Path, run_id: str | None = None, robot: int | None = None) -> Checkpoint:
     """:func:`decode_checkpoint` of the file ``path`` (never modifies it)."""
     try:
         data = Path(path).read_bytes()

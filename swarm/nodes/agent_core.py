@@ -4,7 +4,6 @@ and what it decides per tick (:class:`StepOutput`).  Pure and deterministic: no 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -12,7 +11,9 @@ from agents.mind import Minds
 from agents.types import ShareMessage
 
 from ..scenario import Scenario, make_codec, make_controller
-from ..wire import RejectCounter, SensorFrame, decode_bundle, decode_sensor
+from ..wire.rejects import RejectCounter
+from ..wire.sensor import SensorFrame, decode_sensor
+from ..wire.share import decode_bundle
 from .agent_checkpoint import Checkpoint, CheckpointError, restart_seed
 from .common import grid_shape
 
@@ -36,7 +37,7 @@ class AgentCore:
     """Robot ``robot``'s mind + controller for scenario ``sc`` (pure, deterministic)."""
 
     def __init__(self, sc: Scenario, robot: int, codec=None, controller=None,
-                 shape: Optional[tuple[int, int]] = None) -> None:
+                 shape: tuple[int, int] | None = None) -> None:
         self.sc = sc
         self.robot = int(robot)
         if not 0 <= self.robot < sc.n_agents:
@@ -77,7 +78,7 @@ class AgentCore:
         scratch.integrate(0, np.zeros((1, 2)), [[]])
         scratch.share(0, np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)))
 
-    def decode_inputs(self, sensor: bytes, bundles: list[bytes], rejects: Optional[RejectCounter] = None):
+    def decode_inputs(self, sensor: bytes, bundles: list[bytes], rejects: RejectCounter | None = None):
         """Decode one tick's raw inputs as the node does (WireError on a bad one)."""
         frame = decode_sensor(sensor, expect_id=self.robot, window=self.window)
         msgs: list[ShareMessage] = []
@@ -88,7 +89,7 @@ class AgentCore:
     def state_dict(self) -> dict[str, np.ndarray]:
         return self.minds.state_dict()
 
-    def restore(self, ckpt: "Checkpoint") -> None:
+    def restore(self, ckpt: Checkpoint) -> None:
         """Continue from checkpoint ``ckpt`` (a restarted process): its maps and radio memory
         into the mind (ValueError, mind untouched, when they do not fit), and the controller
         reset again with :func:`restart_seed` of the run seed, this robot and the restored

@@ -1,6 +1,6 @@
 """``swarm agent --id K``: one robot's mind and controller as its own process.
 
-:class:`AgentCore` is robot K's row of :meth:`agents.team.EmbeddedTeam.step`: a
+:class:`~swarm.nodes.agent_core.AgentCore` is robot K's row of :meth:`agents.team.EmbeddedTeam.step`: a
 :class:`agents.mind.Minds` batch of one and the scenario's controller reset for ``[K]`` with
 the run seed, fed per tick with its sensor frame (exact float64 state from the msgpack frame,
 never the float32 MAVLink one) and the radio's deliveries due at that tick:
@@ -19,22 +19,22 @@ final maps, :meth:`Minds.state_dict`, plus targets per tick and frame snapshots)
 ``nodes/agent-K.json`` (counters).
 
 ``--record`` appends every tick's inputs (the raw sensor frame and bundles) and outputs to
-``nodes/agent-K.rec``; :func:`replay` re-runs the mind offline from it and checks it gives the
-same outputs (:func:`verify_recording`).
+``nodes/agent-K.rec``; :func:`~swarm.nodes.agent_replay.replay` re-runs the mind offline from it and checks it gives the
+same outputs (:func:`~swarm.nodes.agent_replay.verify_recording`).
 
 Checkpoints and restart: every ``--checkpoint-every T`` ticks (default 10 = 1 s;
 0: none), after the tick's outputs are out, the node writes ``nodes/agent-K.ckpt`` atomically
-(:func:`write_checkpoint`: ``np.savez`` bytes, ``os.replace``): the mind
+(:func:`~swarm.nodes.agent_checkpoint.write_checkpoint`: ``np.savez`` bytes, ``os.replace``): the mind
 (:meth:`Minds.state_dict`), the tick, counters and per-tick history, tagged with
-:data:`CHECKPOINT_FORMAT`, the run id and the robot id.  ``swarm agent --id K ... --resume``
+:data:`~swarm.nodes.agent_checkpoint.CHECKPOINT_FORMAT`, the run id and the robot id.  ``swarm agent --id K ... --resume``
 (what the launcher's ``--restart-agents`` adds) restores it (one of another run or robot, or
 a damaged file, is refused in one line, exit 2, the file left as it is), resets the controller
-with :func:`restart_seed` (run seed, robot, restored tick), declares its liveliness token again
+with :func:`~swarm.nodes.agent_checkpoint.restart_seed` (run seed, robot, restored tick), declares its liveliness token again
 and rejoins at the tick the sim sends: frames older than the restored tick are stale, and the
 first frame of a rejoin is acted on without waiting for a bundle (the radio bundles a tick for
 the robots live at the tick before).  Without ``--resume`` an existing checkpoint is ignored
 (and overwritten).  A restarted robot records to ``nodes/agent-K.restart-N.rec`` (its header
-holds the checkpoint, so :func:`replay` restores it first).
+holds the checkpoint, so :func:`~swarm.nodes.agent_replay.replay` restores it first).
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -51,28 +50,26 @@ from agents.types import ShareMessage
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, PositionReport
 from ..transport import AliveEvent, Received
-from ..wire import (
-    RejectCounter, RunCommand, SensorFrame, WireError, decode_bundle, decode_control, decode_sensor, encode_share,
-)
+from ..wire.control import RunCommand, decode_control
+from ..wire.rejects import RejectCounter, WireError
+from ..wire.sensor import SensorFrame, decode_sensor
+from ..wire.share import decode_bundle, encode_share
 from .agent_checkpoint import (
-    CHECKPOINT_EVERY, CHECKPOINT_FORMAT, Checkpoint, CheckpointError, checkpoint_path, decode_checkpoint,
-    encode_checkpoint, read_checkpoint, restart_seed, write_checkpoint,
+    CHECKPOINT_EVERY,
+    Checkpoint,
+    CheckpointError,
+    checkpoint_path,
+    decode_checkpoint,
+    restart_seed,
+    write_checkpoint,
 )
-from .agent_core import AgentCore, StepOutput
-from .agent_replay import Recorder, ReplayResult, read_recording, replay, verify_recording
-from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+from .agent_core import AgentCore
+from .agent_replay import Recorder
+from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, thread_cpu, write_json
+from .timing import DEFAULT_SIM_GRACE_S, HEARTBEAT_EVERY
 
-__all__ = ["AgentCore", "StepOutput", "Recorder", "ReplayResult", "read_recording", "replay", "verify_recording", "run_agent",
-           "HEARTBEAT_EVERY", "CHECKPOINT_EVERY", "CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError",
-           "checkpoint_path", "encode_checkpoint", "decode_checkpoint", "write_checkpoint", "read_checkpoint",
-           "restart_seed"]
+__all__ = ["run_agent", "resume_core"]
 
-HEARTBEAT_EVERY = 10
-DEFAULT_SIM_GRACE_S = 10.0
-"""How long (s) an agent waits for a vanished sim to come back (``swarm sim --resume``) before it
-stops with status ``sim_lost`` (0: at once).  A resumed sim may send ticks this robot already did
-(its checkpoint is older than the kill): the robot then rewinds its clock to the sim's tick and
-keeps its maps (what it sensed is true of the static world; see docs/distributed.md)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -82,13 +79,13 @@ keeps its maps (what it sensed is true of the static world; see docs/distributed
 class _Agent:
     # the sim vanished / came back (set after construction by run_agent; see DEFAULT_SIM_GRACE_S)
     sim_grace: float = DEFAULT_SIM_GRACE_S
-    sim_lost_at: Optional[float] = None      # monotonic time the sim's token vanished
+    sim_lost_at: float | None = None      # monotonic time the sim's token vanished
     rewind_pending: bool = False             # the sim came back: its first frame sets the clock
-    rewind_bundles: Optional[dict] = None    # bundles of the resumed run received before that frame
+    rewind_bundles: dict | None = None    # bundles of the resumed run received before that frame
 
     def __init__(self, opts: NodeOptions, shell: NodeShell, core: AgentCore, key: bytes, log,
                  record: bool = False, snapshot_every: int = 0, checkpoint_every: int = CHECKPOINT_EVERY,
-                 resumed: Optional[Checkpoint] = None, restarts: int = 0, checkpoint_bytes: Optional[bytes] = None) -> None:
+                 resumed: Checkpoint | None = None, restarts: int = 0, checkpoint_bytes: bytes | None = None) -> None:
         """``resumed``: the checkpoint ``core`` was restored from (already loaded into it);
         ``restarts``: how many times this robot was restarted, this start included (0: a first
         start); ``checkpoint_every``: ticks between checkpoints (0: none)."""
@@ -106,7 +103,7 @@ class _Agent:
         self.done_tick = -1
         self.sim_alive = self.sim_seen = False
         self.radio_alive = False
-        self.stop: Optional[str] = None
+        self.stop: str | None = None
         self.counts = {"ticks": 0, "skipped_frames": 0, "stale_frames": 0, "stale_bundles": 0, "missing_bundles": 0,
                        "positions": 0, "heartbeats": 0}
         self.ticks: list[int] = []
@@ -118,7 +115,7 @@ class _Agent:
         rec_name = f"agent-{r}.rec" if not restarts else f"agent-{r}.restart-{restarts}.rec"
         self.recorder = Recorder(results_dir(opts.run_dir) / rec_name, core, checkpoint_bytes) if record else None
         self.step_s = 0.0
-        self.cpu0: Optional[float] = None
+        self.cpu0: float | None = None
         # checkpoints and restarts
         self.checkpoint_every = int(checkpoint_every)
         self.ckpt_path = checkpoint_path(opts.run_dir, r)
@@ -126,7 +123,7 @@ class _Agent:
         self.ckpt_s: list[float] = []
         self.ckpt_bytes = 0
         self.restarts = int(restarts)
-        self.restored_tick: Optional[int] = None
+        self.restored_tick: int | None = None
         self.restores: list[dict] = []
         self.restored_maps: dict[str, np.ndarray] = {}
         self.joining = restarts > 0  # the first frame of a rejoin comes without a bundle (see ready_tick)
@@ -232,7 +229,7 @@ class _Agent:
             if t > self.done_tick:
                 self.bundles.setdefault(t, v)
 
-    def ready_tick(self) -> tuple[Optional[int], Optional[float]]:
+    def ready_tick(self) -> tuple[int | None, float | None]:
         """(tick to act on now, None) or (None, seconds to wait for its bundle)."""
         if not self.sensors:
             return None, None
@@ -364,7 +361,7 @@ class _Agent:
         })
 
 
-def resume_core(core: AgentCore, run_dir: Path, run_id: str, log) -> tuple[Optional[Checkpoint], Optional[bytes], int]:
+def resume_core(core: AgentCore, run_dir: Path, run_id: str, log) -> tuple[Checkpoint | None, bytes | None, int]:
     """``--resume``: restore ``core`` from ``RUN_DIR/nodes/agent-K.ckpt`` of run ``run_id``.
 
     Returns (checkpoint, its bytes, restarts including this one).  No checkpoint (the robot
@@ -390,7 +387,7 @@ def resume_core(core: AgentCore, run_dir: Path, run_id: str, log) -> tuple[Optio
     return ckpt, data, ckpt.restarts + 1
 
 
-async def run_agent(opts: NodeOptions, robot: int, keys_dir: Optional[Path] = None, record: bool = False,
+async def run_agent(opts: NodeOptions, robot: int, keys_dir: Path | None = None, record: bool = False,
                     snapshot_every: int = 0, log=None, checkpoint_every: int = CHECKPOINT_EVERY,
                     resume: bool = False, sim_grace: float = DEFAULT_SIM_GRACE_S) -> int:
     """The agent process (see the module docstring).  ``checkpoint_every``: ticks between

@@ -3,14 +3,14 @@ offline replay through the same :class:`~swarm.nodes.agent_core.AgentCore`."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional
 
 import msgpack
 
 from ..scenario import Scenario
-from ..wire import encode_share
+from ..wire.share import encode_share
 from .agent_checkpoint import decode_checkpoint
 from .agent_core import AgentCore, StepOutput
 
@@ -20,7 +20,7 @@ __all__ = ["Recorder", "read_recording", "ReplayResult", "replay", "verify_recor
 class Recorder:
     """Appends one msgpack record per tick to ``path`` (a header record first)."""
 
-    def __init__(self, path: Path, core: AgentCore, checkpoint: Optional[bytes] = None) -> None:
+    def __init__(self, path: Path, core: AgentCore, checkpoint: bytes | None = None) -> None:
         """``checkpoint``: the bytes of the checkpoint a restarted robot continued from (kept in
         the header, so :func:`replay` restores the same mind first)."""
         self.path = Path(path)
@@ -59,8 +59,7 @@ def read_recording(path: Path) -> tuple[dict, Iterator[dict]]:
 
     def records() -> Iterator[dict]:
         try:
-            for rec in unpacker:
-                yield rec
+            yield from unpacker
         except (msgpack.OutOfData, ValueError):
             return
         finally:
@@ -75,10 +74,10 @@ class ReplayResult:
     ticks: list[int] = field(default_factory=list)
     outputs: list[StepOutput] = field(default_factory=list)
     mismatches: list[tuple[int, str]] = field(default_factory=list)
-    core: Optional[AgentCore] = None
+    core: AgentCore | None = None
 
 
-def replay(path: Path, scenario: Optional[Scenario] = None, controller=None, codec=None) -> ReplayResult:
+def replay(path: Path, scenario: Scenario | None = None, controller=None, codec=None) -> ReplayResult:
     """Re-run a robot's mind offline from its recording; compares every output (setpoint,
     target, share message bytes) with what the process sent and lists the mismatches.
     ``scenario`` defaults to the one stored in the recording; pass ``controller`` to debug a

@@ -12,25 +12,34 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import zenoh
 
+from ..errors import UsageError
 from ..keys import Keys
 from ..scenario import Scenario
 from ..transport import (
-    AliveEvent, Bridge, Inbox, Received, TransportSettings, add_transport_args, direct_callback, open_session, settings_from,
+    AliveEvent,
+    Bridge,
+    Inbox,
+    Received,
+    TransportSettings,
+    add_transport_args,
+    direct_callback,
+    open_session,
+    settings_from,
 )
+from .timing import DEFAULT_DEADLINE_S
 
 __all__ = [
-    "CLOCKS", "DEFAULT_DEADLINE_S", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
-    "results_dir", "write_json", "read_json", "json_default", "thread_cpu", "MergedInbox", "NodeShell", "setup_logging", "grid_shape", "node_config",
+    "CLOCKS", "STOP", "NodeOptions", "add_node_args", "options_from", "load_scenario",
+    "results_dir", "write_json", "read_json", "json_default", "thread_cpu", "MergedInbox", "NodeShell", "setup_logging",
+        "grid_shape", "node_config",
     "NodeSecurity", "security_from",
 ]
 
 CLOCKS = ("lockstep", "realtime")
-DEFAULT_DEADLINE_S = 10.0
-"""Per-tick deadline of lockstep mode (s): generous, a failsafe breaks bit-for-bit equality."""
 
 
 class _Stop:
@@ -47,11 +56,11 @@ class NodeOptions:
     run_dir: Path
     run_id: str
     clock: str
-    deadline: Optional[float]  # None: wait forever
+    deadline: float | None  # None: wait forever
     supervised: bool
     transport: TransportSettings
-    startup_timeout: Optional[float]
-    security: Optional["NodeSecurity"] = None  # --secure: zenoh usrpwd + ACL (swarm.acl)
+    startup_timeout: float | None
+    security: NodeSecurity | None = None  # --secure: zenoh usrpwd + ACL (swarm.acl)
 
 
 @dataclass(frozen=True)
@@ -65,15 +74,14 @@ class NodeSecurity:
     keys_dir: Path
     run_id: str
     n_robots: int
-    robot: Optional[int] = None
+    robot: int | None = None
 
 
-def security_from(args: argparse.Namespace, run_dir: Path, run_id: str, role: Optional[str],
-                  robot: Optional[int] = None) -> Optional[NodeSecurity]:
+def security_from(args: argparse.Namespace, run_dir: Path, run_id: str, role: str | None,
+                  robot: int | None = None) -> NodeSecurity | None:
     """The :class:`NodeSecurity` of ``--secure`` (None without it); the credential is loaded
     here once, so a missing key or service secret is one usage error, not a traceback."""
     from ..acl import LISTENER_ROLES, ensure_service_secret, load_credential
-    from ..cli import UsageError
     from ..keystore import KeyStoreError
 
     if not getattr(args, "secure", False):
@@ -112,14 +120,12 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
     add_transport_args(p)
 
 
-def options_from(args: argparse.Namespace, dial_only: bool = False, role: Optional[str] = None,
-                 robot: Optional[int] = None) -> NodeOptions:
+def options_from(args: argparse.Namespace, dial_only: bool = False, role: str | None = None,
+                 robot: int | None = None) -> NodeOptions:
     """``dial_only`` (agents): listen on nothing unless ``--listen`` / ``SWARM_ZENOH_LISTEN``
     says otherwise, so nobody can open a link to a robot's process (it dials the sim, the radio
     and any ``--connect`` extra itself).  ``role`` (``sim``, ``radio``, ``agent`` with
     ``robot``): whose credential ``--secure`` uses."""
-    from ..cli import UsageError
-
     run_dir = Path(args.run_dir)
     if not (run_dir / "scenario.json").is_file():
         raise UsageError(f"{run_dir}/scenario.json does not exist (the launcher writes it; see swarm run --help)")
@@ -156,7 +162,7 @@ def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
 
 
 def load_scenario(run_dir: Path) -> Scenario:
-    return Scenario.from_dict(json.loads((Path(run_dir) / "scenario.json").read_text()))
+    return Scenario.from_file(Path(run_dir) / "scenario.json")
 
 
 def grid_shape(sc: Scenario) -> tuple[int, int]:
@@ -225,7 +231,7 @@ def read_json(path: Path) -> Any:
         return None
 
 
-def node_config(settings: TransportSettings, security: Optional[NodeSecurity] = None):
+def node_config(settings: TransportSettings, security: NodeSecurity | None = None):
     """The zenoh config of a node: the transport settings with gossip off (unless a config file
     is given).  The run's links are explicit (agents connect to the sim and the radio, the radio
     to the sim): gossip would add links on its own, and two peers dialling each other at once
@@ -303,7 +309,7 @@ class NodeShell:
         self.bytes_out = 0
         self.msgs_out = 0
 
-    async def __aenter__(self) -> "NodeShell":
+    async def __aenter__(self) -> NodeShell:
         loop = asyncio.get_running_loop()
         self._session_cm = open_session(node_config(self.opts.transport, self.opts.security))
         self.session = self._session_cm.__enter__()
@@ -358,7 +364,7 @@ class NodeShell:
         self.msgs_out += 1
         self.bridge.put(key, payload)
 
-    async def next(self, timeout: Optional[float]) -> Any:
+    async def next(self, timeout: float | None) -> Any:
         """Next item (fast path without a timer when one is queued), None on timeout."""
         try:
             return self.inbox.get_nowait()
@@ -374,7 +380,7 @@ class NodeShell:
         except TimeoutError:
             return None
 
-    async def wait_subscribers_forever(self, keys: list[str], what: str, timeout: Optional[float]) -> bool:
+    async def wait_subscribers_forever(self, keys: list[str], what: str, timeout: float | None) -> bool:
         """Wait for subscribers of ``keys`` (logging every few seconds); False on timeout/stop."""
         start = time.monotonic()
         while True:

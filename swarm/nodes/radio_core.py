@@ -9,7 +9,6 @@ import json
 import struct
 from dataclasses import replace
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -18,16 +17,18 @@ from agents.types import ShareMessage
 from sim.radio import Delivery, LinkFaults, LinkParams, RadioModel
 
 from ..scenario import Scenario
-from ..wire import FaultCommand, encode_bundle, encode_share
+from ..wire.control import FaultCommand
+from ..wire.share import encode_bundle, encode_share
 
 __all__ = ["RadioCore", "faults_after", "faults_state", "faults_from_state", "load_radio_state", "FAULTS_FILE",
-           "PROGRESS_FILE"]
+           "PROGRESS_FILE", "PROGRESS_RECORD", "command_dict", "command_from_dict"]
 
 FAULTS_FILE = "radio-faults.json"
 """``RUN_DIR/nodes/`` file with the faults in force, the pending commands and the incarnation."""
 PROGRESS_FILE = "radio.progress"
 """``RUN_DIR/nodes/`` file: int64 incarnation, last scheduled tick, deliveries queued (little endian)."""
-_PROGRESS = struct.Struct("<qqq")
+PROGRESS_RECORD = struct.Struct("<qqq")
+"""The record of :data:`PROGRESS_FILE`, rewritten in place every tick by the radio node."""
 
 
 def faults_after(current: LinkFaults, cmd: FaultCommand, n: int) -> LinkFaults:
@@ -96,7 +97,8 @@ def faults_from_state(d: dict) -> LinkFaults:
         raise ValueError(f"bad faults state {d!r}: {exc}") from None
 
 
-def _command_from_dict(d: dict) -> FaultCommand:
+def command_from_dict(d: dict) -> FaultCommand:
+    """The :class:`FaultCommand` of :func:`command_dict`'s JSON form (persisted pending commands)."""
     d = dict(d)
     if d.get("link") is not None:
         d["link"] = tuple(int(v) for v in d["link"])
@@ -105,7 +107,7 @@ def _command_from_dict(d: dict) -> FaultCommand:
     return FaultCommand(**d)
 
 
-def load_radio_state(run_dir: Path, run_id: str) -> Optional[dict]:
+def load_radio_state(run_dir: Path, run_id: str) -> dict | None:
     """The persisted radio state of this run (``nodes/radio-faults.json``), or None when there is
     none (a fresh run).  ValueError (one line) when it is unreadable or from another run."""
     path = Path(run_dir) / "nodes" / FAULTS_FILE
@@ -124,8 +126,8 @@ def load_radio_state(run_dir: Path, run_id: str) -> Optional[dict]:
     prog = Path(run_dir) / "nodes" / PROGRESS_FILE
     try:
         raw = prog.read_bytes()
-        if len(raw) == _PROGRESS.size:
-            inc, last, queued = _PROGRESS.unpack(raw)
+        if len(raw) == PROGRESS_RECORD.size:
+            inc, last, queued = PROGRESS_RECORD.unpack(raw)
             state["progress"] = {"incarnation": inc, "last_tick": last, "queued": queued}
     except OSError:
         pass
@@ -150,7 +152,7 @@ class RadioCore:
         return new
 
     def schedule(self, tick: int, positions: np.ndarray, shares: dict[int, tuple[bytes, ShareMessage]],
-                 receivers: Optional[np.ndarray] = None) -> int:
+                 receivers: np.ndarray | None = None) -> int:
         """Put the share messages of ``tick`` (sender -> (its bytes, decoded)) on the air with
         the true ``positions`` (N, 2) of that tick; returns their radio bytes (payload_bytes)."""
         senders = sorted(shares)
@@ -192,5 +194,6 @@ class RadioCore:
         return {int(r): encode_bundle(int(r), tick, due.get(int(r), [])) for r in np.flatnonzero(receivers)}
 
 
-def _command_dict(cmd: FaultCommand) -> dict:
+def command_dict(cmd: FaultCommand) -> dict:
+    """A fault command as JSON (its set fields; tuples as lists): logs, results, persisted state."""
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in cmd.__dict__.items() if v is not None}

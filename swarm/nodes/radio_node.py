@@ -14,7 +14,7 @@ k from every live robot (deadline; a robot whose token vanished is not waited fo
 them, and publishes the bundles of tick k + 1.  Real time: whenever ``ctl/world`` of k arrives
 it schedules what has arrived and publishes the bundles of k.
 
-Faults (``ctl/faults``, :class:`swarm.wire.FaultCommand`) received while the world is at tick j
+Faults (``ctl/faults``, :class:`swarm.wire.control.FaultCommand`) received while the world is at tick j
 apply from the messages sent at tick j + 1 (before tick 0: from tick 0).  Each application is
 appended to ``RUN_DIR/faults.jsonl`` (tick, command, resulting faults, counters before); the
 current faults are served on the queryable ``ctl/faults/state`` (JSON).
@@ -38,27 +38,32 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from agents.types import ShareMessage
 
 from ..transport import AliveEvent, Received
-from ..wire import (
-    FaultCommand, RejectCounter, RunCommand, WireError, decode_control, decode_share, decode_world, encode_ready,
-)
-from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
+from ..wire.control import FaultCommand, RunCommand, decode_control
+from ..wire.rejects import RejectCounter, WireError
+from ..wire.runtime import decode_world, encode_ready
+from ..wire.share import decode_share
+from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, thread_cpu, write_json
 from .radio_core import (
-    FAULTS_FILE, PROGRESS_FILE, _PROGRESS, RadioCore, _command_dict, _command_from_dict, faults_after, faults_from_state, faults_state,
+    FAULTS_FILE,
+    PROGRESS_FILE,
+    PROGRESS_RECORD,
+    RadioCore,
+    command_dict,
+    command_from_dict,
+    faults_from_state,
+    faults_state,
     load_radio_state,
 )
+from .timing import DEFAULT_SIM_GRACE_S
 
-__all__ = ["RadioCore", "faults_after", "faults_state", "faults_from_state", "run_radio", "load_radio_state",
-           "FAULTS_FILE", "PROGRESS_FILE", "DEFAULT_SIM_GRACE_S", "REJOIN_WAIT_S", "REJOIN_SHARE_WAIT_S"]
+__all__ = ["run_radio", "REJOIN_WAIT_S", "REJOIN_SHARE_WAIT_S"]
 
-DEFAULT_SIM_GRACE_S = 10.0
-"""How long (s) the radio waits for a vanished sim to come back before it stops (``sim_lost``)."""
 REJOIN_WAIT_S = 5.0
 """A restarted radio waits at most this long (s) to see every live robot's token and ``radio/rx``
 subscriber (their zenoh sessions dial it again, 0.1-1 s apart) before it schedules."""
@@ -73,7 +78,7 @@ that acted before it saw the radio sent its message to nobody."""
 
 class _Radio:
     def __init__(self, opts: NodeOptions, shell: NodeShell, core: RadioCore, log, sim_grace: float = DEFAULT_SIM_GRACE_S,
-                 previous: Optional[dict] = None) -> None:
+                 previous: dict | None = None) -> None:
         self.opts, self.shell, self.core, self.log = opts, shell, core, log
         self.sim_grace = float(sim_grace)
         self.k = shell.keys
@@ -87,10 +92,10 @@ class _Radio:
         self.sim_seen = False
         self.worlds: dict[int, tuple] = {}          # tick -> (WorldState, arrival monotonic)
         self.shares: dict[int, dict[int, tuple[bytes, ShareMessage]]] = {}
-        self.next_sched: Optional[int] = None
+        self.next_sched: int | None = None
         self.bundled = -1
         self.latest_world = -1
-        self.last_pos: Optional[np.ndarray] = None
+        self.last_pos: np.ndarray | None = None
         self.pos_hist: dict[int, np.ndarray] = {}
         self.pending: list[tuple[int, FaultCommand, float]] = []
         self.applied: list[dict] = []
@@ -98,26 +103,26 @@ class _Radio:
         self.missing = np.zeros(n, dtype=np.int64)
         self.stale = np.zeros(n, dtype=np.int64)
         self.duplicate = np.zeros(n, dtype=np.int64)
-        self.stop_tick: Optional[int] = None
-        self.stop_since: Optional[float] = None
+        self.stop_tick: int | None = None
+        self.stop_since: float | None = None
         self.terminated = False
-        self.cpu0: Optional[float] = None
+        self.cpu0: float | None = None
         self.faults_log = Path(opts.run_dir) / "faults.jsonl"
         self.state_path = results_dir(opts.run_dir) / FAULTS_FILE
         self.progress_path = results_dir(opts.run_dir) / PROGRESS_FILE
-        self._progress_fd: Optional[int] = None
+        self._progress_fd: int | None = None
         # restarts: this radio's incarnation (0: the run's first radio) and what it inherited
         self.previous = previous
         self.restarts = int(previous.get("incarnation", 0)) + 1 if previous else 0
-        self.previous_last_tick: Optional[int] = None
-        self.resumed_at_tick: Optional[int] = None
-        self.rejoin_since: Optional[float] = None   # monotonic: first world seen, waiting to reach everyone
-        self.first_tick: Optional[int] = None       # the first tick this radio scheduled (its shares: short wait)
-        self.last_world_raw: Optional[bytes] = None
+        self.previous_last_tick: int | None = None
+        self.resumed_at_tick: int | None = None
+        self.rejoin_since: float | None = None   # monotonic: first world seen, waiting to reach everyone
+        self.first_tick: int | None = None       # the first tick this radio scheduled (its shares: short wait)
+        self.last_world_raw: bytes | None = None
         self.lost_in_flight = {"queued_by_previous": 0, "unscheduled_ticks": 0, "unscheduled_shares": 0,
                                "late_shares": 0, "first_tick_missing": 0, "rewound_queued": 0, "rewound_shares": 0}
         self.world_repeats = 0
-        self.sim_lost_at: Optional[float] = None
+        self.sim_lost_at: float | None = None
         self.sim_restarts = 0
         self.rewind_pending = False
         self.rewound_early = False
@@ -125,7 +130,7 @@ class _Radio:
         if previous:
             self.core.faults = faults_from_state(previous.get("faults", {}))
             self.core.model.set_faults(self.core.faults)
-            self.pending = [(int(p["received_at_tick"]), _command_from_dict(p["command"]), float(p.get("wall", 0.0)))
+            self.pending = [(int(p["received_at_tick"]), command_from_dict(p["command"]), float(p.get("wall", 0.0)))
                             for p in previous.get("pending", [])]
             self.applied_before = int(previous.get("applied", 0))
             prog = previous.get("progress") or {}
@@ -146,14 +151,14 @@ class _Radio:
             "v": 1, "t": "radio_state", "run_id": self.opts.run_id, "incarnation": self.restarts, "pid": os.getpid(),
             "faults": faults_state(self.core.faults), "applied": self.applied_before + len(self.applied),
             "last_seq": self.applied[-1]["seq"] if self.applied else (self.previous or {}).get("last_seq"),
-            "pending": [{"received_at_tick": t, "command": _command_dict(c), "wall": w} for t, c, w in self.pending],
+            "pending": [{"received_at_tick": t, "command": command_dict(c), "wall": w} for t, c, w in self.pending],
             "tick": self.latest_world, "wall": time.time()})
 
     def mark_progress(self, tick: int) -> None:
         """Record the last scheduled tick (16-byte in-place write, ~us: survives SIGKILL)."""
         if self._progress_fd is None:
             self._progress_fd = os.open(self.progress_path, os.O_RDWR | os.O_CREAT, 0o644)
-        os.pwrite(self._progress_fd, _PROGRESS.pack(self.restarts, tick, self.core.model.pending()), 0)
+        os.pwrite(self._progress_fd, PROGRESS_RECORD.pack(self.restarts, tick, self.core.model.pending()), 0)
 
     def close(self) -> None:
         if self._progress_fd is not None:
@@ -184,7 +189,7 @@ class _Radio:
                 continue
             counts = self.core.model.totals()
             record = {"applied_from_tick": from_tick, "received_at_tick": stamp, "seq": cmd.seq,
-                      "received_wall": wall, "applied_wall": time.time(), "command": _command_dict(cmd),
+                      "received_wall": wall, "applied_wall": time.time(), "command": command_dict(cmd),
                       "counts_before": counts}
             try:
                 self.core.apply(cmd)
@@ -297,7 +302,7 @@ class _Radio:
             if not isinstance(cmd, FaultCommand):
                 self.rejects.count("bad_type", "a run command on ctl/faults")
                 return
-            self.log.info("fault command seq %d received at tick %d: %s", cmd.seq, self.latest_world, _command_dict(cmd))
+            self.log.info("fault command seq %d received at tick %d: %s", cmd.seq, self.latest_world, command_dict(cmd))
             self.pending.append((self.latest_world, cmd, time.time()))
             self.persist()  # before the state says it holds the command: `faults set` returns on that
             self._refresh_state()
@@ -338,7 +343,7 @@ class _Radio:
         self.log.warning("the sim resumed at tick %d (the radio was at %d): %d queued deliveries and %d shares dropped",
                          tick, old, queued, shares)
 
-    def rejoin_wait(self, w) -> Optional[float]:
+    def rejoin_wait(self, w) -> float | None:
         """A restarted radio: seconds to wait until it reaches every live robot of ``w`` (None:
         go).  Then it resumes at the newest world it holds; older ones are skipped (lost)."""
         if self.rejoin_since is None:
@@ -379,7 +384,7 @@ class _Radio:
             self.first_tick = tick
         self.mark_progress(tick)
 
-    def advance_lockstep(self) -> Optional[float]:
+    def advance_lockstep(self) -> float | None:
         """Do what can be done now; returns seconds until the current deadline (None: none)."""
         while self.next_sched is not None:
             if self.rejoin_since is not None and self.worlds:
@@ -490,7 +495,7 @@ class _Radio:
             "missing_shares_per_robot": self.missing.tolist(), "stale_shares_per_robot": self.stale.tolist(),
             "duplicate_shares_per_robot": self.duplicate.tolist(), "rejects": self.rejects.snapshot(),
             "faults": faults_state(self.core.faults), "faults_applied": self.applied,
-            "faults_pending": [_command_dict(c) for _, c, _ in self.pending],
+            "faults_pending": [command_dict(c) for _, c, _ in self.pending],
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
             "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0, "thread_cpu_s": thread_cpu(),
             "restarts": self.restarts, "resumed_at_tick": self.resumed_at_tick, "first_tick": self.first_tick,

@@ -40,7 +40,6 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -48,20 +47,18 @@ from ..keys import KeyExprError
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
 from ..transport import AliveEvent, Received
-from ..wire import (
-    Progress, RejectCounter, RunCommand, decode_control, decode_ready, encode_control, encode_progress,
-    encode_sensor, encode_world,
-)
-from .common import thread_cpu, STOP, NodeOptions, NodeShell, load_scenario, results_dir, write_json
-from .sim_world import CHECKPOINT_FILE, JOURNAL_FILE, CheckpointError, Checkpointer, SimWorld, load_checkpoint
+from ..wire.control import RunCommand, decode_control, encode_control
+from ..wire.rejects import RejectCounter
+from ..wire.runtime import Progress, decode_ready, encode_progress, encode_world
+from ..wire.sensor import encode_sensor
+from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, thread_cpu, write_json
+from .sim_world import Checkpointer, CheckpointError, SimWorld, load_checkpoint
+from .timing import HEARTBEAT_EVERY
 
-__all__ = ["SimWorld", "run_sim", "STALE_TICKS", "HEARTBEAT_EVERY", "CheckpointError", "Checkpointer",
-           "load_checkpoint", "CHECKPOINT_FILE", "JOURNAL_FILE", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
+__all__ = ["run_sim", "STALE_TICKS", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
 
 STALE_TICKS = 10
 """Real-time mode: a setpoint older than this many ticks is not used (failsafe)."""
-HEARTBEAT_EVERY = 10
-"""Ticks between MAVLink heartbeats (1 Hz at dt = 0.1 s)."""
 DEFAULT_CHECKPOINT_EVERY = 10
 """Ticks between sim checkpoints (1 s of simulated time at dt = 0.1 s)."""
 RESUME_WAIT_S = 30.0
@@ -89,20 +86,20 @@ class _Sim:
         self.live = np.zeros(n, dtype=bool)       # in the run (got frames) this tick
         self.radio_alive = False
         self.radio_ready: set[int] = set()
-        self.latest: list[Optional[Setpoint]] = [None] * n
+        self.latest: list[Setpoint | None] = [None] * n
         self.failsafe = np.zeros(n, dtype=np.int64)
         self.stale = np.zeros(n, dtype=np.int64)
         self.future = np.zeros(n, dtype=np.int64)
         self.heartbeats = np.zeros(n, dtype=np.int64)
         self.events: list[dict] = []
-        self.stop_request: Optional[str] = None
+        self.stop_request: str | None = None
         self.started = False
         self.tick_wall: list[float] = []
-        self.world_msg: Optional[bytes] = None    # the current tick's ctl/world (repeated for a rejoining radio)
+        self.world_msg: bytes | None = None    # the current tick's ctl/world (repeated for a rejoining radio)
         self.ticks_without_radio = 0
         self.restarts = 0
-        self.resumed_from: Optional[int] = None
-        self.ckpt: Optional[Checkpointer] = None
+        self.resumed_from: int | None = None
+        self.ckpt: Checkpointer | None = None
         self.checkpoint_every = 0
 
     def counters(self) -> dict:
@@ -192,7 +189,7 @@ class _Sim:
                     self.log.warning("the radio vanished at tick %d", self.world.tick)
                     self.events.append({"tick": self.world.tick, "role": "radio", "event": "lost", "wall": time.time()})
 
-    async def pump(self, timeout: Optional[float]) -> bool:
+    async def pump(self, timeout: float | None) -> bool:
         """Handle one inbox item (waiting at most ``timeout``); False on timeout."""
         item = await self.shell.next(timeout)
         if item is None:
@@ -406,7 +403,7 @@ def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=(), e
     write_json(out / "sim.json", summary)
 
 
-async def run_sim(opts: NodeOptions, keys_dir: Optional[Path] = None, frame_every: int = 0, log=None,
+async def run_sim(opts: NodeOptions, keys_dir: Path | None = None, frame_every: int = 0, log=None,
                   checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY, resume: bool = False) -> int:
     """The sim node.  ``checkpoint_every``: ticks between checkpoints (0: none); ``resume``: go on
     from ``nodes/sim.ckpt`` (exit code 2 and one line when it cannot be used)."""

@@ -12,7 +12,7 @@ import os
 import time
 import zipfile
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -45,7 +45,7 @@ class SimWorld:
     trajectory and what :class:`sim.metrics.EpisodeRecorder` needs to summarise the episode.
     """
 
-    def __init__(self, sc: Scenario, grid: Optional[np.ndarray] = None, frame_every: int = 0) -> None:
+    def __init__(self, sc: Scenario, grid: np.ndarray | None = None, frame_every: int = 0) -> None:
         cfg = sc.preset
         self.sc = sc
         self.n = int(sc.n_agents)
@@ -61,7 +61,7 @@ class SimWorld:
         self.tick = 0
         self.coverage = 0.0
         self.frame_every = int(frame_every)
-        self._patches: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None
+        self._patches: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.rec: dict[str, list] = {name: [] for name in (
             "pos", "vel", "accel", "moved", "obstacle_hit", "robot_hit", "rejected", "coverage", "live", "failsafe")}
         self.frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
@@ -92,7 +92,7 @@ class SimWorld:
         self._patches = (origin, sensed, obstacles)
         return origin, sensed, obstacles
 
-    def step(self, accel: np.ndarray, live: np.ndarray, failsafe: Optional[np.ndarray] = None) -> kinematics.StepResult:
+    def step(self, accel: np.ndarray, live: np.ndarray, failsafe: np.ndarray | None = None) -> kinematics.StepResult:
         """Integrate one tick.  ``accel`` (N, 2) as received (float64 of float32); robots not
         ``live`` are stopped (zero velocity and acceleration)."""
         cfg = self.sc.preset.world
@@ -191,7 +191,7 @@ class SimWorld:
         self.tick, self.coverage = int(tick), float(coverage)
         self._patches = None
 
-    def done(self) -> Optional[str]:
+    def done(self) -> str | None:
         ep = self.sc.preset.episode
         if self.coverage >= ep.stop_coverage and self.tick > 0:
             return "coverage"

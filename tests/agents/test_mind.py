@@ -6,7 +6,7 @@ import pytest
 from agents import bitmaps
 from agents.codec import LosslessCodec
 from agents.mind import Minds
-from agents.types import SensorPatches, ShareMessage
+from agents.types import SensorPatches
 from sim.config import MindConfig
 from sim.sensing import sense
 

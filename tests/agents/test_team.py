@@ -75,7 +75,6 @@ def test_lossless_radio_shares_maps():
 
 
 def test_latency_delays_first_delivery():
-    from sim.radio import LinkFaults
 
     team = _team(latency_ticks=5)
     got = []

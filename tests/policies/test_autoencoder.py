@@ -48,12 +48,13 @@ def _one_thread():
 
 def test_channel_plans_follow_table_2():
     assert channel_plan(get_preset("paper").autoencoder) == [16, 32, 64, 128, 128, 128, 128]
-    assert channel_plan(get_preset("small").autoencoder) == [16, 32, 64, 128, 128, 128]
+    assert channel_plan(get_preset("small").autoencoder) == [16, 32, 64, 128, 32]  # five blocks, 32 x 8 x 8
     assert channel_plan(TINY) == [16, 32, 128]
 
 
 @pytest.mark.parametrize(
-    "cfg", [AutoencoderConfig(input_size=100, blocks=3), AutoencoderConfig(input_size=64, blocks=3, latent_dim=1000), AutoencoderConfig(blocks=0)]
+    "cfg", [AutoencoderConfig(input_size=100, blocks=3), AutoencoderConfig(input_size=64, blocks=3, latent_dim=1000),
+        AutoencoderConfig(blocks=0)]
 )
 def test_bad_config_is_rejected(cfg):
     with pytest.raises(ValueError):

@@ -8,10 +8,11 @@ import torch
 
 from policies.controllers import (
     WEIGHTS_DIR,
+    deterministic_actions,
     load_learned_controller,
     load_policy,
+    policy_encoder,
     policy_paths,
-    deterministic_actions,
 )
 from policies.sac.args import SacArgs
 from policies.sac.factories import encoder_of, make_env, make_model
@@ -52,8 +53,9 @@ def test_shipped_small_policies_fit_the_preset(nav_model):
     assert meta["obs_dim"] == 2066 and meta["preset"] == "small" and meta["latent_dim"] == 2048
     expl = json.loads(policy_paths("small", "exploration")[1].read_text())
     assert expl["obs_dim"] == 2064 and expl["task"] == "exploration"
-    for m in (meta, expl):  # trained on the shipped encoder, not a random one
-        assert m["autoencoder"] == "policies/weights/ae_small.pt"
+    assert meta["autoencoder"] == "policies/weights/ae_small.pt"  # the preset's encoder
+    for m in (meta, expl):  # each was trained on a shipped encoder, not a random one, and finds it
+        assert m["autoencoder"].startswith("policies/weights/ae_small") and policy_encoder(m, SMALL) is not None
     ctrl = load_learned_controller("small")
     assert ctrl.macro_step == SMALL.episode.macro_step
     assert policy_paths("small", "navigation")[0].parent == WEIGHTS_DIR
@@ -169,17 +171,16 @@ def test_the_shielded_controller_filters_the_policy_and_the_plain_one_does_not()
     """``learned-shield`` loads the same policy with a SafetyShield on its navigator (the
     embedded/distributed equivalence test drives it); ``learned`` has none: no hidden filter."""
     from agents.planning.shield import SafetyShield
-    from swarm.nodes.testing import small_scenario
-    from swarm.scenario import make_controller
+    from swarm.scenario import make_controller, small_scenario
 
     plain = make_controller(small_scenario(n=1, steps=1, planner="learned"))
     shielded = make_controller(small_scenario(n=1, steps=1, planner="learned-shield"))
     assert plain.navigator.shield is None
     assert isinstance(shielded.navigator.shield, SafetyShield) and shielded.navigator.shield.params.avoid.paper_rule
-    from policies.controllers import SHIELD_TUNING
+    from policies.controllers import LEARNED_SHIELD
 
     p = shielded.navigator.shield.params
-    assert {k: getattr(p, k) for k in SHIELD_TUNING} == SHIELD_TUNING and p.goal_pull > 0 and p.stall_ticks > 0
+    assert p.steering() == LEARNED_SHIELD.steering() and p.goal_pull > 0 and p.stall_ticks > 0
 
 
 def test_the_learned_navigator_tells_its_shield_the_waypoints():
@@ -226,8 +227,7 @@ def test_frontier_waypoints_over_the_learned_navigator_need_no_exploration_polic
     import policies.controllers as controllers
     from agents.planning.frontier import NearestFrontierPlanner
     from policies.controllers import LearnedNavigator
-    from swarm.nodes.testing import small_scenario
-    from swarm.scenario import make_controller
+    from swarm.scenario import make_controller, small_scenario
 
     for name in ("nav_small.zip", "nav_small.json"):
         shutil.copy(WEIGHTS_DIR / name, tmp_path / name)

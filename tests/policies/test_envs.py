@@ -261,7 +261,8 @@ def test_route_guidance_changes_only_the_observed_target(ae):
     robot's path; the world, the rewards and the episode ends (the real targets) are those of
     the unguided env under the same actions."""
     envs = {a: NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=3, world_ticks=200, guide_ahead=a), seed=4) for a in (0.0, 16.0)}
-    obs = {a: e.reset() for a, e in envs.items()}
+    for e in envs.values():
+        e.reset()
     d = int(ae.latent_dim)
     rng = np.random.default_rng(1)
     h, w = envs[16.0].team.grid.shape

@@ -136,7 +136,7 @@ def test_learned_controller_runs_in_embedded_team(tmp_path):
     assert ctrl.choices >= 2  # the exploration policy chose a waypoint per robot
     # --nav-shield: the exploration env's frozen learned navigator flies behind the shield
     from agents.planning.shield import SafetyShield
-    from policies.controllers import SHIELD_TUNING
+    from policies.controllers import LEARNED_SHIELD
 
     for shield in (False, True):
         args = _args(tmp_path / "x.zip", task="exploration", expl_max_ticks=100, shield=shield,
@@ -145,7 +145,7 @@ def test_learned_controller_runs_in_embedded_team(tmp_path):
         guard = env.navigator.shield
         assert (guard is None) != shield
         if shield:
-            assert isinstance(guard, SafetyShield) and guard.params.goal_pull == SHIELD_TUNING["goal_pull"]
+            assert isinstance(guard, SafetyShield) and guard.params.steering() == LEARNED_SHIELD.steering()
 
 
 def test_critic_warmup_leaves_the_actor_alone(tmp_path):

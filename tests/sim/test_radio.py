@@ -7,8 +7,8 @@ from sim.radio import COUNTERS, Delivery, LinkFaults, LinkParams, RadioModel
 LINE = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [100.0, 0.0]])  # robot 3 out of range
 
 
-def model(cfg=RadioConfig(), n=4, seed=0, rng_range=25.0):
-    return RadioModel(n, cfg, rng_range, np.random.SeedSequence(seed))
+def model(cfg=None, n=4, seed=0, rng_range=25.0):
+    return RadioModel(n, cfg or RadioConfig(), rng_range, np.random.SeedSequence(seed))
 
 
 def payload(i):

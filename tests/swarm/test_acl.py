@@ -17,7 +17,6 @@ import threading
 import time
 
 import pytest
-
 import zenoh
 
 from swarm import acl, cli  # noqa: E402
@@ -160,7 +159,7 @@ def test_no_link_without_a_valid_credential(keys_dir, hub):
     bad = _base("client", connect=[hub.ep])
     bad.insert_json5("transport/auth/usrpwd/user", '"robot-1"')
     bad.insert_json5("transport/auth/usrpwd/password", '"guess"')
-    with pytest.raises(Exception):
+    with pytest.raises(zenoh.ZError):
         zenoh.open(bad).close()
     # peer mode: the session opens but no link is made, so nothing it puts arrives
     anon = zenoh.open(_base("peer", connect=[hub.ep]))

@@ -1,6 +1,5 @@
 """The command line: bad input ends in one line and exit code 2; good input writes its files."""
 
-import json
 import subprocess
 import sys
 
@@ -83,3 +82,58 @@ def test_reconstruction_figure_without_weights_is_one_line(tmp_path, capsys):
     code = main(["figure", "reconstruction", "--weights", str(tmp_path / "none.pt"), "--out", str(tmp_path / "f.png")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
+
+
+def test_run_rereads_its_scenario_file(tmp_path, capsys):
+    import json
+
+    first = tmp_path / "a"
+    assert main(["run", "--agents", "2", "--max-steps", "60", "--seed", "4", "--difficulty", "0.2", "--loss", "0.1",
+                 "--frame-every", "0", "--out", str(first)]) == 0
+    again = tmp_path / "b"
+    assert main(["run", "--scenario", str(first / "scenario.json"), "--frame-every", "0", "--out", str(again)]) == 0
+    assert json.loads((again / "scenario.json").read_text()) == json.loads((first / "scenario.json").read_text())
+    m1, m2 = (json.loads((d / "metrics.json").read_text()) for d in (first, again))
+    m1.pop("wall_s"), m2.pop("wall_s")
+    assert m1 == m2 and m1["steps"] == 60
+
+
+def test_scenario_file_refuses_contradicting_options_and_bad_files(tmp_path, capsys):
+    sc = tmp_path / "scenario.json"
+    sc.write_text('{"preset": "small"}')
+    cases = [
+        (["--scenario", str(sc), "--seed", "3", "--agents", "4"], "drop --seed, --agents"),
+        (["--scenario", str(sc)], "lacks the key 'radio'"),
+        (["--scenario", str(tmp_path / "none.json")], "no such scenario file"),
+    ]
+    for extra, needle in cases:
+        assert main(["run", *extra, "--out", str(tmp_path / "r")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    sc.write_text("[1, 2]")
+    assert main(["run", "--scenario", str(sc), "--out", str(tmp_path / "r")]) == 2
+    assert "JSON object" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_version_is_one_line(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    out = capsys.readouterr().out
+    assert exc.value.code == 0 and out.count("\n") == 1 and out.startswith("swarm-explore ")
+
+
+def test_help_is_plain_text_with_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = capsys.readouterr().out
+    assert "(default: embedded)" in out and "(default: utility)" in out and "(default: small)" in out
+    assert "``" not in out and ":class:" not in out
+    assert "(default: None)" not in out and "(default: False)" not in out
+
+
+def test_plain_text_strips_inline_markup():
+    from swarm.helpfmt import plain_text
+
+    assert plain_text("see :class:`~agents.team.EmbeddedTeam` and ``--out DIR``") == "see EmbeddedTeam and --out DIR"
+    assert plain_text(":func:`swarm.scenario.build_grid` / :ref:`the clock <clock>`") == "swarm.scenario.build_grid / the clock"

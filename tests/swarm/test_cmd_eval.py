@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from swarm.cmd_eval import _run_all
-from swarm.scenario import Scenario
 from sim.config import get_preset
+from swarm.evaluation import run_all
+from swarm.scenario import Scenario
 
 
 def torch_episode(sc: dict) -> dict:
@@ -26,7 +26,7 @@ def test_workers_do_not_hang_after_torch_ran_in_the_parent(tmp_path):
         torch.nn.functional.conv2d(x, w, stride=2).sum()
         (x.reshape(4, -1)[:, :2048] @ torch.randn(2048, 512)).sum()
     scs = [Scenario(preset=get_preset("small"), difficulty=0.2, seed=s, n_agents=1, planner="random") for s in range(3)]
-    results = _run_all(scs, 2, tmp_path, "check", episode=torch_episode)
+    results = run_all(scs, 2, tmp_path, "check", episode=torch_episode)
     assert [r["seed"] for r in results] == [0, 1, 2]
     assert (tmp_path / "episodes.jsonl").read_text().count("\n") == 3
 
@@ -62,12 +62,12 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     code = "\n".join([
         "import sys",
         "from pathlib import Path",
-        "from swarm.cmd_eval import _run_all",
+        "from swarm.evaluation import run_all",
         "from tests.swarm.test_cmd_eval import slow_episode",
         "class S:",
         "    def __init__(self, i): self.i = i",
         "    def to_dict(self): return {'tag': sys.argv[1], 'seed': self.i}",
-        "_run_all([S(0), S(1)], 2, Path(sys.argv[1]), 'x', episode=slow_episode)",
+        "run_all([S(0), S(1)], 2, Path(sys.argv[1]), 'x', episode=slow_episode)",
     ])
     parent = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], cwd=os.getcwd())
     deadline = time.time() + 60

@@ -39,16 +39,16 @@ def test_training_section_describes_each_policy_from_its_metadata(tmp_path, monk
 
 
 def test_by_n_section_averages_each_measure_over_difficulties():
-    from swarm.cmd_results import PLANNERS, _by_n_section
+    from swarm.cmd_results import DEFAULT_COLUMNS, _by_n_section
 
     def cell(t, area, overlap, rate, coll):
         return {"time_mean": t, "curve_area_mean": area, "overlap_mean": overlap,
                 "bytes_per_robot_s_mean": rate, "collisions_mean": coll}
 
     tables = {p: {(5, 0.1): cell(10.0 + i, 0.5, 1.5, 100.0, 0.0), (5, 0.4): cell(30.0 + i, 0.7, 2.5, 300.0, 2.0),
-                  (10, 0.1): cell(5.0, 0.9, 3.0, 50.0, 1.0)} for i, p in enumerate(PLANNERS)}
+                  (10, 0.1): cell(5.0, 0.9, 3.0, 50.0, 1.0)} for i, p in enumerate(DEFAULT_COLUMNS)}
     md, summary = _by_n_section(tables, [5, 10])
-    assert summary[5]["t80"] == {p: 20.0 + i for i, p in enumerate(PLANNERS)}
+    assert summary[5]["t80"] == {p: 20.0 + i for i, p in enumerate(DEFAULT_COLUMNS)}
     assert summary[5]["curve_area"]["utility"] == 0.6 and summary[5]["overlap"]["frontier"] == 2.0
     assert summary[5]["bytes_per_robot_s"]["learned"] == 200.0 and summary[5]["collisions"]["learned"] == 1.0
     assert summary[10]["overlap"]["learned-shield"] == 3.0
@@ -58,9 +58,10 @@ def test_by_n_section_averages_each_measure_over_difficulties():
 
 
 def test_planners_flag_picks_the_columns_and_rejects_unknown_names(tmp_path, capsys):
-    from swarm.cmd_results import _by_n_section, _side_by_side, planner_subset
+    from swarm.cmd_results import _by_n_section, _side_by_side
+    from swarm.scenario import planner_list
 
-    assert planner_subset("utility, learned-shield") == ["utility", "learned-shield"]
+    assert planner_list("utility, learned-shield") == ["utility", "learned-shield"]
     page = tmp_path / "results.md"
     for bad in ("learned,greedy", "utility,utility", ","):
         with pytest.raises(SystemExit) as exc:

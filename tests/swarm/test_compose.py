@@ -9,9 +9,15 @@ import pytest
 
 from swarm.cli import build_parser, main
 from swarm.compose import (
-    CLIENT_TRANSPORT, DEFAULT_DEADLINE_S, MOSQUITTO_IMAGE, PROJECT_IMAGE, ZENOH_IMAGE, compose_text, render_yaml,
+    CLIENT_TRANSPORT,
+    MOSQUITTO_IMAGE,
+    PROJECT_IMAGE,
+    ZENOH_IMAGE,
+    compose_text,
+    render_yaml,
     service_commands,
 )
+from swarm.nodes.timing import DEFAULT_DEADLINE_S
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(60)
@@ -100,10 +106,8 @@ def test_commands_are_the_launchers():
     """Compose runs what the local launcher runs (its own node_commands), with the router's
     client flags in place of the launcher's loopback hub and without --supervised."""
     from swarm.launcher import node_commands
-    from swarm.nodes.common import DEFAULT_DEADLINE_S as NODES_DEADLINE
-    from swarm.telemetry import telemetry_command
+    from swarm.telemetry.launch import telemetry_command
 
-    assert DEFAULT_DEADLINE_S == NODES_DEADLINE
     local = node_commands(Path("/runs/compose"), "compose", 3, "tcp/127.0.0.1:7000", [], deadline=DEFAULT_DEADLINE_S,
                           startup_timeout=120.0)
     local["telemetry"] = telemetry_command("compose", mqtt="mosquitto:1883", hub="tcp/127.0.0.1:7000")

@@ -5,14 +5,12 @@ hierarchical policy behind its safety shield (shipped small-preset weights) and 
 cheapest controller; and a robot's recording replays offline to the same outputs."""
 
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm.launcher import distributed_options, run_distributed  # noqa: E402
-from swarm.nodes.agent_node import verify_recording  # noqa: E402
-from swarm.nodes.testing import (  # noqa: E402
-    compare_with_reference, embedded_reference, load_run, pids_alive, small_scenario,
-)
+from swarm.nodes.agent_replay import verify_recording  # noqa: E402
+from swarm.scenario import small_scenario
+from tests.swarm.helpers import compare_with_reference, embedded_reference, load_run, pids_alive
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(150)]
 

@@ -14,18 +14,24 @@ import subprocess
 
 import numpy as np
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from sim.radio import LinkFaults  # noqa: E402
 from swarm import cli  # noqa: E402
 from swarm.keys import Keys  # noqa: E402
 from swarm.mavlink import MavlinkEncoder  # noqa: E402
-from swarm.nodes.testing import (  # noqa: E402
-    BackgroundRun, compare_with_reference, embedded_reference, load_run, pids_alive, small_scenario, wait_for_file,
-    stop_run, wait_for_progress,
-)
+from swarm.scenario import small_scenario
 from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint  # noqa: E402
+from tests.swarm.helpers import (
+    BackgroundRun,
+    compare_with_reference,
+    embedded_reference,
+    load_run,
+    pids_alive,
+    stop_run,
+    wait_for_file,
+    wait_for_progress,
+)
 
 pytestmark = [pytest.mark.distributed, pytest.mark.faults, pytest.mark.timeout(150)]
 

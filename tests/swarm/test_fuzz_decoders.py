@@ -22,8 +22,9 @@ from hypothesis import strategies as st
 
 from agents.codec import DecodeCache, LosslessCodec
 from swarm import mavlink as M
-from swarm import wire
-from swarm.wire import WireError
+from swarm.wire.rejects import WireError
+from swarm.wire.sensor import decode_sensor
+from swarm.wire.share import decode_bundle, decode_share, encode_share
 
 _PATH = Path(__file__).resolve().parents[2] / "bench" / "fuzz.py"
 _spec = importlib.util.spec_from_file_location("swarm_bench_fuzz", _PATH)
@@ -90,9 +91,9 @@ def test_wire_bit_flips_never_crash(name, seed, data):
 
 
 @pytest.mark.parametrize("decode,field,valid", [
-    (lambda d: wire.decode_share(d, expect_id=F.ROBOT), "id", F.valid_share),
-    (lambda d: wire.decode_sensor(d, expect_id=F.ROBOT), "id", F.valid_sensor),
-    (lambda d: wire.decode_bundle(d, expect_id=F.ROBOT), "to", F.valid_bundle),
+    (lambda d: decode_share(d, expect_id=F.ROBOT), "id", F.valid_share),
+    (lambda d: decode_sensor(d, expect_id=F.ROBOT), "id", F.valid_sensor),
+    (lambda d: decode_bundle(d, expect_id=F.ROBOT), "to", F.valid_bundle),
 ])
 @settings(max_examples=10, deadline=None)
 @given(seed=SEEDS, other=st.integers(0, 254))
@@ -112,12 +113,12 @@ def test_huge_declared_lengths_allocate_nothing():
     # a bin32 header declaring 4 GiB, an array32 of 4 G items, a payload shape of 2**60 elements
     for raw in (F.huge_bin_header(), b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff"):
         with pytest.raises(WireError) as info:
-            wire.decode_share(raw)
+            decode_share(raw)
         assert info.value.kind in ("too_large", "truncated")
-    obj = F._unpack(wire.encode_share(F.share_message(random.Random(1), codec="latent")))
+    obj = F._unpack(encode_share(F.share_message(random.Random(1), codec="latent")))
     obj["obst"]["shape"] = [2**30, 2**30]
     with pytest.raises(WireError) as info:
-        wire.decode_share(F._pack(obj))
+        decode_share(F._pack(obj))
     assert info.value.kind == "too_large"
 
 

@@ -1,17 +1,26 @@
-"""Ground-control view: robots' MAVLink downlink forwarded over UDP, read by pymavlink's mavutil."""
+"""Ground-control view: robots' MAVLink downlink as vehicles over UDP, read by pymavlink's mavutil
+acting as the ground station (what MAVProxy does with ``--master=udpin:...``)."""
 
 import asyncio
+import math
 import socket
 import time
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
 
+from swarm.cli import main as cli_main
 from swarm.gcs import GcsForwarder, parse_host_port, validated_frames
+from swarm.gcs_config import EARTH_RADIUS_M, GcsLinkConfig, GeoOrigin
+from swarm.gcs_requests import GCS_REJECT_KINDS, GcsReader
 from swarm.keys import Keys
-from swarm.mavlink import MavlinkEncoder, MavlinkParser
+from swarm.keystore import passphrase_key
+from swarm.mavlink import SIM_CUSTOM_MODE, MavlinkEncoder, MavlinkParser
 
 pytestmark = pytest.mark.timeout(60)
-from pymavlink import mavutil
 
 
 def _free_udp_port() -> int:
@@ -82,17 +91,19 @@ def test_two_robots_seen_as_two_vehicles_by_mavutil():
         assert got, "mavutil saw no heartbeats from both systems"
         hb = got[(1, "HEARTBEAT")][0]
         assert hb.type == mavutil.mavlink.MAV_TYPE_GROUND_ROVER and hb.get_srcComponent() == 1
-        p = got[(2, "LOCAL_POSITION_NED")][-1]
-        assert p.y == 5.0 and p.vx == 1.0 and p.x == pytest.approx(10.0 + p.time_boot_ms / 100)
+        p = got[(2, "LOCAL_POSITION_NED")][-1]  # in metres on the GCS link (default 0.1 m per pixel)
+        assert p.y == pytest.approx(0.5) and p.vx == pytest.approx(0.1)
+        assert p.x == pytest.approx(0.1 * (10.0 + p.time_boot_ms / 100), rel=1e-6)
         assert fwd.rejects["garbage"] == tick and fwd.stats()["systems"] == [1, 2]
-        assert fwd.stats()["sent"] == 4 * tick and fwd.udp.send_errors == 0
+        assert fwd.stats()["sent"] == 2 * tick and fwd.udp.send_errors == 0  # one datagram per robot and tick
+        assert p.time_boot_ms == 100 * tick - 100 or p.time_boot_ms < 100 * tick
         # the ground station's own heartbeat comes back to us: read and counted, never forwarded
         conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         for _ in range(100):
             if fwd.udp.drain_incoming():
                 break
             time.sleep(0.01)
-        assert fwd.udp.received >= 1
+        assert fwd.udp.received >= 1 and fwd.stats()["requests"] == {"heartbeats": 1}
     finally:
         fwd.close()
         conn.close()
@@ -114,7 +125,8 @@ def test_unreachable_ground_station_never_raises():
 def test_telemetry_process_forwards_the_zenoh_downlink(tmp_path):
     """``swarm telemetry --mavlink-udp``: the sim's zenoh downlink reaches mavutil as two vehicles."""
     import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
-    from swarm.telemetry import TelemetryConfig, run_telemetry
+
+    from swarm.telemetry.bridge import TelemetryConfig, run_telemetry
     from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint
 
     run = "gcs1"
@@ -151,5 +163,5 @@ def test_telemetry_process_forwards_the_zenoh_downlink(tmp_path):
     finally:
         conn.close()
     assert {s for s, _ in got} == {1, 2}
-    assert stats["gcs"]["systems"] == [1, 2] and stats["gcs"]["sent"] >= 4
+    assert stats["gcs"]["systems"] == [1, 2] and stats["gcs"]["sent"] >= 2 and stats["gcs"]["frames"] >= 4
     assert stats["rejects"]["truncated"] >= 1

@@ -10,18 +10,23 @@ import sys
 import time
 
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm import cli  # noqa: E402
 from swarm.keys import Keys  # noqa: E402
 from swarm.launcher import node_commands  # noqa: E402
-from swarm.nodes.testing import (  # noqa: E402
-    BackgroundRun, compare_with_reference, embedded_reference, load_run, pids_alive, small_scenario, wait_for_file,
+from swarm.scenario import small_scenario
+from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint  # noqa: E402
+from swarm.wire.runtime import decode_progress  # noqa: E402
+from tests.swarm.helpers import (
+    BackgroundRun,
+    compare_with_reference,
+    embedded_reference,
+    load_run,
+    pids_alive,
+    wait_for_file,
     wait_for_progress,
 )
-from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint  # noqa: E402
-from swarm.wire import decode_progress  # noqa: E402
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
 

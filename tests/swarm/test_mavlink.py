@@ -9,9 +9,19 @@ from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
 
 from swarm import mavlink as M
-from swarm.mavlink import (ACCEL_TYPE_MASK, COMP_AGENT, COMP_SIM, Heartbeat, MavlinkEncoder, MavlinkParser,
-                           PositionReport, Setpoint, quantize_accel, sysid_of)
-from swarm.wire import RejectCounter
+from swarm.mavlink import (
+    ACCEL_TYPE_MASK,
+    COMP_AGENT,
+    COMP_SIM,
+    Heartbeat,
+    MavlinkEncoder,
+    MavlinkParser,
+    PositionReport,
+    Setpoint,
+    quantize_accel,
+    sysid_of,
+)
+from swarm.wire.rejects import RejectCounter
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -60,11 +70,12 @@ def test_robot_side_round_trip_and_type_mask():
     assert (sp.afx, sp.afy, sp.afz) == (1.5, -2.25, 0.0)
     assert sp.time_boot_ms == 1200 and sp.target_system == 5 and sp.target_component == COMP_SIM
     assert sp.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED
-    assert pm[0].custom_mode == 12 and pm[0].type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+    assert pm[0].custom_mode == 0 and pm[0].type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
 
     parser = MavlinkParser(4, "robot")
     hb, got = parser.parse(payload)
-    assert isinstance(hb, Heartbeat) and hb.tick == 12 and hb.robot == 4 and not hb.signed
+    assert isinstance(hb, Heartbeat) and hb.robot == 4 and hb.component == COMP_AGENT and not hb.signed
+    assert hb.custom_mode == 0 and hb.mav_type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
     assert isinstance(got, Setpoint) and got.tick == 12 and got.accel.tolist() == [1.5, -2.25]
     assert parser.rejects.total == 0 and parser.accepted == 2
 
@@ -84,12 +95,25 @@ def test_sim_side_round_trip():
     assert pm[0].type == mavlink2.MAV_TYPE_GROUND_ROVER
     assert (pm[1].x, pm[1].y, pm[1].vx, pm[1].vy, pm[1].time_boot_ms) == (100.5, 20.25, -1.0, 0.5, 900)
     hb, pos = MavlinkParser(2, "sim").parse(payload)
-    assert hb.tick == 9 and hb.component == COMP_SIM
+    assert hb.component == COMP_SIM and hb.custom_mode == M.SIM_CUSTOM_MODE
     assert isinstance(pos, PositionReport) and pos.pos.tolist() == [100.5, 20.25] and pos.vel.tolist() == [-1.0, 0.5]
     with pytest.raises(ValueError):
         enc.setpoint(1, [0, 0])
     with pytest.raises(ValueError):
         MavlinkEncoder(2, "robot").position(1, [0, 0], [0, 0])
+
+
+def test_heartbeat_mode_is_constant_and_named_auto_by_mavutil():
+    from pymavlink import mavutil
+
+    for side, mode in (("sim", M.SIM_CUSTOM_MODE), ("robot", 0)):
+        enc = MavlinkEncoder(2, side)
+        beats = [m for t in (0, 1, 10, 12345) for m in _pymavlink_decode(enc.heartbeat(t))]
+        assert {(m.custom_mode, m.base_mode) for m in beats} == {(mode, beats[0].base_mode)}
+    sim_beat = _pymavlink_decode(MavlinkEncoder(2, "sim").heartbeat(7))[0]
+    assert mavutil.mode_string_v10(sim_beat) == "AUTO"
+    assert sim_beat.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert MavlinkEncoder(2, "sim").heartbeat() == MavlinkEncoder(2, "sim").heartbeat(99)  # the tick is not sent
 
 
 def test_encoder_rejects_bad_input():

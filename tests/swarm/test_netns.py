@@ -25,14 +25,14 @@ import time
 from pathlib import Path
 
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm import acl  # noqa: E402
 from swarm.keystore import write_keys  # noqa: E402
 from swarm.launcher import NODE_ZENOH_RUNTIME, node_commands  # noqa: E402
-from swarm.nodes.testing import compare_with_reference, embedded_reference, load_run, small_scenario  # noqa: E402
+from swarm.scenario import small_scenario  # noqa: E402
 from swarm.transport import free_tcp_port  # noqa: E402
+from tests.swarm.helpers import compare_with_reference, embedded_reference, load_run  # noqa: E402
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(240)]
 
@@ -172,7 +172,7 @@ def test_agents_in_their_own_network_namespaces(lab, tmp_path, secure):
         own = os.readlink("/proc/self/ns/net")
         for k in range(N_AGENTS):
             p = procs[f"agent-{k}"]
-            assert _wait(lambda: p.poll() is not None or _netns_of(p.pid) not in (None, own), 10), f"agent-{k}"
+            assert _wait(lambda p=p: p.poll() is not None or _netns_of(p.pid) not in (None, own), 10), f"agent-{k}"
             assert _netns_of(p.pid) != own, f"agent-{k} runs in the root namespace"
         try:
             assert procs["sim"].wait(timeout=180) == 0, (out / "logs" / "sim.log").read_text()[-3000:]

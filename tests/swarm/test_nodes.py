@@ -2,23 +2,41 @@
 node messages on the wire, and the nodes' input handling of malformed frames (no processes)."""
 
 import types
+
 import numpy as np
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from agents.team import EmbeddedTeam  # noqa: E402
 from sim.radio import LinkFaults, LinkParams  # noqa: E402
 from swarm.keys import Keys  # noqa: E402
-from swarm.nodes.agent_node import AgentCore, Recorder, _Agent, replay, verify_recording  # noqa: E402
+from swarm.nodes.agent_core import AgentCore  # noqa: E402
+from swarm.nodes.agent_node import _Agent  # noqa: E402
+from swarm.nodes.agent_replay import Recorder, replay, verify_recording  # noqa: E402
 from swarm.nodes.common import NodeOptions  # noqa: E402
-from swarm.nodes.radio_node import RadioCore, _Radio, faults_after, faults_state  # noqa: E402
-from swarm.nodes.sim_node import SimWorld  # noqa: E402
-from swarm.nodes.testing import small_scenario  # noqa: E402
-from swarm.scenario import build_grid, make_codec, make_controller  # noqa: E402
+from swarm.nodes.radio_core import RadioCore, faults_after, faults_state  # noqa: E402
+from swarm.nodes.radio_node import _Radio  # noqa: E402
+from swarm.nodes.sim_world import SimWorld  # noqa: E402
+from swarm.scenario import (  # noqa: E402
+    build_grid,
+    make_codec,
+    make_controller,
+    small_scenario,  # noqa: E402
+)
 from swarm.transport import AliveEvent, Received, TransportSettings  # noqa: E402
-from swarm import wire  # noqa: E402
-from swarm.wire import FaultCommand, WireError  # noqa: E402
+from swarm.wire.control import FaultCommand, RunCommand, encode_control  # noqa: E402
+from swarm.wire.rejects import WireError  # noqa: E402
+from swarm.wire.runtime import (  # noqa: E402
+    Progress,
+    decode_progress,
+    decode_ready,
+    decode_world,
+    encode_progress,
+    encode_ready,
+    encode_world,
+)
+from swarm.wire.sensor import encode_sensor  # noqa: E402
+from swarm.wire.share import decode_share, encode_bundle, encode_share  # noqa: E402
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(60)]
 
@@ -73,9 +91,9 @@ def test_sim_world_stops_a_lost_robot():
 
 
 def _frame_and_bundle(ti, r):
-    sensor = wire.encode_sensor(ti.tick, r, ti.pos[r], ti.vel[r], ti.patches.origin[r], ti.patches.sensed[r],
-                                ti.patches.obstacles[r])
-    return sensor, wire.encode_bundle(r, ti.tick, ti.deliveries[r])
+    sensor = encode_sensor(ti.tick, r, ti.pos[r], ti.vel[r], ti.patches.origin[r], ti.patches.sensed[r],
+                           ti.patches.obstacles[r])
+    return sensor, encode_bundle(r, ti.tick, ti.deliveries[r])
 
 
 def test_agent_core_over_the_wire_is_the_embedded_row_and_replays(embedded, tmp_path):
@@ -89,7 +107,7 @@ def test_agent_core_over_the_wire_is_the_embedded_row_and_replays(embedded, tmp_
             out = core.step(frame, msgs)
             assert np.array_equal(out.accel, a[r]) and not out.nonfinite
             assert np.array_equal(out.sent, a[r].astype(np.float32).astype(np.float64))
-            rec.tick(sensor, [bundle], out, wire.encode_share(out.share))
+            rec.tick(sensor, [bundle], out, encode_share(out.share))
         rec.close()
         for name, value in core.state_dict().items():
             if name != "ids":
@@ -118,13 +136,13 @@ def test_radio_core_delivers_what_the_embedded_radio_delivers(embedded):
             for m in nxt.deliveries[(r + 1) % 3] + nxt.deliveries[(r + 2) % 3]:
                 if m.sender == r:
                     sent[r] = m
-        shares = {r: (wire.encode_share(m), m) for r, m in sent.items()}
+        shares = {r: (encode_share(m), m) for r, m in sent.items()}
         core.schedule(k, inputs[k].pos, shares)
         got = core.deliveries(k + 1)
         for r in range(3):
-            assert [wire.decode_share(b).sender for b in got.get(r, [])] == [m.sender for m in nxt.deliveries[r]]
+            assert [decode_share(b).sender for b in got.get(r, [])] == [m.sender for m in nxt.deliveries[r]]
             for b, m in zip(got.get(r, []), nxt.deliveries[r]):
-                assert b == wire.encode_share(m)  # forwarded untouched
+                assert b == encode_share(m)  # forwarded untouched
     assert core.model.pending() == 0
 
 
@@ -138,10 +156,10 @@ def test_noise_reaches_only_latent_payloads():
     vec = np.linspace(-1, 1, 2048, dtype=np.float32)
     lat = ShareMessage(0, 0, pos[0], np.zeros(2), pos[0], vec, vec * 2, "latent")
     lossless = ShareMessage(1, 0, pos[1], np.zeros(2), pos[1], b"\x01\x02", b"\x03", "lossless")
-    shares = {0: (wire.encode_share(lat), lat), 1: (wire.encode_share(lossless), lossless)}
+    shares = {0: (encode_share(lat), lat), 1: (encode_share(lossless), lossless)}
     core.schedule(0, pos, shares)
     got = core.deliveries(1)
-    to1 = wire.decode_share(got[1][0])
+    to1 = decode_share(got[1][0])
     assert not np.array_equal(to1.obstacles, vec) and to1.obstacles.dtype == np.float32
     assert np.array_equal(to1.position, lat.position) and to1.tick == 0  # the header is not noised
     assert got[0][0] == shares[1][0]  # lossless bytes: untouched, the very bytes sent
@@ -166,22 +184,22 @@ def test_fault_commands_compose():
 
 
 def test_node_messages_round_trip_and_reject():
-    data = wire.encode_world(4, np.arange(6.0).reshape(3, 2), [True, False, True])
-    w = wire.decode_world(data, n=3)
+    data = encode_world(4, np.arange(6.0).reshape(3, 2), [True, False, True])
+    w = decode_world(data, n=3)
     assert w.tick == 4 and w.live.tolist() == [True, False, True] and w.pos[2, 1] == 5.0
     with pytest.raises(WireError) as e:
-        wire.decode_world(data, n=4)
+        decode_world(data, n=4)
     assert e.value.kind == "bad_shape"
     with pytest.raises(WireError) as e:
-        wire.decode_world(wire.encode_world(0, np.array([[np.nan, 0.0]]), [True]))
+        decode_world(encode_world(0, np.array([[np.nan, 0.0]]), [True]))
     assert e.value.kind == "not_finite"
     with pytest.raises(WireError):
-        wire.decode_world(data[:-3])
-    assert wire.decode_ready(wire.encode_ready("radio", [0, 2])).robots == (0, 2)
-    p = wire.Progress(7, 0.25, (0, 1), (2,), 3, True)
-    assert wire.decode_progress(wire.encode_progress(p)) == p
+        decode_world(data[:-3])
+    assert decode_ready(encode_ready("radio", [0, 2])).robots == (0, 2)
+    p = Progress(7, 0.25, (0, 1), (2,), 3, True)
+    assert decode_progress(encode_progress(p)) == p
     with pytest.raises(WireError):
-        wire.decode_progress(wire.encode_world(0, np.zeros((1, 2)), [True]))
+        decode_progress(encode_world(0, np.zeros((1, 2)), [True]))
     k = Keys("r1")
     assert (k.world, k.faults, k.faults_state, k.progress, k.ready, k.run) == (
         "swarm/r1/ctl/world", "swarm/r1/ctl/faults", "swarm/r1/ctl/faults/state", "swarm/r1/ctl/progress",
@@ -208,8 +226,8 @@ def test_agent_and_radio_input_handling_drops_and_counts_malformed_frames(tmp_pa
     for key in (k.sensor(1), k.radio_rx(1), k.mavlink_down(1), k.run):
         for g in GARBAGE:
             agent.handle(Received(key, g))
-    agent.handle(Received(k.sensor(1), wire.encode_sensor(0, 2, (1, 1), (0, 0), (0, 0), np.zeros((61, 61), bool),
-                                                          np.zeros((61, 61), bool))))  # robot 2's frame on 1's key
+    agent.handle(Received(k.sensor(1), encode_sensor(0, 2, (1, 1), (0, 0), (0, 0), np.zeros((61, 61), bool),
+                                                     np.zeros((61, 61), bool))))  # robot 2's frame on 1's key
     agent.handle(AliveEvent(k.alive_service("radio"), True))
     assert agent.rejects["id_mismatch"] == 1 and agent.rejects.total >= 3 * len(GARBAGE)
     assert not agent.sensors and not agent.bundles and agent.stop is None
@@ -217,6 +235,6 @@ def test_agent_and_radio_input_handling_drops_and_counts_malformed_frames(tmp_pa
     for key in (k.radio_tx(0), k.world, k.faults, k.run):
         for g in GARBAGE:
             radio.handle(Received(key, g))
-    radio.handle(Received(k.faults, wire.encode_control(wire.RunCommand(op="stop"))))
+    radio.handle(Received(k.faults, encode_control(RunCommand(op="stop"))))
     assert radio.rejects.total == 4 * len(GARBAGE) + 1 and not radio.shares and not radio.worlds
     assert radio.stop_tick is None and not radio.pending

@@ -26,14 +26,12 @@ import time
 from pathlib import Path
 
 import pytest
-
 import zenoh
 
 from swarm import acl, cli  # noqa: E402
 from swarm.launcher import node_commands  # noqa: E402
-from swarm.nodes.testing import (  # noqa: E402
-    BackgroundRun, compare_with_reference, embedded_reference, load_run, small_scenario, wait_for_file,
-)
+from swarm.scenario import small_scenario
+from tests.swarm.helpers import BackgroundRun, compare_with_reference, embedded_reference, load_run, wait_for_file
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(240)]
 
@@ -45,7 +43,7 @@ ROGUE = textwrap.dedent("""
     sys.path.insert(0, {root!r})
     from swarm import acl
     from swarm.keys import Keys
-    from swarm.wire import FaultCommand, RunCommand, encode_control
+    from swarm.wire.control import FaultCommand, RunCommand, encode_control
     spec = json.loads(sys.argv[1])
     k = Keys(spec["run_id"])
     cfg = zenoh.Config()

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import zenoh
 
 from swarm import cli  # noqa: E402
@@ -26,7 +25,7 @@ from swarm.keys import Keys  # noqa: E402
 from swarm.keystore import KeyStore  # noqa: E402
 from swarm.mavlink import Heartbeat, MavlinkEncoder, MavlinkParser, Setpoint  # noqa: E402
 from swarm.transport import free_tcp_port, tcp_endpoint  # noqa: E402
-from swarm.wire import RejectCounter  # noqa: E402
+from swarm.wire.rejects import RejectCounter  # noqa: E402
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(120)]
 

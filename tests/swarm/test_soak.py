@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -11,17 +11,20 @@ import sys
 import time
 from pathlib import Path
 
+import aiomqtt
 import msgpack
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
-import aiomqtt
 
 from swarm.keys import Keys  # noqa: E402
 from swarm.mavlink import MavlinkEncoder  # noqa: E402
-from swarm.telemetry import TelemetryConfig, TelemetryState, Topics, run_telemetry, telemetry_argv  # noqa: E402
+from swarm.telemetry.bridge import TelemetryConfig, run_telemetry  # noqa: E402
+from swarm.telemetry.launch import telemetry_argv  # noqa: E402
+from swarm.telemetry.state import TelemetryState  # noqa: E402
+from swarm.telemetry.topics import Topics  # noqa: E402
 from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint  # noqa: E402
-from swarm.wire import FaultCommand, Progress, encode_control, encode_progress  # noqa: E402
+from swarm.wire.control import FaultCommand, encode_control  # noqa: E402
+from swarm.wire.runtime import Progress, encode_progress  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(60)
@@ -279,7 +282,7 @@ def test_cli_process_and_sigterm(broker, tmp_path):
 
 
 def test_telemetry_command_like_the_launchers_nodes():
-    from swarm.telemetry import telemetry_command
+    from swarm.telemetry.launch import telemetry_command
 
     assert telemetry_command("r1") is None  # neither --mqtt nor --mavlink-udp: no process
     cmd = telemetry_command("r1", mqtt="127.0.0.1:1883", hub="tcp/127.0.0.1:7000", connect=["tcp/127.0.0.1:7447"],
@@ -297,7 +300,7 @@ def test_telemetry_command_like_the_launchers_nodes():
 def test_exit_on_run_stop(broker):
     """With exit_on_stop (what the launcher asks for) the bridge ends by itself when the sim
     announces the end of the run, after a final summary."""
-    from swarm.wire import RunCommand
+    from swarm.wire.control import RunCommand
 
     host, port = broker
     run = "telStop"

@@ -4,12 +4,19 @@ import json
 
 import pytest
 
-import zenoh
-
 from swarm.keys import Keys  # noqa: E402
 from swarm.transport import (  # noqa: E402
-    AliveEvent, Bridge, Received, TransportError, TransportSettings, add_transport_args, build_config,
-    free_tcp_port, open_session, settings_from, tcp_endpoint,
+    AliveEvent,
+    Bridge,
+    Received,
+    TransportError,
+    TransportSettings,
+    add_transport_args,
+    build_config,
+    free_tcp_port,
+    open_session,
+    settings_from,
+    tcp_endpoint,
 )
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(60)]

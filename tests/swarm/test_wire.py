@@ -8,9 +8,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agents.types import ShareMessage
-from swarm import wire
 from swarm.keys import KeyExprError, Keys
-from swarm.wire import FaultCommand, RejectCounter, RunCommand, WireError
+from swarm.wire.control import FaultCommand, RunCommand, decode_control, encode_control
+from swarm.wire.fields import Limits
+from swarm.wire.rejects import REJECT_KINDS, RejectCounter, WireError
+from swarm.wire.sensor import decode_sensor, encode_sensor
+from swarm.wire.share import decode_bundle, decode_share, encode_bundle, encode_share
 
 
 def _share(sender=3, tick=10, obst=None, expl=None, codec="latent"):
@@ -51,7 +54,7 @@ def _kind(fn, *args, **kw):
 @pytest.mark.parametrize("p", [1, 7, 61, 63])
 def test_sensor_round_trip(p):
     a = _sensor_args(p)
-    f = wire.decode_sensor(wire.encode_sensor(**a), expect_id=3, window=p)
+    f = decode_sensor(encode_sensor(**a), expect_id=3, window=p)
     assert (f.tick, f.robot) == (5, 3)
     assert f.pos.dtype == np.float64 and f.pos.tolist() == [100.125, 50.5] and f.vel.tolist() == [1.0, -2.0]
     assert f.patch.origin.tolist() == [[-10, 70]] and f.patch.origin.dtype == np.int64
@@ -62,7 +65,7 @@ def test_sensor_round_trip(p):
 def test_sensor_float64_state_is_exact():
     a = _sensor_args()
     a["pos"] = [np.nextafter(1 / 3, 1), np.pi]
-    f = wire.decode_sensor(wire.encode_sensor(**a))
+    f = decode_sensor(encode_sensor(**a))
     assert f.pos.tobytes() == np.array(a["pos"], dtype=np.float64).tobytes()
 
 
@@ -71,7 +74,7 @@ def test_share_round_trip_arrays(dtype):
     rng = np.random.default_rng(1)
     obst = (rng.standard_normal((2, 1024)) * 10).astype(dtype)
     m = _share(obst=obst, expl=obst[::-1].copy())
-    d = wire.decode_share(wire.encode_share(m), expect_id=3)
+    d = decode_share(encode_share(m), expect_id=3)
     assert d.sender == 3 and d.tick == 10 and d.codec == "latent"
     assert d.obstacles.dtype == np.dtype(dtype) and d.obstacles.shape == (2, 1024)
     assert d.obstacles.tobytes() == obst.tobytes() and d.explored.tobytes() == obst[::-1].tobytes()
@@ -81,32 +84,32 @@ def test_share_round_trip_arrays(dtype):
 
 def test_share_round_trip_lossless_bytes():
     m = _share(obst=b"\x00\x01" * 100, expl=bytes(range(256)), codec="bits")
-    d = wire.decode_share(wire.encode_share(m))
+    d = decode_share(encode_share(m))
     assert d.obstacles == m.obstacles and d.explored == m.explored and d.codec == "bits"
 
 
 def test_share_big_endian_input_is_sent_little_endian():
     m = _share(obst=np.arange(4, dtype=">f4"), expl=b"")
-    d = wire.decode_share(wire.encode_share(m))
+    d = decode_share(encode_share(m))
     assert d.obstacles.tolist() == [0.0, 1.0, 2.0, 3.0]
 
 
 def test_arrays_travel_as_raw_bytes_not_lists():
-    raw = _raw(wire.encode_share(_share()))
+    raw = _raw(encode_share(_share()))
     assert isinstance(raw["obst"]["data"], bytes) and len(raw["obst"]["data"]) == 2048 * 4
     assert isinstance(raw["pos"], bytes) and len(raw["pos"]) == 16
-    raw = _raw(wire.encode_sensor(**_sensor_args()))
+    raw = _raw(encode_sensor(**_sensor_args()))
     assert isinstance(raw["sensed"], bytes) and len(raw["sensed"]) == (61 * 61 + 7) // 8
 
 
 def test_bundle_round_trip_and_forwarding_bytes():
     a, b = _share(sender=1), _share(sender=2, obst=b"x", expl=b"y", codec="bits")
-    data = wire.encode_bundle(4, 11, [wire.encode_share(a), b])
-    bundle = wire.decode_bundle(data, expect_id=4)
+    data = encode_bundle(4, 11, [encode_share(a), b])
+    bundle = decode_bundle(data, expect_id=4)
     assert bundle.receiver == 4 and bundle.tick == 11
     assert [m.sender for m in bundle.messages] == [1, 2]
     assert bundle.messages[0].obstacles.tobytes() == a.obstacles.tobytes()
-    assert wire.decode_bundle(wire.encode_bundle(0, 0, [])).messages == []
+    assert decode_bundle(encode_bundle(0, 0, [])).messages == []
 
 
 @pytest.mark.parametrize("cmd", [
@@ -120,7 +123,7 @@ def test_bundle_round_trip_and_forwarding_bytes():
     RunCommand("stop", reason="done", tick=900, seq=2),
 ])
 def test_control_round_trip(cmd):
-    assert wire.decode_control(wire.encode_control(cmd)) == cmd
+    assert decode_control(encode_control(cmd)) == cmd
 
 
 # ---- malformed variants --------------------------------------------------------------------------
@@ -128,10 +131,10 @@ def test_control_round_trip(cmd):
 
 def test_truncated():
     cases = [
-        (wire.decode_share, wire.encode_share(_share())),
-        (wire.decode_sensor, wire.encode_sensor(**_sensor_args())),
-        (wire.decode_bundle, wire.encode_bundle(4, 1, [_share(sender=1)])),
-        (wire.decode_control, wire.encode_control(RunCommand("stop"))),
+        (decode_share, encode_share(_share())),
+        (decode_sensor, encode_sensor(**_sensor_args())),
+        (decode_bundle, encode_bundle(4, 1, [_share(sender=1)])),
+        (decode_control, encode_control(RunCommand("stop"))),
     ]
     for decode, data in cases:
         for cut in (0, 1, 2, len(data) // 2, len(data) - 1):
@@ -139,121 +142,121 @@ def test_truncated():
 
 
 def test_extra_bytes_and_not_msgpack():
-    assert _kind(wire.decode_share, wire.encode_share(_share()) + b"\x00") == "extra_data"
-    assert _kind(wire.decode_share, b"\xc1") == "not_msgpack"
-    assert _kind(wire.decode_share, b"\x91" * 100_000) == "not_msgpack"  # nesting too deep
-    assert _kind(wire.decode_share, "a string") == "bad_type"
-    assert _kind(wire.decode_share, _repack([1, 2, 3])) == "bad_type"
+    assert _kind(decode_share, encode_share(_share()) + b"\x00") == "extra_data"
+    assert _kind(decode_share, b"\xc1") == "not_msgpack"
+    assert _kind(decode_share, b"\x91" * 100_000) == "not_msgpack"  # nesting too deep
+    assert _kind(decode_share, "a string") == "bad_type"
+    assert _kind(decode_share, _repack([1, 2, 3])) == "bad_type"
 
 
 def test_wrong_version_and_type():
-    raw = _raw(wire.encode_share(_share()))
+    raw = _raw(encode_share(_share()))
     for v in (0, 2, "1", None, 1.0, True):
-        assert _kind(wire.decode_share, _repack({**raw, "v": v})) == "bad_version"
+        assert _kind(decode_share, _repack({**raw, "v": v})) == "bad_version"
     no_v = dict(raw)
     del no_v["v"]
-    assert _kind(wire.decode_share, _repack(no_v)) == "bad_version"
-    assert _kind(wire.decode_share, _repack({**raw, "t": "sensor"})) == "bad_type"
-    assert _kind(wire.decode_sensor, wire.encode_share(_share())) == "bad_type"
-    assert _kind(wire.decode_control, wire.encode_share(_share())) == "bad_type"
+    assert _kind(decode_share, _repack(no_v)) == "bad_version"
+    assert _kind(decode_share, _repack({**raw, "t": "sensor"})) == "bad_type"
+    assert _kind(decode_sensor, encode_share(_share())) == "bad_type"
+    assert _kind(decode_control, encode_share(_share())) == "bad_type"
 
 
 def test_missing_and_unknown_fields():
-    raw = _raw(wire.encode_share(_share()))
+    raw = _raw(encode_share(_share()))
     for name in ("id", "tick", "pos", "codec", "obst", "expl"):
         broken = dict(raw)
         del broken[name]
-        assert _kind(wire.decode_share, _repack(broken)) == "missing_field"
-    assert _kind(wire.decode_share, _repack({**raw, "evil": 1})) == "bad_field"
+        assert _kind(decode_share, _repack(broken)) == "missing_field"
+    assert _kind(decode_share, _repack({**raw, "evil": 1})) == "bad_field"
 
 
 def test_wrong_field_types():
-    raw = _raw(wire.encode_share(_share()))
-    assert _kind(wire.decode_share, _repack({**raw, "id": "3"})) == "bad_field"
-    assert _kind(wire.decode_share, _repack({**raw, "id": True})) == "bad_field"
-    assert _kind(wire.decode_share, _repack({**raw, "tick": 1.5})) == "bad_field"
-    assert _kind(wire.decode_share, _repack({**raw, "pos": [1.0, 2.0]})) == "bad_field"  # list of floats
-    assert _kind(wire.decode_share, _repack({**raw, "obst": [1.0, 2.0]})) == "bad_field"
-    assert _kind(wire.decode_share, _repack({**raw, "codec": b"latent"})) == "bad_field"
-    assert _kind(wire.decode_share, _repack({**raw, "codec": "no spaces"})) == "bad_value"
-    assert _kind(wire.decode_share, _repack({**raw, "pos": b"\x00" * 8})) == "bad_shape"
+    raw = _raw(encode_share(_share()))
+    assert _kind(decode_share, _repack({**raw, "id": "3"})) == "bad_field"
+    assert _kind(decode_share, _repack({**raw, "id": True})) == "bad_field"
+    assert _kind(decode_share, _repack({**raw, "tick": 1.5})) == "bad_field"
+    assert _kind(decode_share, _repack({**raw, "pos": [1.0, 2.0]})) == "bad_field"  # list of floats
+    assert _kind(decode_share, _repack({**raw, "obst": [1.0, 2.0]})) == "bad_field"
+    assert _kind(decode_share, _repack({**raw, "codec": b"latent"})) == "bad_field"
+    assert _kind(decode_share, _repack({**raw, "codec": "no spaces"})) == "bad_value"
+    assert _kind(decode_share, _repack({**raw, "pos": b"\x00" * 8})) == "bad_shape"
 
 
 def test_wrong_dtype_and_shape():
-    raw = _raw(wire.encode_share(_share()))
+    raw = _raw(encode_share(_share()))
     arr = raw["obst"]
     for dt in ("float64", "<f4", "object", 5, None):
-        assert _kind(wire.decode_share, _repack({**raw, "obst": {**arr, "dtype": dt}})) == "bad_dtype"
+        assert _kind(decode_share, _repack({**raw, "obst": {**arr, "dtype": dt}})) == "bad_dtype"
     for shape in ([2047], [2, 1023], [4096], [], [0], [-2048], [2048.0], "2048", [1] * 5):
-        assert _kind(wire.decode_share, _repack({**raw, "obst": {**arr, "shape": shape}})) == "bad_shape"
-    assert _kind(wire.decode_share, _repack({**raw, "obst": {**arr, "data": arr["data"][:-1]}})) == "bad_shape"
-    assert _kind(wire.decode_share, _repack({**raw, "obst": {"dtype": "float32", "shape": [1]}})) == "missing_field"
-    assert _kind(wire.decode_sensor, wire.encode_sensor(**_sensor_args(61)), window=31) == "bad_shape"
-    sraw = _raw(wire.encode_sensor(**_sensor_args(61)))
-    assert _kind(wire.decode_sensor, _repack({**sraw, "p": 60})) == "bad_shape"
-    assert _kind(wire.decode_sensor, _repack({**sraw, "sensed": sraw["sensed"][:-1]})) == "bad_shape"
+        assert _kind(decode_share, _repack({**raw, "obst": {**arr, "shape": shape}})) == "bad_shape"
+    assert _kind(decode_share, _repack({**raw, "obst": {**arr, "data": arr["data"][:-1]}})) == "bad_shape"
+    assert _kind(decode_share, _repack({**raw, "obst": {"dtype": "float32", "shape": [1]}})) == "missing_field"
+    assert _kind(decode_sensor, encode_sensor(**_sensor_args(61)), window=31) == "bad_shape"
+    sraw = _raw(encode_sensor(**_sensor_args(61)))
+    assert _kind(decode_sensor, _repack({**sraw, "p": 60})) == "bad_shape"
+    assert _kind(decode_sensor, _repack({**sraw, "sensed": sraw["sensed"][:-1]})) == "bad_shape"
 
 
 def test_not_finite():
     for bad in (np.nan, np.inf, -np.inf):
         obst = np.zeros(2048, np.float32)
         obst[17] = bad
-        data = wire.encode_share(_share(obst=obst))
-        assert _kind(wire.decode_share, data) == "not_finite"
+        data = encode_share(_share(obst=obst))
+        assert _kind(decode_share, data) == "not_finite"
         f16 = np.zeros(8, np.float16)
         f16[0] = bad
-        assert _kind(wire.decode_share, wire.encode_share(_share(expl=f16))) == "not_finite"
-        raw = _raw(wire.encode_share(_share()))
-        assert _kind(wire.decode_share, _repack({**raw, "vel": struct.pack("<2d", 0.0, bad)})) == "not_finite"
+        assert _kind(decode_share, encode_share(_share(expl=f16))) == "not_finite"
+        raw = _raw(encode_share(_share()))
+        assert _kind(decode_share, _repack({**raw, "vel": struct.pack("<2d", 0.0, bad)})) == "not_finite"
         a = _sensor_args()
         a["pos"] = [bad, 1.0]
-        assert _kind(wire.decode_sensor, wire.encode_sensor(**a)) == "not_finite"
+        assert _kind(decode_sensor, encode_sensor(**a)) == "not_finite"
     # large finite float32 values are fine (the float64 sum cannot overflow)
     big = np.full(2048, np.finfo(np.float32).max, np.float32)
-    assert wire.decode_share(wire.encode_share(_share(obst=big))).obstacles.max() == big.max()
-    assert _kind(wire.decode_control, _repack({"v": 1, "t": "faults", "op": "set", "noise": float("nan")})) == "not_finite"
+    assert decode_share(encode_share(_share(obst=big))).obstacles.max() == big.max()
+    assert _kind(decode_control, _repack({"v": 1, "t": "faults", "op": "set", "noise": float("nan")})) == "not_finite"
 
 
 def test_huge_lengths_rejected_before_allocating():
-    raw = _raw(wire.encode_share(_share()))
+    raw = _raw(encode_share(_share()))
     arr = raw["obst"]
     huge = {**arr, "shape": [1 << 30, 1 << 30]}
-    assert _kind(wire.decode_share, _repack({**raw, "obst": huge})) == "too_large"
+    assert _kind(decode_share, _repack({**raw, "obst": huge})) == "too_large"
     # a msgpack bin / array header that claims 2 GiB with a few bytes behind it
-    assert _kind(wire.decode_share, b"\x81\xa1v\xc6" + struct.pack(">I", 2**31) + b"abc") == "truncated"
-    assert _kind(wire.decode_share, b"\xdd" + struct.pack(">I", 2**31) + b"abc") == "too_large"
-    assert _kind(wire.decode_share, b"\xdf" + struct.pack(">I", 2**31) + b"abc") == "too_large"
-    sraw = _raw(wire.encode_sensor(**_sensor_args()))
-    assert _kind(wire.decode_sensor, _repack({**sraw, "p": 10**9})) == "too_large"
-    small = wire.Limits(max_message_bytes=1000)
-    assert _kind(wire.decode_share, wire.encode_share(_share()), limits=small) == "too_large"
-    lim = wire.Limits(max_payload_bytes=100)
-    assert _kind(wire.decode_share, wire.encode_share(_share(obst=b"x" * 101, expl=b"")), limits=lim) == "too_large"
-    bundle = wire.encode_bundle(0, 0, [wire.encode_share(_share(sender=1))] * 3)
-    assert _kind(wire.decode_bundle, bundle, limits=wire.Limits(max_bundle=2)) == "too_large"
+    assert _kind(decode_share, b"\x81\xa1v\xc6" + struct.pack(">I", 2**31) + b"abc") == "truncated"
+    assert _kind(decode_share, b"\xdd" + struct.pack(">I", 2**31) + b"abc") == "too_large"
+    assert _kind(decode_share, b"\xdf" + struct.pack(">I", 2**31) + b"abc") == "too_large"
+    sraw = _raw(encode_sensor(**_sensor_args()))
+    assert _kind(decode_sensor, _repack({**sraw, "p": 10**9})) == "too_large"
+    small = Limits(max_message_bytes=1000)
+    assert _kind(decode_share, encode_share(_share()), limits=small) == "too_large"
+    lim = Limits(max_payload_bytes=100)
+    assert _kind(decode_share, encode_share(_share(obst=b"x" * 101, expl=b"")), limits=lim) == "too_large"
+    bundle = encode_bundle(0, 0, [encode_share(_share(sender=1))] * 3)
+    assert _kind(decode_bundle, bundle, limits=Limits(max_bundle=2)) == "too_large"
 
 
 def test_id_mismatch():
-    assert _kind(wire.decode_share, wire.encode_share(_share(sender=3)), expect_id=4) == "id_mismatch"
-    assert _kind(wire.decode_sensor, wire.encode_sensor(**_sensor_args(robot=2)), expect_id=1) == "id_mismatch"
-    assert _kind(wire.decode_bundle, wire.encode_bundle(4, 1, []), expect_id=5) == "id_mismatch"
+    assert _kind(decode_share, encode_share(_share(sender=3)), expect_id=4) == "id_mismatch"
+    assert _kind(decode_sensor, encode_sensor(**_sensor_args(robot=2)), expect_id=1) == "id_mismatch"
+    assert _kind(decode_bundle, encode_bundle(4, 1, []), expect_id=5) == "id_mismatch"
     # a robot never gets its own message back
-    assert _kind(wire.decode_bundle, wire.encode_bundle(4, 1, [_share(sender=4)])) == "bad_value"
+    assert _kind(decode_bundle, encode_bundle(4, 1, [_share(sender=4)])) == "bad_value"
 
 
 def test_bad_values():
-    raw = _raw(wire.encode_share(_share()))
-    assert _kind(wire.decode_share, _repack({**raw, "id": 255})) == "bad_value"
-    assert _kind(wire.decode_share, _repack({**raw, "id": -1})) == "bad_value"
-    assert _kind(wire.decode_share, _repack({**raw, "tick": -1})) == "bad_value"
-    assert _kind(wire.decode_share, _repack({**raw, "pos": struct.pack("<2d", 1e300, 0)})) == "bad_value"
+    raw = _raw(encode_share(_share()))
+    assert _kind(decode_share, _repack({**raw, "id": 255})) == "bad_value"
+    assert _kind(decode_share, _repack({**raw, "id": -1})) == "bad_value"
+    assert _kind(decode_share, _repack({**raw, "tick": -1})) == "bad_value"
+    assert _kind(decode_share, _repack({**raw, "pos": struct.pack("<2d", 1e300, 0)})) == "bad_value"
     a = _sensor_args(5)
     a["obstacles"] = a["obstacles"].copy()
     a["obstacles"][~a["sensed"]] = True  # obstacles outside the sensed cells
-    assert _kind(wire.decode_sensor, wire.encode_sensor(**a)) == "bad_value"
-    sraw = _raw(wire.encode_sensor(**_sensor_args(5)))
+    assert _kind(decode_sensor, encode_sensor(**a)) == "bad_value"
+    sraw = _raw(encode_sensor(**_sensor_args(5)))
     padded = sraw["sensed"][:-1] + bytes([sraw["sensed"][-1] | 0x80])  # 25 cells: bit 31 is padding
-    assert _kind(wire.decode_sensor, _repack({**sraw, "sensed": padded})) == "bad_value"
+    assert _kind(decode_sensor, _repack({**sraw, "sensed": padded})) == "bad_value"
 
 
 @pytest.mark.parametrize("obj,kind", [
@@ -276,27 +279,27 @@ def test_bad_values():
     ({"op": "clear", "loss": 0.1}, "bad_field"),
 ])
 def test_bad_fault_commands(obj, kind):
-    assert _kind(wire.decode_control, _repack({"v": 1, "t": "faults", **obj})) == kind
+    assert _kind(decode_control, _repack({"v": 1, "t": "faults", **obj})) == kind
 
 
 def test_bad_run_commands():
-    assert _kind(wire.decode_control, _repack({"v": 1, "t": "run", "op": "pause"})) == "bad_value"
-    assert _kind(wire.decode_control, _repack({"v": 1, "t": "run", "op": "stop", "reason": 3})) == "bad_field"
-    assert _kind(wire.decode_control, _repack({"v": 1, "t": "run", "op": "stop", "reason": "x" * 1000})) == "too_large"
+    assert _kind(decode_control, _repack({"v": 1, "t": "run", "op": "pause"})) == "bad_value"
+    assert _kind(decode_control, _repack({"v": 1, "t": "run", "op": "stop", "reason": 3})) == "bad_field"
+    assert _kind(decode_control, _repack({"v": 1, "t": "run", "op": "stop", "reason": "x" * 1000})) == "too_large"
     with pytest.raises(WireError):  # the encoder validates what it sends
-        wire.encode_control(FaultCommand("set", loss=2.0))
+        encode_control(FaultCommand("set", loss=2.0))
 
 
 def test_decoders_accept_bytes_like_payloads():
-    data = wire.encode_share(_share())
-    assert wire.decode_share(bytearray(data)).sender == 3
-    assert wire.decode_share(memoryview(data)).sender == 3
+    data = encode_share(_share())
+    assert decode_share(bytearray(data)).sender == 3
+    assert decode_share(memoryview(data)).sender == 3
 
     class ZBytesLike:
         def to_bytes(self):
             return data
 
-    assert wire.decode_share(ZBytesLike()).sender == 3
+    assert decode_share(ZBytesLike()).sender == 3
 
 
 # ---- reject counter -----------------------------------------------------------------------------
@@ -307,10 +310,10 @@ def test_reject_counter_counts_and_logs_once(caplog):
     with caplog.at_level(logging.WARNING, logger="swarm.rejects.sim"):
         for _ in range(5):
             with rc.guard():
-                wire.decode_share(b"\xc1")
+                decode_share(b"\xc1")
                 raise AssertionError("not reached")
         with rc.guard():
-            wire.decode_share(wire.encode_share(_share(sender=1)), expect_id=2)
+            decode_share(encode_share(_share(sender=1)), expect_id=2)
         with rc.guard():
             Keys("r").robot_of("swarm/r/robot/x/sensor", "sensor")
         rc.count("bad_crc", "from the MAVLink parser")
@@ -323,9 +326,8 @@ def test_reject_counter_counts_and_logs_once(caplog):
 
 def test_guard_lets_other_errors_through():
     rc = RejectCounter("x")
-    with pytest.raises(ZeroDivisionError):
-        with rc.guard():
-            1 / 0
+    with pytest.raises(ZeroDivisionError), rc.guard():
+        raise ZeroDivisionError("not a wire error")
     assert rc.total == 0
     assert issubclass(WireError, ValueError) and issubclass(KeyExprError, ValueError)
 
@@ -333,17 +335,17 @@ def test_guard_lets_other_errors_through():
 # ---- property-based: random and mutated bytes never raise anything but WireError -----------------
 
 _DECODERS = [
-    lambda b: wire.decode_sensor(b, expect_id=3),
-    lambda b: wire.decode_share(b, expect_id=3),
-    lambda b: wire.decode_bundle(b, expect_id=4),
-    wire.decode_control,
+    lambda b: decode_sensor(b, expect_id=3),
+    lambda b: decode_share(b, expect_id=3),
+    lambda b: decode_bundle(b, expect_id=4),
+    decode_control,
 ]
 _SEEDS = [
-    wire.encode_sensor(**_sensor_args(9)),
-    wire.encode_share(_share(obst=np.arange(16, dtype=np.float16), expl=b"abc")),
-    wire.encode_bundle(4, 2, [_share(sender=1, obst=np.arange(8, dtype=np.int8), expl=b"")]),
-    wire.encode_control(FaultCommand("set", loss=0.2, partition=((0, 1), (2,)))),
-    wire.encode_control(RunCommand("stop", reason="r")),
+    encode_sensor(**_sensor_args(9)),
+    encode_share(_share(obst=np.arange(16, dtype=np.float16), expl=b"abc")),
+    encode_bundle(4, 2, [_share(sender=1, obst=np.arange(8, dtype=np.int8), expl=b"")]),
+    encode_control(FaultCommand("set", loss=0.2, partition=((0, 1), (2,)))),
+    encode_control(RunCommand("stop", reason="r")),
 ]
 
 
@@ -352,7 +354,7 @@ def _decode_all(data):
         try:
             decode(data)
         except WireError as exc:
-            assert exc.kind in wire.REJECT_KINDS
+            assert exc.kind in REJECT_KINDS
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

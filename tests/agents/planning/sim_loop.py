@@ -190,5 +190,6 @@ def row_view(view: MindView, i: int) -> MindView:
         fused_obs=view.fused_obs[i : i + 1], fused_exp=view.fused_exp[i : i + 1],
         self_obs=view.self_obs[i : i + 1], self_exp=view.self_exp[i : i + 1],
         neighbours=NeighbourSet(nb.ids[i : i + 1], nb.position[i : i + 1], nb.velocity[i : i + 1], nb.target[i : i + 1]),
-        peers=PeerMemory(view.peers.last_tick[i : i + 1], view.peers.position[i : i + 1], view.peers.velocity[i : i + 1], view.peers.target[i : i + 1]),
+        peers=PeerMemory(view.peers.last_tick[i : i + 1], view.peers.position[i : i + 1], view.peers.velocity[i : i + 1],
+            view.peers.target[i : i + 1]),
     )

@@ -7,7 +7,6 @@ import numpy as np
 from agents.planning.avoidance import held_positions
 from agents.planning.local import braking_positions
 from agents.planning.navigation import NavParams, PathNavigator
-
 from sim import kinematics
 from sim.config import WorldConfig
 
@@ -183,7 +182,7 @@ def test_paper_rule_keeps_the_predicted_position_clear_too() -> None:
     assert np.all(np.hypot(*(strict.positions[-1] - goals).T) <= 2.0)
 
 
-def _still_view(grid: np.ndarray, pos) -> "object":
+def _still_view(grid: np.ndarray, pos) -> object:
     from agents.types import PeerMemory
 
     obs = grid[None].copy()

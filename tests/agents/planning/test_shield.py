@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from agents.planning.shield import SafetyShield, ShieldParams
 from agents.types import PeerMemory
 from sim.config import WorldConfig

@@ -15,15 +15,15 @@ import os
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator, Optional
 
 import pytest
-
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from swarm import cli  # noqa: E402
-from swarm.nodes.testing import BackgroundRun, load_run, pids_alive, small_scenario, wait_for_progress  # noqa: E402
+from swarm.scenario import small_scenario  # noqa: E402
+from tests.swarm.helpers import BackgroundRun, load_run, pids_alive, wait_for_progress  # noqa: E402
 
 REPORT = Path(os.environ.get("SWARM_FAULTS_REPORT", "runs/faults-report.jsonl"))
 
@@ -73,7 +73,7 @@ class FaultRun:
         self.extra: list[subprocess.Popen] = []
         self.result = None
 
-    def start(self) -> "FaultRun":
+    def start(self) -> FaultRun:
         self.bg.start()
         return self
 
@@ -152,9 +152,9 @@ def fault_run(tmp_path, request) -> Iterator:
 def held_run(fault_run):
     """Factory: a run with robot ``hold`` held; ``faults`` are set before tick 0 (deterministic),
     then the held robot starts with the printed command."""
-    from swarm.nodes.testing import wait_for_file
+    from tests.swarm.helpers import wait_for_file
 
-    def make(fault_argv: Optional[list] = None, n: int = 3, steps: int = 150, hold: int = 0, **options) -> FaultRun:
+    def make(fault_argv: list | None = None, n: int = 3, steps: int = 150, hold: int = 0, **options) -> FaultRun:
         run = fault_run(n=n, steps=steps, hold=hold, **options).start()
         held = json.loads(wait_for_file(run.out / "hold.json", 90).read_text())
         if fault_argv:

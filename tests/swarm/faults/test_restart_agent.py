@@ -24,11 +24,21 @@ import pytest
 
 from agents import bitmaps
 from swarm.launcher import AgentRestarter
-from swarm.nodes.agent_node import (
-    CHECKPOINT_FORMAT, AgentCore, Checkpoint, CheckpointError, checkpoint_path, decode_checkpoint, read_checkpoint,
-    restart_seed, resume_core, run_agent, verify_recording, write_checkpoint,
+from swarm.nodes.agent_checkpoint import (
+    CHECKPOINT_FORMAT,
+    Checkpoint,
+    CheckpointError,
+    checkpoint_path,
+    decode_checkpoint,
+    read_checkpoint,
+    restart_seed,
+    write_checkpoint,
 )
-from swarm.nodes.testing import MAP_FIELDS, small_scenario, stop_run
+from swarm.nodes.agent_core import AgentCore
+from swarm.nodes.agent_node import resume_core, run_agent
+from swarm.nodes.agent_replay import verify_recording
+from swarm.scenario import small_scenario
+from tests.swarm.helpers import MAP_FIELDS, stop_run
 
 pytestmark = [pytest.mark.faults, pytest.mark.distributed, pytest.mark.timeout(300)]
 

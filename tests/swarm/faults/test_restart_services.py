@@ -21,9 +21,10 @@ import numpy as np
 import pytest
 
 from sim.radio import LinkFaults, LinkParams
-from swarm.nodes.radio_node import faults_from_state, faults_state, load_radio_state
-from swarm.nodes.sim_node import CHECKPOINT_FILE, JOURNAL_FILE, Checkpointer, CheckpointError, SimWorld, load_checkpoint
-from swarm.nodes.testing import ManualRun, load_run, maps_accuracy, restart_command, small_scenario, wait_until
+from swarm.nodes.radio_core import faults_from_state, faults_state, load_radio_state
+from swarm.nodes.sim_world import CHECKPOINT_FILE, JOURNAL_FILE, Checkpointer, CheckpointError, SimWorld, load_checkpoint
+from swarm.scenario import small_scenario
+from tests.swarm.helpers import ManualRun, load_run, maps_accuracy, restart_command, wait_until
 
 from .conftest import REPORT
 
@@ -132,13 +133,6 @@ def test_radio_fault_state_round_trip(tmp_path):
     assert faults_from_state(load_radio_state(tmp_path, "run-a")["faults"]) == f
     with pytest.raises(ValueError, match="is from run 'run-a', not 'run-b'"):
         load_radio_state(tmp_path, "run-b")
-
-
-def test_sim_grace_defaults_agree():
-    from swarm import cmd_nodes
-    from swarm.nodes import agent_node, radio_node
-
-    assert cmd_nodes.DEFAULT_SIM_GRACE_S == radio_node.DEFAULT_SIM_GRACE_S == agent_node.DEFAULT_SIM_GRACE_S
 
 
 # ----------------------------------------------------------------------------------------------

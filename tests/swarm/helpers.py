@@ -1,4 +1,4 @@
-"""Helpers for the tests and benchmarks of the distributed runtime (no pytest dependency).
+"""Helpers for the tests of the distributed runtime (no pytest dependency).
 
 - :func:`embedded_reference`: the embedded run of a scenario, tick by tick, with what the
   distributed run must reproduce (trajectory, every robot's final maps, targets, metrics);
@@ -14,29 +14,18 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
-from ..scenario import Scenario, build_grid, make_codec, make_controller
+from swarm.scenario import Scenario, build_grid, make_codec, make_controller
 
 __all__ = ["embedded_reference", "load_run", "compare_with_reference", "BackgroundRun", "wait_for_progress",
-           "wait_for_file", "pids_alive", "small_scenario", "MAP_FIELDS", "ManualRun", "wait_until", "maps_accuracy",
-           "restart_command"]
+           "wait_for_file", "pids_alive", "MAP_FIELDS", "ManualRun", "wait_until", "maps_accuracy",
+           "restart_command", "stop_run"]
 
 MAP_FIELDS = ("self_obs", "self_exp", "fused_obs", "fused_exp", "peer_last_tick", "peer_position", "peer_velocity",
               "peer_target")
-
-
-def small_scenario(n: int = 3, steps: int = 300, planner: str = "utility", seed: int = 1, difficulty: float = 0.3,
-                   **radio) -> Scenario:
-    from sim.config import get_preset
-
-    overrides: dict[str, dict] = {"episode": {"max_steps": steps}}
-    if radio:
-        overrides["radio"] = radio
-    preset = get_preset("small").with_overrides(**overrides)
-    return Scenario(preset=preset, difficulty=difficulty, seed=seed, n_agents=n, planner=planner)
 
 
 def embedded_reference(sc: Scenario, faults=None) -> dict[str, Any]:
@@ -94,23 +83,23 @@ class BackgroundRun:
     """``run_distributed`` in a daemon thread; ``join()`` returns its result or raises its error."""
 
     def __init__(self, sc: Scenario, out: Path, frame_every: int = 0, **options) -> None:
-        from ..launcher import distributed_options
+        from swarm.launcher import distributed_options
 
         self.sc, self.out = sc, Path(out)
         self.args = distributed_options(**options)
         self.result = None
-        self.error: Optional[BaseException] = None
+        self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, args=(frame_every,), daemon=True)
 
     def _run(self, frame_every: int) -> None:
-        from ..launcher import run_distributed
+        from swarm.launcher import run_distributed
 
         try:
             self.result = run_distributed(self.sc, self.out, self.args, frame_every=frame_every)
         except BaseException as exc:  # handed to join()
             self.error = exc
 
-    def start(self) -> "BackgroundRun":
+    def start(self) -> BackgroundRun:
         self.thread.start()
         return self
 
@@ -137,9 +126,9 @@ def wait_for_progress(out: Path, tick: int, timeout: float, session=None, alive=
     ``alive``: a callable, False when the run is over (fail fast instead of timing out)."""
     import asyncio
 
-    from ..keys import Keys
-    from ..transport import Bridge, TransportSettings, open_session
-    from ..wire import decode_progress
+    from swarm.keys import Keys
+    from swarm.transport import Bridge, TransportSettings, open_session
+    from swarm.wire.runtime import decode_progress
 
     ep = json.loads(wait_for_file(Path(out) / "endpoints.json", timeout).read_text())
     keys = Keys(ep["run_id"])
@@ -209,7 +198,7 @@ def restart_command(cmd: list[str], *extra: str) -> list[str]:
     return [c for c in cmd if c != "--supervised"] + list(extra)
 
 
-def maps_accuracy(out: Path, sc: Scenario) -> Optional[float]:
+def maps_accuracy(out: Path, sc: Scenario) -> float | None:
     """Map accuracy (paper Sec. 7.3) of the agents' collective fused maps in ``out/nodes`` against
     the ground truth, as :func:`swarm.launcher.collect_results` computes it (None: no maps);
     for runs whose sim wrote no results."""
@@ -239,9 +228,9 @@ class ManualRun:
     ``node_args``: extra flags per role (``{"sim": [...], "radio": [...], "agent": [...]}``).
     """
 
-    def __init__(self, sc: Scenario, out: Path, clock: str = "lockstep", deadline: Optional[float] = 10.0,
-                 node_args: Optional[dict[str, list[str]]] = None) -> None:
-        from ..launcher import ProcessGroup
+    def __init__(self, sc: Scenario, out: Path, clock: str = "lockstep", deadline: float | None = 10.0,
+                 node_args: dict[str, list[str]] | None = None) -> None:
+        from swarm.launcher import ProcessGroup
 
         self.sc, self.out = sc, Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -251,11 +240,11 @@ class ManualRun:
         self.cmds: dict[str, list[str]] = {}
         self.run_id = f"manual-{int(time.time() * 1000) % 10**8}"
 
-    def start(self, timeout: float = 60.0) -> "ManualRun":
-        from ..keystore import write_keys
-        from ..launcher import node_commands
-        from ..transport import free_tcp_port, tcp_endpoint
-        from .common import write_json
+    def start(self, timeout: float = 60.0) -> ManualRun:
+        from swarm.keystore import write_keys
+        from swarm.launcher import node_commands
+        from swarm.nodes.common import write_json
+        from swarm.transport import free_tcp_port, tcp_endpoint
 
         (self.out / "scenario.json").write_text(json.dumps(self.sc.to_dict(), indent=2) + "\n")
         write_keys(self.out / "keys", self.sc.n_agents, overwrite=True)
@@ -267,7 +256,7 @@ class ManualRun:
         for role in ("sim", "radio"):
             self.group.start(role, self.cmds[role])
         for role in ("sim", "radio"):
-            wait_until(lambda: (self.out / "nodes" / f"{role}.ready").is_file() or self._died(role), timeout,
+            wait_until(lambda role=role: (self.out / "nodes" / f"{role}.ready").is_file() or self._died(role), timeout,
                        f"the {role} did not get ready")
             if self._died(role):
                 raise RuntimeError(f"the {role} exited: {self.group.tail(role)}")
@@ -296,7 +285,7 @@ class ManualRun:
         """Start ``name`` again with its command plus ``extra`` flags (e.g. ``--resume``)."""
         return self.group.start(name, restart_command(self.cmds[name], *extra))
 
-    def wait(self, timeout: float) -> dict[str, Optional[int]]:
+    def wait(self, timeout: float) -> dict[str, int | None]:
         """Wait until every process exited (TimeoutError naming the ones still running)."""
         if not self.group.wait(list(self.group.procs), timeout):
             raise TimeoutError(f"still running after {timeout:g} s: {self.group.running()} (logs in {self.group.logs})")
@@ -304,7 +293,7 @@ class ManualRun:
 
     def results(self):
         """(grid, metrics, curve, frames) of :func:`swarm.launcher.collect_results`."""
-        from ..launcher import collect_results
+        from swarm.launcher import collect_results
 
         return collect_results(self.out, self.sc)
 
@@ -320,9 +309,9 @@ def stop_run(out: Path, reason: str = "test over") -> None:
     (through the endpoints in ``out/endpoints.json``)."""
     import asyncio
 
-    from ..keys import Keys
-    from ..transport import Bridge, TransportSettings, open_session
-    from ..wire import RunCommand, encode_control
+    from swarm.keys import Keys
+    from swarm.transport import Bridge, TransportSettings, open_session
+    from swarm.wire.control import RunCommand, encode_control
 
     ep = json.loads((Path(out) / "endpoints.json").read_text())
     keys = Keys(ep["run_id"])

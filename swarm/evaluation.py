@@ -1,0 +1,178 @@
+"""The evaluation protocol every ``swarm eval`` sweep shares: seeded episodes in worker
+processes, their aggregation per cell, and the navigation policy's held-out jobs.
+
+Episode e of a cell uses run seed ``--seed + e``: the map, the spawns and the radio draws
+depend only on it, so every planner meets the same worlds (:func:`seeded_scenarios`).
+Episodes run in spawned one-thread worker processes (:func:`map_in_workers`); results are
+simulated times, never wall clock.  ``swarm eval grid / noise / unfamiliar``
+(:mod:`swarm.cmd_eval`), ``swarm eval results`` (:mod:`swarm.cmd_results`) and ``swarm eval
+navigation`` (:mod:`swarm.cmd_eval_nav`) all run through here, so their numbers agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.config import Preset, get_preset
+
+from .scenario import Scenario
+
+__all__ = ["run_episode", "map_in_workers", "run_all", "episode_time", "aggregate", "mean_curve", "seeded_scenarios",
+           "NAV_ROWS", "nav_job", "nav_args"]
+
+
+def run_episode(sc_dict: dict) -> dict:
+    """Run one scenario (given as :meth:`Scenario.to_dict`) and return its metrics + curve."""
+    from .cmd_run import run_embedded
+
+    sc = Scenario.from_dict(sc_dict)
+    team, metrics = run_embedded(sc, progress=False)
+    metrics["curve"] = [round(float(c), 5) for c in team.recorder.curve]
+    metrics["scenario"] = sc_dict
+    return metrics
+
+
+def _one_thread() -> None:
+    """Worker initializer: one torch thread per worker, so ``workers`` processes share the
+    cores instead of oversubscribing them (the learned planner runs torch every tick); and on
+    Linux the worker is killed when the parent dies (a SIGTERM to ``swarm eval`` would leave
+    spawned workers running otherwise)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+    try:
+        import torch
+    except ImportError:  # the classical planners do not need it
+        return
+    torch.set_num_threads(1)
+
+
+def map_in_workers(fn: Callable[[Any], Any], items: list, workers: int) -> Iterator[Any]:
+    """``fn`` (picklable) over ``items``, in order, in ``workers`` one-thread processes (1: in
+    this one); yields each result as it comes.  Unstarted work is cancelled on an error."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
+    try:
+        yield from pool.map(fn, items)
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+def run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str,
+            episode: Callable[[dict], dict] | None = None) -> list[dict]:
+    """Run every scenario with ``episode`` (default :func:`run_episode`; a picklable function of
+    the scenario dict), in ``workers`` processes; logs each result to ``out/episodes.jsonl``."""
+    episode = episode or run_episode
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[dict] = []
+    with open(out / "episodes.jsonl", "w") as log, tqdm(total=len(scenarios), desc=desc, unit="episode") as bar:
+        for r in map_in_workers(episode, [s.to_dict() for s in scenarios], workers):
+            results.append(r)
+            log.write(json.dumps({k: v for k, v in r.items() if k != "curve"}, default=float) + "\n")
+            log.flush()
+            bar.update(1)
+            t = r.get("t80_s")
+            bar.set_postfix_str(f"last T80 {t:.0f}s" if t is not None else "last: limit")
+    return results
+
+
+def episode_time(m: dict) -> float:
+    """Time to 80 % in simulated seconds, or the time limit when never reached (Table 3)."""
+    return float(m["t80_s"]) if m.get("t80_s") is not None else float(m["duration_s"])
+
+
+def aggregate(results: list[dict], keys: tuple[str, ...]) -> dict[tuple, dict[str, float]]:
+    """Mean and std of time, distance and other metrics per cell named by ``keys``."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in results:
+        sc = r["scenario"]
+        cells.setdefault(tuple(sc[k] if k in sc else sc["radio"][k] for k in keys), []).append(r)
+    table = {}
+    for key, rs in cells.items():
+        times = np.array([episode_time(r) for r in rs])
+        dist = np.array([r["distance_px"] for r in rs])
+        acc = np.array([r["accuracy"] for r in rs])
+        table[key] = {
+            "episodes": len(rs), "time_mean": float(times.mean()), "time_std": float(times.std()),
+            "distance_mean": float(dist.mean()), "distance_std": float(dist.std()),
+            "reached": int(sum(r.get("t80_s") is not None for r in rs)),
+            "accuracy_mean": float(acc.mean()), "accuracy_std": float(acc.std()),
+            "collisions_mean": float(np.mean([r["collisions"] for r in rs])),
+            "curve_area_mean": float(np.mean([r.get("curve_area", 0.0) for r in rs])),
+            "overlap_mean": float(np.mean([r.get("overlap_ratio", 0.0) for r in rs])),
+            "bytes_per_robot_s_mean": float(np.mean([r["bytes_sent_per_robot_s"] for r in rs])),
+        }
+    return table
+
+
+def mean_curve(curves: list[list[float]]) -> np.ndarray:
+    """Mean of coverage curves of different lengths (each held at its last value)."""
+    t = max(len(c) for c in curves)
+    arr = np.array([np.pad(np.asarray(c, float), (0, t - len(c)), mode="edge") for c in curves])
+    return arr.mean(0)
+
+
+def seeded_scenarios(args: argparse.Namespace, planner: str, cells: list[Callable[[Scenario], Scenario]]) -> list[Scenario]:
+    """``args.episodes`` scenarios per cell (seeds ``args.seed + e``) of ``planner`` on
+    ``args.preset`` (``args.max_steps``, ``args.codec``); each cell rewrites the base scenario."""
+    preset = get_preset(args.preset)
+    if args.max_steps is not None:
+        preset = preset.with_overrides(episode={"max_steps": args.max_steps})
+    out = []
+    for extra in cells:
+        for e in range(args.episodes):
+            base = Scenario(preset=preset, difficulty=0.3, seed=args.seed + e, n_agents=1, planner=planner, codec=args.codec)
+            out.append(extra(base))
+    return out
+
+
+NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")
+"""The controllers of a navigation evaluation: the policy alone, behind the shield, its teacher."""
+
+
+def nav_job(job: tuple) -> dict:
+    """One row of the navigation table on one world: (preset, row, seed, ticks[, weights]) ->
+    the :func:`policies.sac.evaluation.evaluate_navigation` record (a picklable worker
+    function); ``weights`` defaults to the preset's shipped navigation policy."""
+    from policies.controllers import LEARNED_SHIELD, deterministic_actions, load_policy, policy_encoder, policy_paths
+    from policies.sac.evaluation import evaluate_navigation
+
+    preset_name, row, seed, ticks = job[:4]
+    preset = get_preset(preset_name)
+    path = job[4] if len(job) > 4 and job[4] else policy_paths(preset_name, "navigation")[0]
+    model, meta = load_policy(path, "navigation", preset)
+    args = nav_args(preset, meta)
+    if row == "learned + shield":
+        args = replace(args, shield=True, **{f"shield_{k}": v for k, v in LEARNED_SHIELD.steering().items()})
+    predict = None if row.startswith("teacher") else (lambda o: deterministic_actions(model, o))
+    return evaluate_navigation(predict, args, preset, policy_encoder(meta, preset), [seed], ticks, drain=True)
+
+
+def nav_args(preset: Preset, meta: dict):
+    """The evaluation arguments of a navigation policy: its training world settings (metadata ``args``)."""
+    from policies.sac.args import SacArgs
+
+    tr = meta.get("args", {})
+    return SacArgs(task="navigation", preset=preset, n_agents=int(meta.get("n_agents", 8)),
+                   target_max_px=tr.get("target_max_px", 100.0), target_timeout=int(tr.get("target_timeout", 600)),
+                   difficulty=tuple(tr.get("difficulty", (0.1, 0.4))), guide_ahead=float(tr.get("guide_ahead", 0.0) or 0.0),
+                   progress=False)
