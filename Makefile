@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= runs/demo
 
-.PHONY: setup demo demo-embedded test test-all bench soak clean
+.PHONY: setup demo demo-embedded lint test test-all bench soak clean
 
 $(BIN)/swarm: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,7 +20,12 @@ setup: $(BIN)/swarm
 demo: setup
 	$(BIN)/swarm run --runtime $(or $(RUNTIME),embedded) --planner utility --agents 5 --preset small --difficulty 0.3 --seed 1 --out $(OUT)
 
-test: setup
+# Lint and type check (configured in pyproject.toml), then the tests.
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+
+test: lint
 	$(BIN)/python -m pytest -m "not soak" --timeout=600
 
 # Soak (several minutes): 50 agent processes, 5000 lockstep ticks, RSS of every process sampled

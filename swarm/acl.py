@@ -52,7 +52,11 @@ Wiring into the runtime (``swarm run --runtime distributed --secure``, peer mode
     ``swarm faults`` (role ``launcher``) and ``swarm telemetry`` (role ``telemetry``) join with
     :func:`connector_config`; ``endpoints.json`` says ``"secure": true`` so the CLIs pick it up.
     ``--secure`` with ``--zenoh-mode client`` is refused (one line): a router would have to hold
-    the ACL, and ``compose.yaml`` (client mode, a stock router) has no secure variant.
+    the ACL.  For the same reason ``swarm compose --secure`` (:mod:`swarm.compose`) writes a
+    compose file without the router: the containers take the launcher's peer topology (the sim
+    and the radio listen, the radio dials the sim, the agents and the telemetry dial both) and
+    every node gets ``--secure``.  The committed ``compose.yaml`` is the plain variant (client
+    mode, a stock router).
 
 What is enforced (tested in ``tests/swarm/test_acl.py`` with real sessions over TCP loopback,
 zenoh-python 1.10.2, a peer hub, robots as peers and as clients of it, one robot in its own
@@ -116,7 +120,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UsageError
-from .keys import SERVICE_ROLES, Keys, check_robot_id
+from .keys import CTL_FAULTS, CTL_RUN, SERVICE_ROLES, Keys, check_robot_id
 from .keystore import KeyStoreError, key_path, load_key
 
 __all__ = [
@@ -283,7 +287,7 @@ def acl_section(run_id: str, n_robots: int, trusted_zids: Iterable[str] = ()) ->
     subjects: list[dict] = []
     policies: list[dict] = []
     for r in range(n_robots):
-        inputs = [k.sensor(r), k.mavlink_down(r), k.radio_rx(r), k.run]
+        inputs = [k.sensor(r), k.mavlink_down(r), k.radio_rx(r), k.ctl(CTL_RUN)]
         watched = [k.alive_service("sim"), k.alive_service("radio")]
         own = [
             _rule(f"robot{r}-put", "ingress", ["put"], [k.mavlink_up(r), k.radio_tx(r)]),
@@ -315,7 +319,7 @@ def acl_section(run_id: str, n_robots: int, trusted_zids: Iterable[str] = ()) ->
     launcher = [
         _rule("launcher-in", "ingress", observe, [everything]),
         _rule("launcher-token", "ingress", ["liveliness_token"], [k.alive_service("launcher")]),
-        _rule("launcher-put", "ingress", ["put"], [k.run, k.faults]),
+        _rule("launcher-put", "ingress", ["put"], [k.ctl(CTL_RUN), k.ctl(CTL_FAULTS)]),
     ]
     rules += telemetry + launcher
     subjects.append({"id": "telemetry", "usernames": ["telemetry"]})

@@ -6,7 +6,8 @@ import argparse
 
 from sim.config import PRESETS
 
-__all__ = ["preset_name", "difficulty", "positive_int", "nonneg_int", "int_list", "float_list", "probability", "add_scenario_args"]
+__all__ = ["preset_name", "difficulty", "positive_int", "nonneg_int", "int_list", "float_list", "probability", "seed_range",
+           "add_scenario_args"]
 
 
 def preset_name(text: str) -> str:
@@ -72,6 +73,25 @@ def float_list(text: str) -> list[float]:
 
 def difficulty_list(text: str) -> list[float]:
     return [difficulty(t.strip()) for t in text.split(",") if t.strip()] or _empty(text)
+
+
+def seed_range(text: str) -> list[int]:
+    """``"90101-90112"`` or ``"90101,90105"`` -> seeds; argparse error on anything else."""
+    out: list[int] = []
+    try:
+        for part in (t.strip() for t in text.split(",") if t.strip()):
+            if "-" in part:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                out += list(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seeds like 90101-90112 or 1,2,3, got {text!r}") from None
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected non-negative seeds, got {text!r}")
+    return out
 
 
 def _empty(text: str):

@@ -40,13 +40,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--watch", type=nonneg_int, default=None, metavar="K",
                    help="robot whose four maps the animation shows (default: the one that recorded them)")
     p.add_argument("--wait", type=_seconds, default=0.0, metavar="S",
-                   help="wait up to S seconds for node files still being written (default 0)")
+                   help="wait up to S seconds for node files still being written")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    from .cmd_run import summary_line
     from .collect import CollectError, collect_run
+    from .episode import summary_line
     from .errors import UsageError
 
     run_dir = Path(args.run_dir)

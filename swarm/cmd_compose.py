@@ -35,20 +35,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compose", help="write a compose.yaml for the distributed swarm", description=__doc__)
     p.add_argument("--agents", type=positive_int, required=True, help="number of robots N (one agent service each)")
     p.add_argument("--out", default=None, metavar="FILE", help="where to write it (default: stdout)")
-    p.add_argument("--run-id", default=DEFAULT_RUN_ID, help=f"zenoh run id of the compose run (default {DEFAULT_RUN_ID})")
+    p.add_argument("--run-id", default=DEFAULT_RUN_ID, help="zenoh run id of the compose run")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--deadline", type=float, default=None, metavar="S",
                    help="lockstep per-tick deadline for setpoints, 0 = none (default: the launcher's 10)")
     p.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
-                   help="how long the nodes wait for each other before tick 0, 0 = forever (default 120)")
+                   help="how long the nodes wait for each other before tick 0, 0 = forever")
     p.add_argument("--mavlink-udp", type=host_port_arg, default=None, metavar="HOST:PORT",
                    help="also forward the robots' MAVLink to a ground station from the telemetry service "
                         "(a loopback address is this machine: sent to host.docker.internal)")
     p.add_argument("--secure", action="store_true",
                    help="zenoh user/password + ACL as swarm run --secure (the sim and the radio listen, no router)")
     p.add_argument("--restart-agents", type=nonneg_int, default=DEFAULT_AGENT_RESTARTS, metavar="N",
-                   help=f"restart a failed agent container with --resume, at most N times (default "
-                        f"{DEFAULT_AGENT_RESTARTS}; 0: never)")
+                   help="restart a failed agent container with --resume, at most N times (0: never)")
     p.add_argument("--public", action="store_true",
                    help="publish the zenoh and MQTT ports on every interface (default: 127.0.0.1 only)")
     p.add_argument("--frame-every", type=nonneg_int, default=None,
@@ -106,9 +105,7 @@ def _init(args: argparse.Namespace, sc) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .cmd_run import _frame_every
     from .compose import (
-        DEFAULT_DEADLINE_S,
         DEFAULT_RUN_ID,
         ComposeOptions,
         compose_text,
@@ -116,9 +113,11 @@ def main(args: argparse.Namespace) -> int:
         mavlink_target,
         scenario_argv,
     )
+    from .episode import frame_every_for
     from .errors import UsageError
     from .keys import KeyExprError, check_run_id
     from .launcher import DEFAULT_AGENT_RESTARTS
+    from .nodes.timing import DEFAULT_DEADLINE_S
     from .scenario import scenario_from_args
 
     try:
@@ -162,7 +161,7 @@ def main(args: argparse.Namespace) -> int:
         opts = ComposeOptions(args.agents, tuple(scenario), args.run_id, args.clock, deadline,
                               None if args.startup_timeout == 0 else args.startup_timeout, args.mavlink_udp,
                               secure=args.secure, restart_agents=args.restart_agents, public=args.public,
-                              frame_every=_frame_every(args, sc), watch=args.watch, map_source=map_source)
+                              frame_every=frame_every_for(args.frame_every, sc), watch=args.watch, map_source=map_source)
         text = compose_text(opts, argv)
     except ValueError as exc:
         raise UsageError(str(exc)) from None

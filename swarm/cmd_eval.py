@@ -24,6 +24,7 @@ import csv
 import functools
 import json
 import os
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from .cmd_results import register_results
 from .errors import UsageError
 from .evaluation import aggregate, mean_curve, run_all, seeded_scenarios
 from .noise_paired import run_paired_episode
-from .scenario import CODECS, planner_list
+from .scenario import CODECS, Scenario, planner_list
 
 __all__ = ["register", "main_grid", "main_noise", "main_unfamiliar"]
 
@@ -142,6 +143,7 @@ def main_noise(args: argparse.Namespace) -> int:
     for b in args.beta + ([args.drive_beta] if args.drive_beta is not None else []):
         if not 0.0 <= b <= 1.0:
             raise UsageError(f"trust beta must lie in [0, 1], got {b}")
+    cells: list[Callable[..., Scenario]]
     if args.paired:
         drive = args.drive_beta if args.drive_beta is not None else get_preset(args.preset).mind.trust
         cells = [lambda s, sg=sg, d=d: replace(s, n_agents=args.agents, difficulty=d,

@@ -16,30 +16,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .args import positive_int, preset_name
+from .args import positive_int, preset_name, seed_range
 from .errors import UsageError
 from .evaluation import map_in_workers, nav_job
 
-__all__ = ["register_navigation_eval", "main_navigation", "seed_range"]
-
-
-def seed_range(text: str) -> list[int]:
-    """``"90101-90112"`` or ``"90101,90105"`` -> seeds; argparse error on anything else."""
-    out: list[int] = []
-    try:
-        for part in (t.strip() for t in text.split(",") if t.strip()):
-            if "-" in part:
-                lo, hi = (int(v) for v in part.split("-", 1))
-                if hi < lo:
-                    raise ValueError
-                out += list(range(lo, hi + 1))
-            else:
-                out.append(int(part))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seeds like 90101-90112 or 1,2,3, got {text!r}") from None
-    if not out or min(out) < 0:
-        raise argparse.ArgumentTypeError(f"expected non-negative seeds, got {text!r}")
-    return out
+__all__ = ["register_navigation_eval", "main_navigation"]
 
 
 def register_navigation_eval(esub: argparse._SubParsersAction) -> None:

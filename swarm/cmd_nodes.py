@@ -78,7 +78,7 @@ def _run(coro, name: str = "node") -> int:
     """Run a node; with ``SWARM_PROFILE=DIR`` in the environment, under cProfile (DIR/<name>.prof)."""
     import os
 
-    prof_dir = os.environ.get("SWARM_PROFILE")
+    prof_dir = os.environ.get("SWARM_PROFILE", "")
     profiler = None
     if prof_dir:
         import cProfile

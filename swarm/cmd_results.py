@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from sim.config import get_preset
 
-from .args import difficulty_list, int_list, positive_int
+from .args import difficulty_list, int_list, positive_int, seed_range
 from .errors import UsageError
 from .evaluation import NAV_ROWS, aggregate, map_in_workers, mean_curve, nav_args, nav_job, run_all, seeded_scenarios
 from .scenario import planner_list
@@ -46,11 +46,12 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
     r.add_argument("--difficulty", type=difficulty_list, default=[0.1, 0.2, 0.3, 0.4])
     r.add_argument("--unfamiliar-agents", type=int_list, default=[10])
     r.add_argument("--unfamiliar-episodes", type=positive_int, default=1)
-    r.add_argument("--nav-seeds", type=int_list, default=list(range(90001, 90013)),
-                   help="held-out navigation worlds (difficulty drawn per world: a few worlds swing the rates by tens of points)")
+    r.add_argument("--nav-seeds", type=seed_range, default=seed_range("90101-90112"), metavar="SEEDS",
+                   help="held-out navigation worlds, none of which a trainer selects on (those evaluate on 90001-90003); "
+                        "difficulty is drawn per world, so a few worlds swing the rates by tens of points")
     r.add_argument("--nav-ticks", type=positive_int, default=800, help="ticks per navigation world")
     r.add_argument("--planners", type=planner_list, default=list(DEFAULT_COLUMNS),
-                   help=f"comma-separated columns of the exploration tables, in order (default: {','.join(DEFAULT_COLUMNS)})")
+                   help="comma-separated columns of the exploration tables, in order")
     r.add_argument("--notes", default=None, help="a markdown file appended to the page (the reading of the numbers)")
     common(r)
     r.set_defaults(func=main_results)
@@ -236,7 +237,8 @@ def main_results(args: argparse.Namespace) -> int:
     nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks), int(args.workers))
     md += nav_md
     cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
-    tables, curves = {}, {}
+    tables: dict[str, dict[tuple, dict[str, float]]] = {}
+    curves: dict[int, dict[str, list[list[float]]]] = {}
     for planner in args.planners:
         res = run_all(seeded_scenarios(args, planner, cells), args.workers, art / "grid" / planner, f"grid {planner}")
         tables[planner] = aggregate(res, ("n_agents", "difficulty"))

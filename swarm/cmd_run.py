@@ -8,17 +8,15 @@ maps, like the paper's Fig. 8).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
-from tqdm import tqdm
-
 from .args import add_scenario_args, nonneg_int, positive_int
+from .episode import frame_every_for, run_embedded, summary_line, write_outputs
 from .errors import UsageError
-from .scenario import CODECS, PLANNERS, Scenario, build_grid, make_codec, make_controller, scenario_from_args
+from .scenario import CODECS, PLANNERS, Scenario, scenario_from_args
 
-__all__ = ["register", "run_embedded", "write_outputs", "SCENARIO_OPTIONS"]
+__all__ = ["register", "SCENARIO_OPTIONS"]
 
 SCENARIO_OPTIONS = ("preset", "difficulty", "seed", "map", "unfamiliar", "loss", "latency", "noise", "trust",
                     "line_of_sight", "planner", "agents", "codec", "max_steps")
@@ -48,51 +46,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main, scenario_defaults={d: p.get_default(d) for d in SCENARIO_OPTIONS})
 
 
-def _frame_every(args: argparse.Namespace, sc: Scenario) -> int:
-    if args.frame_every is not None:
-        return args.frame_every
-    # About 60 frames over a typical episode (T80 is a few hundred seconds).
-    return max(10, sc.preset.episode.max_steps // 300)
-
-
-def run_embedded(sc: Scenario, frame_every: int = 0, watch: int = 0, progress: bool = True):
-    """Run ``sc`` in one process; returns (team, metrics)."""
-    from agents.team import EmbeddedTeam
-
-    grid = build_grid(sc)
-    team = EmbeddedTeam(grid, sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed,
-                        frame_every=frame_every, watch=watch)
-    limit = sc.preset.episode.max_steps
-    with tqdm(total=limit, desc=f"{sc.planner} N={sc.n_agents}", unit="tick", disable=not progress, leave=False) as bar:
-        def tick(k: int, cov: float) -> None:
-            bar.update(1)
-            if k % 25 == 0:
-                bar.set_postfix_str(f"explored {cov:.1%}")
-
-        metrics = team.run(progress=tick)
-    return team, metrics
-
-
-def write_outputs(out: Path, sc: Scenario, grid, metrics: dict, curve, frames, watch: int) -> None:
-    from .plots import plot_coverage, write_animation
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float) + "\n")
-    (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
-    plot_coverage(curve, sc.preset.world.dt, out / "coverage.png", sc.preset.episode.stop_coverage,
-                  title=f"{sc.planner}, N={sc.n_agents}, {sc.preset.name}, d={sc.difficulty:g}, seed {sc.seed}")
-    if frames:
-        write_animation(grid, frames, out / "animation.gif", sc.preset.world.sensing_radius, watch)
-
-
-def summary_line(metrics: dict) -> str:
-    t80 = metrics.get("t80_s")
-    t80s = f"{t80:.1f} s" if t80 is not None else "not reached"
-    return (f"T80 {t80s} | explored {metrics['coverage']:.1%} in {metrics['steps']} ticks | "
-            f"distance {metrics['distance_px']:.0f} px | collisions {metrics['collisions']} | "
-            f"accuracy {metrics['accuracy']:.4f} | {metrics['bytes_sent_per_robot_s'] / 1024:.1f} KiB/s per robot")
-
-
 def _scenario(args: argparse.Namespace) -> Scenario:
     """The run's scenario: from ``--scenario FILE`` (options that would contradict it are
     refused) or from the options."""
@@ -117,12 +70,12 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--watch {args.watch} names no robot (robots are 0..{sc.n_agents - 1})")
     start = time.perf_counter()
     if args.runtime == "embedded":
-        team, metrics = run_embedded(sc, _frame_every(args, sc), args.watch)
+        team, metrics = run_embedded(sc, frame_every_for(args.frame_every, sc), args.watch)
         grid, curve, frames = team.grid, team.recorder.curve, team.frames
     else:
         from .launcher import run_distributed
 
-        grid, metrics, curve, frames = run_distributed(sc, out, args, frame_every=_frame_every(args, sc))
+        grid, metrics, curve, frames = run_distributed(sc, out, args, frame_every=frame_every_for(args.frame_every, sc))
     metrics["wall_s"] = round(time.perf_counter() - start, 3)
     metrics["runtime"] = args.runtime
     write_outputs(out, sc, grid, metrics, curve, frames, args.watch)

@@ -5,7 +5,9 @@
 
 Per-robot pose (``swarm/RUN/robot/ID/pose``), link statistics (``.../link``), coverage and a
 retained swarm summary (``swarm/RUN/summary``); with ``--mavlink-udp`` every robot's MAVLink
-downlink goes to a ground station as one vehicle per robot (system id = robot id + 1).
+downlink goes to a ground station as one vehicle per robot (system id = robot id + 1), placed
+on its map by ``--gcs-origin LAT,LON[,ALT]`` and ``--gcs-m-per-px M``, on a link signed with
+``--gcs-passphrase WORD`` (MAVProxy: ``signing setup WORD``) or ``--gcs-key FILE`` if given.
 ``--endpoints DIR/endpoints.json`` (written by ``swarm run --runtime distributed``) supplies the
 run id and the endpoints to connect to.  A ``--secure`` run (the endpoints file says so, or
 ``--secure``) is joined with the read-only ``telemetry`` credential from ``--keys DIR``
@@ -55,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"where map pixel (0, 0) lies: degrees, degrees, metres above sea level (default "
                         f"{_ORIGIN.lat_deg},{_ORIGIN.lon_deg},{_ORIGIN.alt_m:g}: ArduPilot SITL's home)")
     g.add_argument("--gcs-m-per-px", type=m_per_px_arg, default=_ORIGIN.m_per_px, metavar="M",
-                   help=f"metres per map pixel (default {_ORIGIN.m_per_px:g})")
+                   help="metres per map pixel")
     key = g.add_mutually_exclusive_group()
     key.add_argument("--gcs-passphrase", default=None, metavar="TEXT",
                      help="sign the ground-station link with the key MAVProxy's `signing setup TEXT` makes "

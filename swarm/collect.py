@@ -200,7 +200,7 @@ def collect_run(run_dir: Path, out: Path | None = None, watch: int | None = None
     ``watch``: the robot whose maps the animation shows (default: the one that recorded them).
     ``wait_s``: how long to wait for node files still being written.  ``wall_s`` is the sim's
     own run time (the launcher's figure is the whole command's, which no file records)."""
-    from .cmd_run import write_outputs
+    from .episode import write_outputs
 
     run_dir = Path(run_dir)
     try:

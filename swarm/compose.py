@@ -62,10 +62,11 @@ from typing import Any
 
 from .compose_setup import write_run_dir
 from .compose_yaml import render_yaml
+from .nodes.timing import DEFAULT_DEADLINE_S
 
 __all__ = [
     "ZENOH_IMAGE", "MOSQUITTO_IMAGE", "PROJECT_IMAGE", "ROUTER_ENDPOINT", "CLIENT_TRANSPORT", "RUNS_DIR",
-    "BROKER_DIR", "MAPS_DIR", "DEFAULT_RUN_ID", "DEFAULT_DEADLINE_S", "HOST_GATEWAY", "TORCH_CPU_INDEX",
+    "BROKER_DIR", "MAPS_DIR", "DEFAULT_RUN_ID", "HOST_GATEWAY", "TORCH_CPU_INDEX",
     "ComposeOptions", "service_commands", "scenario_argv", "map_target", "mavlink_target", "compose_spec",
     "compose_text", "render_yaml", "write_run_dir",
 ]
@@ -85,7 +86,6 @@ BROKER_DIR = "/broker"
 MOSQUITTO_CONFIG = "/mosquitto/config"
 MAPS_DIR = "/maps"
 DEFAULT_RUN_ID = "compose"
-DEFAULT_DEADLINE_S = 10.0  # = swarm.nodes.common.DEFAULT_DEADLINE_S, the launcher's default
 DEFAULT_COLLECT_WAIT_S = 30.0
 HOST_GATEWAY = "host.docker.internal"
 TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
@@ -309,7 +309,8 @@ def compose_spec(opts: ComposeOptions) -> dict:
     """The compose document (a dict in the order it is written)."""
     cmds = service_commands(opts)
     runs = f"runs:{RUNS_DIR}"
-    maps = [f"{opts.map_source}:{map_target(opts.map_source)}:ro"] if opts.map_source else []
+    maps: list[Any] = ([{"type": "bind", "source": opts.map_source, "target": map_target(opts.map_source),
+                         "read_only": True}] if opts.map_source else [])
     nodes = f"{opts.run_dir}/nodes"
     setup_cmd = ["compose", "--agents", str(int(opts.n_agents)), *opts.scenario, "--run-id", opts.run_id,
                  *(["--secure"] if opts.secure else []), "--init-run-dir", opts.run_dir, "--init-broker-dir", BROKER_DIR]

@@ -15,7 +15,7 @@ import argparse
 import json
 import multiprocessing
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sim.config import Preset, get_preset
+from sim.config import get_preset
 
 from .scenario import Scenario
 
@@ -34,7 +34,7 @@ __all__ = ["run_episode", "map_in_workers", "run_all", "episode_time", "aggregat
 
 def run_episode(sc_dict: dict) -> dict:
     """Run one scenario (given as :meth:`Scenario.to_dict`) and return its metrics + curve."""
-    from .cmd_run import run_embedded
+    from .episode import run_embedded
 
     sc = Scenario.from_dict(sc_dict)
     team, metrics = run_embedded(sc, progress=False)
@@ -131,7 +131,7 @@ def mean_curve(curves: list[list[float]]) -> np.ndarray:
     return arr.mean(0)
 
 
-def seeded_scenarios(args: argparse.Namespace, planner: str, cells: list[Callable[[Scenario], Scenario]]) -> list[Scenario]:
+def seeded_scenarios(args: argparse.Namespace, planner: str, cells: Sequence[Callable[..., Scenario]]) -> list[Scenario]:
     """``args.episodes`` scenarios per cell (seeds ``args.seed + e``) of ``planner`` on
     ``args.preset`` (``args.max_steps``, ``args.codec``); each cell rewrites the base scenario."""
     preset = get_preset(args.preset)
@@ -167,7 +167,7 @@ def nav_job(job: tuple) -> dict:
     return evaluate_navigation(predict, args, preset, policy_encoder(meta, preset), [seed], ticks, drain=True)
 
 
-def nav_args(preset: Preset, meta: dict):
+def nav_args(preset, meta: dict):
     """The evaluation arguments of a navigation policy: its training world settings (metadata ``args``)."""
     from policies.sac.args import SacArgs
 

@@ -176,7 +176,7 @@ class UdpForwarder:
             pass
 
     def stats(self) -> dict:
-        host, port = self.target[0], self.target[1]
+        host, port = str(self.target[0]), int(self.target[1])
         return {"target": f"{host}:{port}", "sent": self.sent, "sent_bytes": self.sent_bytes,
                 "send_errors": self.send_errors, "gcs_datagrams": self.received}
 

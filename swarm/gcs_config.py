@@ -64,7 +64,8 @@ class GeoOrigin:
         lat = self.lat_deg + math.degrees(north / EARTH_RADIUS_M)
         lon = self.lon_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
         lat = max(-90.0, min(90.0, lat))
-        lon = (lon + 180.0) % 360.0 - 180.0
+        if not -180.0 <= lon < 180.0:
+            lon = (lon + 180.0) % 360.0 - 180.0
         return lat, lon
 
 

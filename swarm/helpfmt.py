@@ -58,7 +58,10 @@ class HelpFormatter(argparse.HelpFormatter):
     def _format_action(self, action: argparse.Action) -> str:
         if not action.help and _shows_default(action):
             action = argparse.Action(action.option_strings, action.dest, nargs=action.nargs, default=action.default,
-                                     type=action.type, choices=action.choices, required=action.required,
+                                     # typeshed's Action.__init__ leaves out the registry name (str) that
+                                     # the Action.type attribute may hold (argparse stores it as given)
+                                     type=action.type,  # type: ignore[arg-type]
+                                     choices=action.choices, required=action.required,
                                      help=_NO_HELP, metavar=action.metavar)
         return super()._format_action(action)
 

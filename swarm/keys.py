@@ -222,7 +222,7 @@ class Keys:
         return parsed.robot
 
 
-# ---- control keys of the nodes (appended by the nodes' engineer) ----------------------------
+# ---- control keys of the nodes (run control, faults, readiness) ---------------------------
 # ``ctl/world`` sim -> radio (true positions of a tick), ``ctl/ready`` service -> sim
 # (readiness before tick 0), ``ctl/progress`` sim -> watchers, ``ctl/faults`` anyone -> radio,
 # ``ctl/faults/state`` the radio's queryable (current faults), ``ctl/run`` run control.

@@ -43,6 +43,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from .collect import CollectError, collect_results, run_facts
 from .errors import UsageError
@@ -293,7 +294,9 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     from .nodes.timing import DEFAULT_DEADLINE_S
     from .transport import free_tcp_port, tcp_endpoint
 
-    opt = lambda name, default=None: getattr(args, name, default)  # noqa: E731
+    def opt(name: str, default: Any = None) -> Any:
+        return getattr(args, name, default)
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = sc.n_agents
@@ -455,7 +458,7 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
     async def main() -> str:
         from tqdm import tqdm
 
-        from .keys import Keys
+        from .keys import CTL_PROGRESS, Keys
         from .transport import Bridge, TransportSettings, open_session
         from .wire.rejects import WireError
         from .wire.runtime import decode_progress
@@ -474,7 +477,7 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
         finished = False
         try:
             with open_session(settings) as session, Bridge(session) as bridge:
-                inbox = bridge.subscribe(keys.progress, maxsize=1000)
+                inbox = bridge.subscribe(keys.ctl(CTL_PROGRESS), maxsize=1000)
                 while True:
                     for item in inbox.drain_nowait():
                         try:

@@ -5,7 +5,7 @@ matplotlib with the Agg backend (no screen needed); animations through imageio (
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -13,18 +13,19 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from numpy.typing import ArrayLike  # noqa: E402
 
 from policies.render import render_frame  # noqa: E402
 
 __all__ = ["plot_coverage", "write_animation", "plot_curves", "plot_grid_tables"]
 
 
-def plot_coverage(curve: Sequence[float], dt: float, path: str | Path, stop: float = 0.8, title: str = "") -> None:
+def plot_coverage(curve: ArrayLike, dt: float, path: str | Path, stop: float = 0.8, title: str = "") -> None:
     """Collective explored fraction against simulated time (s), with the stop line."""
-    curve = np.asarray(curve, dtype=float)
-    t = np.arange(1, curve.size + 1) * dt
+    c = np.asarray(curve, dtype=float)
+    t = np.arange(1, c.size + 1) * dt
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
-    ax.plot(t, 100 * curve, lw=1.8)
+    ax.plot(t, 100 * c, lw=1.8)
     ax.axhline(100 * stop, color="grey", ls="--", lw=1, label=f"stop at {stop:.0%}")
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("explored (%)")
@@ -37,7 +38,7 @@ def plot_coverage(curve: Sequence[float], dt: float, path: str | Path, stop: flo
     plt.close(fig)
 
 
-def plot_curves(curves: dict[str, Sequence[float]], dt: float, path: str | Path, title: str = "") -> None:
+def plot_curves(curves: Mapping[str, ArrayLike], dt: float, path: str | Path, title: str = "") -> None:
     """Several coverage curves (e.g. one per planner, averaged over seeds) on one axis."""
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
     for label, curve in curves.items():
@@ -58,7 +59,7 @@ def write_animation(grid: np.ndarray, frames: Sequence, path: str | Path, sensin
     """GIF of the run's frames (see :func:`render_frame`)."""
     import imageio.v2 as imageio
 
-    images = [render_frame(grid, f, sensing_radius, watch) for f in frames]
+    images: list[ArrayLike] = [render_frame(grid, f, sensing_radius, watch) for f in frames]
     if images:
         imageio.mimsave(path, images, duration=1.0 / fps, loop=0)
 

@@ -4,7 +4,9 @@ progress bars."""
 from __future__ import annotations
 
 import platform
+from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +16,23 @@ def progress_bar(total: int, desc: str, enabled: bool):
 
     return tqdm(total=total, desc=desc, disable=not enabled, mininterval=2.0)
 
+
+
+def save_policy(model: Any, path: str | Path) -> None:
+    """Write the SB3 file a policy ships in: the networks, and its optimisers with their
+    moment estimates emptied.  Acting and :meth:`SAC.load` need neither; Adam restarts from
+    an empty state as from a fresh one, and the moments would double or triple the file (the
+    resumable checkpoint beside it keeps them)."""
+    opts = [getattr(o, "real", o) for o in (model.actor.optimizer, model.critic.optimizer,
+                                             getattr(model, "ent_coef_optimizer", None)) if o is not None]
+    kept = [o.state for o in opts]
+    try:
+        for o in opts:
+            o.state = defaultdict(dict)
+        model.save(path)
+    finally:
+        for o, s in zip(opts, kept):
+            o.state = s
 
 
 def paths_for(out: str | Path) -> dict[str, Path]:

@@ -41,7 +41,7 @@ from .evaluation import evaluate_exploration, evaluate_navigation, score_of
 from .factories import encoder_of, make_env, make_model, preset_of, share_frozen_decoder
 from .finetune import install_anchor, load_start
 from .imitation import dagger
-from .outputs import paths_for, plot_curve, versions
+from .outputs import paths_for, plot_curve, save_policy, versions
 
 
 def _sha256_of(source: str) -> str | None:
@@ -132,7 +132,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
             model.save_replay_buffer(p["buffer"])
         p["state"].write_text(json.dumps(state, indent=1, default=float))
         if not p["weights"].exists() or state.get("best") is None:
-            model.save(p["weights"])
+            save_policy(model, p["weights"])
         actor_from = None
         if anchor is not None and anchor.delay > 0:  # the first actor update, in transitions
             actor_from = int(state.get("sac_start_timesteps", 0)) + anchor.delay * int(args.n_agents) // max(1, args.gradient_steps)
@@ -200,7 +200,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
             sc = score(ev)
             if state.get("best") is None or sc > state["best"]["score"]:
                 state["best"] = {"timesteps": t, "score": sc, "eval": ev}
-                self.model.save(p["weights"])
+                save_policy(self.model, p["weights"])
             log(f"[{t} transitions, {time.time() - t_start:.0f} s] eval: " + json.dumps(
                 {k: v for k, v in ev.items() if k not in ("seeds",)}, default=float))
             write_outputs()

@@ -66,7 +66,9 @@ def encode_checkpoint(ckpt: Checkpoint) -> bytes:
     arrays = {f"state.{k}": v for k, v in ckpt.state.items()}
     arrays.update({f"history.{k}": v for k, v in ckpt.history.items()})
     buf = io.BytesIO()
-    np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_json_value).encode(), np.uint8), **arrays)
+    # allow_pickle: the default, named so that mypy does not match **arrays against it
+    np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_json_value).encode(), np.uint8), allow_pickle=True,
+             **arrays)
     return buf.getvalue()
 
 
@@ -115,11 +117,13 @@ def decode_checkpoint(data: bytes, run_id: str | None = None, robot: int | None 
         raise CheckpointError(f"{where} is of run {meta.get('run_id')!r}, not of this run {run_id!r}")
     if robot is not None and meta.get("robot") != int(robot):
         raise CheckpointError(f"{where} is robot {meta.get('robot')!r}'s, not robot {robot}'s")
-    state = {k: files.get(f"state.{k}") for k in meta.get("state", [])}
-    history = {k: files.get(f"history.{k}") for k in meta.get("history", [])}
-    lost = [k for k, v in {**state, **history}.items() if v is None]
+    state_names, history_names = list(meta.get("state", [])), list(meta.get("history", []))
+    lost = ([k for k in state_names if f"state.{k}" not in files]
+            + [k for k in history_names if f"history.{k}" not in files])
     if lost or not isinstance(meta.get("tick"), int):
         raise CheckpointError(f"{where} is incomplete (missing {', '.join(lost) or 'tick'})")
+    state = {k: files[f"state.{k}"] for k in state_names}
+    history = {k: files[f"history.{k}"] for k in history_names}
     return Checkpoint(run_id=str(meta["run_id"]), robot=int(meta["robot"]), tick=int(meta["tick"]), state=state,
                       counters=dict(meta.get("counters") or {}), history=history,
                       restarts=int(meta.get("restarts", 0)), restores=list(meta.get("restores") or []))

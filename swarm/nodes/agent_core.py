@@ -42,7 +42,8 @@ class AgentCore:
         self.robot = int(robot)
         if not 0 <= self.robot < sc.n_agents:
             raise ValueError(f"robot {robot} is not in a team of {sc.n_agents}")
-        self.shape = tuple(shape) if shape is not None else grid_shape(sc)
+        h, w = shape if shape is not None else grid_shape(sc)
+        self.shape = (h, w)
         self.codec = codec if codec is not None else make_codec(sc)
         self.controller = controller if controller is not None else make_controller(sc)
         ids = np.array([self.robot], dtype=np.int64)

@@ -47,6 +47,7 @@ import numpy as np
 
 from agents.types import ShareMessage
 
+from ..keys import CTL_RUN
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, PositionReport
 from ..transport import AliveEvent, Received
@@ -196,7 +197,7 @@ class _Agent:
         elif key == self.down_key:
             for msg in self.down_parser.parse(item.payload):
                 self.counts["positions" if isinstance(msg, PositionReport) else "heartbeats"] += 1
-        elif key == self.k.run:
+        elif key == self.k.ctl(CTL_RUN):
             try:
                 cmd = decode_control(item.payload)
             except WireError as exc:
@@ -265,7 +266,7 @@ class _Agent:
         share = encode_share(out.share)
         # signing timestamps must increase along the payload: heartbeat first, then the setpoint
         beat = self.encoder.heartbeat(s) if s % HEARTBEAT_EVERY == 0 else b""
-        frame_up = beat + self.encoder.setpoint(s, out.sent)
+        frame_up = beat + self.encoder.setpoint(s, out.sent.tolist())
         self.shell.put(self.tx_key, share)
         self.shell.put(self.up_key, frame_up)
         self.step_s += time.perf_counter() - t0
@@ -342,7 +343,7 @@ class _Agent:
         for name, arr in self.restored_maps.items():  # what the last restart restored
             arrays[f"restored_{name}"] = arr
         tmp = out / f"agent-{r}.tmp.npz"
-        np.savez_compressed(tmp, **arrays)
+        np.savez_compressed(tmp, allow_pickle=True, **arrays)  # the default, named so that mypy does not match **arrays against it
         tmp.replace(out / f"agent-{r}.npz")
         write_json(out / f"agent-{r}.json", {
             "robot": r, "status": status, "last_tick": self.done_tick, **self.counts,
@@ -427,7 +428,7 @@ async def run_agent(opts: NodeOptions, robot: int, keys_dir: Path | None = None,
             agent.save_checkpoint(ckpt.tick)  # the same state, counting this restart
         k = shell.keys
         inbox = shell.inbox
-        for key_expr in (agent.sensor_key, agent.rx_key, agent.down_key, k.run):
+        for key_expr in (agent.sensor_key, agent.rx_key, agent.down_key, k.ctl(CTL_RUN)):
             inbox.add(key_expr)
         inbox.add_alive(agent.sim_alive_key)
         inbox.add_alive(agent.radio_alive_key)

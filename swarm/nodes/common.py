@@ -171,7 +171,7 @@ def grid_shape(sc: Scenario) -> tuple[int, int]:
     if sc.map_path:
         from ..scenario import build_grid
 
-        return tuple(build_grid(sc).shape)  # type: ignore[return-value]
+        return tuple(build_grid(sc).shape)
     size = sc.preset.world.size
     return (size, size)
 

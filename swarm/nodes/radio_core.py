@@ -42,9 +42,10 @@ def faults_after(current: LinkFaults, cmd: FaultCommand, n: int) -> LinkFaults:
     if cmd.op == "clear":
         if cmd.link is None:
             return LinkFaults()
+        link = (int(cmd.link[0]), int(cmd.link[1]))
         per = dict(current.per_link)
-        per.pop(tuple(cmd.link), None)
-        return replace(current, per_link=per, down=current.down - {tuple(cmd.link)})
+        per.pop(link, None)
+        return replace(current, per_link=per, down=current.down - {link})
     if cmd.op != "set":
         raise ValueError(f"unknown faults op {cmd.op!r}")
     f = current

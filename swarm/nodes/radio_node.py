@@ -43,6 +43,7 @@ import numpy as np
 
 from agents.types import ShareMessage
 
+from ..keys import CTL_FAULTS, CTL_FAULTS_STATE, CTL_READY, CTL_RUN, CTL_WORLD
 from ..transport import AliveEvent, Received
 from ..wire.control import FaultCommand, RunCommand, decode_control
 from ..wire.rejects import RejectCounter, WireError
@@ -177,7 +178,7 @@ class _Radio:
 
     def on_query(self, query) -> None:  # zenoh thread: reply with the last snapshot only
         try:
-            query.reply(self.k.faults_state, self._state_bytes)
+            query.reply(self.k.ctl(*CTL_FAULTS_STATE), self._state_bytes)
         except Exception as exc:  # pragma: no cover - the querier went away
             self.log.debug("faults state query: %s", exc)
 
@@ -260,7 +261,7 @@ class _Radio:
                 return
             slot[r] = (item.payload, msg)
             return
-        if item.key == self.k.world:
+        if item.key == self.k.ctl(CTL_WORLD):
             try:
                 w = decode_world(item.payload, n=self.n)
             except WireError as exc:
@@ -293,7 +294,7 @@ class _Radio:
                 else:
                     self.persist()  # the run started: a radio started later is a restart
             return
-        if item.key == self.k.faults:
+        if item.key == self.k.ctl(CTL_FAULTS):
             try:
                 cmd = decode_control(item.payload)
             except WireError as exc:
@@ -307,7 +308,7 @@ class _Radio:
             self.persist()  # before the state says it holds the command: `faults set` returns on that
             self._refresh_state()
             return
-        if item.key == self.k.run:
+        if item.key == self.k.ctl(CTL_RUN):
             try:
                 cmd = decode_control(item.payload)
             except WireError as exc:
@@ -469,7 +470,7 @@ class _Radio:
                 if now - last_ready > 0.2:
                     last_ready = now
                     reach = [r for r in range(self.n) if self.shell.bridge.has_subscribers(self.rx_key[r])]
-                    self.shell.put(self.k.ready, encode_ready("radio", reach))
+                    self.shell.put(self.k.ctl(CTL_READY), encode_ready("radio", reach))
                 left = 0.05 if left is None else min(left, 0.05)
             elif left is None or left > 0.5:
                 left = 0.5  # look at stop conditions now and then
@@ -511,7 +512,7 @@ def write_results(run_dir: Path, radio: _Radio, summary: dict) -> None:
               "bytes": np.asarray([radio.bytes_per_tick[t] for t in ticks], np.int64)}
     arrays.update({f"count_{k}": v for k, v in radio.core.model.counts.items()})
     tmp = out / "radio.tmp.npz"
-    np.savez(tmp, **arrays)
+    np.savez(tmp, allow_pickle=True, **arrays)  # the default, named so that mypy does not match **arrays against it
     tmp.replace(out / "radio.npz")
     write_json(out / "radio.json", summary)
 
@@ -534,12 +535,12 @@ async def run_radio(opts: NodeOptions, log=None, sim_grace: float = DEFAULT_SIM_
         k = shell.keys
         inbox = shell.inbox
         inbox.add(k.all_radio_tx)
-        inbox.add(k.world)
-        inbox.add(k.faults)
-        inbox.add(k.run)
+        inbox.add(k.ctl(CTL_WORLD))
+        inbox.add(k.ctl(CTL_FAULTS))
+        inbox.add(k.ctl(CTL_RUN))
         inbox.add_alive(k.all_alive)
-        queryable = shell.session.declare_queryable(k.faults_state, radio.on_query)
-        for key in radio.rx_key + [k.ready]:
+        queryable = shell.session.declare_queryable(k.ctl(*CTL_FAULTS_STATE), radio.on_query)
+        for key in radio.rx_key + [k.ctl(CTL_READY)]:
             shell.bridge.publisher(key)
         shell.bridge.declare_alive(k.alive_service("radio"))
         write_json(results_dir(opts.run_dir) / "radio.ready", {"pid": os.getpid(), "listen": list(opts.transport.listen or ())})

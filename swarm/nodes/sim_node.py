@@ -39,11 +39,12 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from ..keys import KeyExprError
+from ..keys import CTL_PROGRESS, CTL_READY, CTL_RUN, CTL_WORLD, KeyExprError
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
 from ..transport import AliveEvent, Received
@@ -138,13 +139,13 @@ class _Sim:
                 else:
                     self.heartbeats[r] += 1
             return
-        if item.key == self.k.ready:
+        if item.key == self.k.ctl(CTL_READY):
             with self.rejects.guard():
                 ready = decode_ready(item.payload)
                 if ready.role == "radio":
                     self.radio_ready = set(ready.robots)
             return
-        if item.key == self.k.run:
+        if item.key == self.k.ctl(CTL_RUN):
             with self.rejects.guard():
                 cmd = decode_control(item.payload)
                 if isinstance(cmd, RunCommand) and cmd.op == "stop" and cmd.reason != "done":
@@ -181,7 +182,7 @@ class _Sim:
                 self.log.warning("the radio is back at tick %d: repeating the world of this tick for it", self.world.tick)
                 self.events.append({"tick": self.world.tick, "role": "radio", "event": "rejoined", "wall": time.time()})
                 if self.world_msg is not None:
-                    self.shell.put(self.k.world, self.world_msg)
+                    self.shell.put(self.k.ctl(CTL_WORLD), self.world_msg)
             self.radio_alive = ev.alive
             if not ev.alive:
                 self.radio_ready = set()
@@ -202,7 +203,7 @@ class _Sim:
         opts, n = self.opts, self.n
         t0 = time.monotonic()
         last_log = t0
-        need_subs = self.sensor_key + [self.k.world]
+        need_subs = self.sensor_key + [self.k.ctl(CTL_WORLD)]
         while self.stop_request is None:
             everyone = self.alive.all() and self.radio_alive
             if everyone and self.radio_ready >= set(range(n)):
@@ -232,7 +233,7 @@ class _Sim:
         t0 = time.monotonic()
         while self.stop_request is None:
             if (self.alive >= want).all() and self.radio_alive:
-                subs = [self.sensor_key[r] for r in np.flatnonzero(want)] + [self.k.world]
+                subs = [self.sensor_key[r] for r in np.flatnonzero(want)] + [self.k.ctl(CTL_WORLD)]
                 if await self.shell.bridge.wait_subscribers(subs, timeout=0.5):
                     break
             if time.monotonic() - t0 > limit:
@@ -260,9 +261,9 @@ class _Sim:
         live = np.flatnonzero(self.live)
         # what the agents wait for first (their frames), then the radio's world, then MAVLink
         for r in live:
-            put(self.sensor_key[r], encode_sensor(k, r, pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
+            put(self.sensor_key[r], encode_sensor(k, int(r), pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
         self.world_msg = encode_world(k, pos, self.live)
-        put(self.k.world, self.world_msg)
+        put(self.k.ctl(CTL_WORLD), self.world_msg)
         beat = k % HEARTBEAT_EVERY == 0
         for r in live:
             enc = self.encoders[r]
@@ -276,7 +277,7 @@ class _Sim:
         latest, alive = self.latest, self.alive
         need = [int(r) for r in np.flatnonzero(self.live)]
         while self.stop_request is None:
-            need = [r for r in need if alive[r] and (latest[r] is None or latest[r].tick != k)]
+            need = [r for r in need if alive[r] and ((sp := latest[r]) is None or sp.tick != k)]
             if not need:
                 break
             if deadline is None:
@@ -286,7 +287,7 @@ class _Sim:
             if timeout <= 0:
                 break
             await self.pump(timeout)
-        return self._accel(lambda sp: sp is not None and sp.tick == k)
+        return self._accel(lambda sp: sp.tick == k)
 
     async def collect_realtime(self, until: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         while self.stop_request is None:
@@ -295,9 +296,10 @@ class _Sim:
                 break
             await self.pump(left)
         k = self.world.tick
-        return self._accel(lambda sp: sp is not None and k - STALE_TICKS <= sp.tick <= k)
+        return self._accel(lambda sp: k - STALE_TICKS <= sp.tick <= k)
 
-    def _accel(self, usable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _accel(self, usable: Callable[[Setpoint], bool]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The accelerations of the tick from each robot's latest setpoint where ``usable``."""
         k = self.world.tick
         accel = np.zeros((self.n, 2))
         failsafe = np.zeros(self.n, dtype=bool)
@@ -305,7 +307,7 @@ class _Sim:
             if not (self.live[r] and self.alive[r]):
                 continue  # lost during the tick: stopped, not a failsafe
             sp = self.latest[r]
-            if usable(sp):
+            if sp is not None and usable(sp):
                 accel[r] = sp.accel
             else:
                 failsafe[r] = True
@@ -345,7 +347,7 @@ class _Sim:
             reason = w.done()
             if self.ckpt is not None and reason is None and w.tick % self.checkpoint_every == 0:
                 self.ckpt.write(self.counters(), self.tick_wall)
-            self.shell.put(self.k.progress, encode_progress(Progress(
+            self.shell.put(self.k.ctl(CTL_PROGRESS), encode_progress(Progress(
                 tick=w.tick, coverage=w.coverage, live=tuple(np.flatnonzero(live).tolist()),
                 lost=tuple(np.flatnonzero(~self.alive).tolist()), failsafe=int(self.failsafe.sum()),
                 done=reason is not None)))
@@ -364,7 +366,7 @@ class _Sim:
         last = -1.0
         while time.monotonic() - t0 < 10.0:
             if time.monotonic() - last > 0.5:
-                put(self.k.run, stop)
+                put(self.k.ctl(CTL_RUN), stop)
                 last = time.monotonic()
             if not self.alive.any() and not self.radio_alive:
                 break
@@ -372,6 +374,7 @@ class _Sim:
 
     def summary(self, reason: str) -> dict:
         w = self.world
+        assert w.state.rejected_commands is not None  # RobotState fills its counters with zeros
         lost = sorted({e["robot"] for e in self.events if e.get("event") == "lost" and "robot" in e})
         ticks = np.asarray(self.tick_wall)
         return {
@@ -395,10 +398,11 @@ class _Sim:
         }
 
 
-def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=(), earlier: list[dict] = ()) -> None:
+def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=(), earlier: Sequence[dict] = ()) -> None:
     out = results_dir(run_dir)
     tmp = out / "sim.tmp.npz"
-    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), **world.arrays(earlier))
+    # allow_pickle: the default, named so that mypy does not match **arrays against it
+    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), allow_pickle=True, **world.arrays(earlier))
     tmp.replace(out / "sim.npz")
     write_json(out / "sim.json", summary)
 
@@ -437,12 +441,12 @@ async def run_sim(opts: NodeOptions, keys_dir: Path | None = None, frame_every: 
             log.warning("resuming from the checkpoint of tick %d (restart %d)", world.tick, sim.restarts)
         k = shell.keys
         shell.inbox.add(k.all_mavlink_up)
-        shell.inbox.add(k.ready)
-        shell.inbox.add(k.run)
+        shell.inbox.add(k.ctl(CTL_READY))
+        shell.inbox.add(k.ctl(CTL_RUN))
         shell.inbox.add_alive(k.all_alive)
         shell.bridge.declare_alive(k.alive_service("sim"))
         write_json(results_dir(opts.run_dir) / "sim.ready", {"pid": os.getpid(), "listen": list(opts.transport.listen or ())})
-        for key in sim.sensor_key + sim.down_key + [k.world, k.progress, k.run]:
+        for key in sim.sensor_key + sim.down_key + [k.ctl(CTL_WORLD), k.ctl(CTL_PROGRESS), k.ctl(CTL_RUN)]:
             shell.bridge.publisher(key)
         log.info("sim up: run %s, %d robots, %s, deadline %s, listening %s", opts.run_id, world.n, opts.clock,
                  "none" if opts.deadline is None else f"{opts.deadline:g} s", list(opts.transport.listen or ()))

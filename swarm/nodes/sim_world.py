@@ -11,6 +11,7 @@ import json
 import os
 import time
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -171,7 +172,7 @@ class SimWorld:
         self.self_exp = np.array(arrays["self_exp"], dtype=np.uint64)
         if self.self_exp.shape != (self.n, self.grid.shape[0], bitmaps.words_per_row(self.grid.shape[1])):
             raise CheckpointError(f"checkpoint maps have shape {self.self_exp.shape}, this world needs another")
-        rec = {name: [] for name in self.rec}
+        rec: dict[str, list] = {name: [] for name in self.rec}
         spawn = self.spawn_state
         rec["pos"], rec["vel"] = [spawn.pos.copy()], [spawn.vel.copy()]
         frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
@@ -199,7 +200,7 @@ class SimWorld:
             return "max_steps"
         return None
 
-    def arrays(self, earlier: list[dict] = ()) -> dict[str, np.ndarray]:
+    def arrays(self, earlier: Sequence[dict] = ()) -> dict[str, np.ndarray]:
         """The whole episode's record as arrays; ``earlier``: the journal chunks of the ticks
         before :attr:`rec_from` (consecutive from tick 0; needed once memory was spilled)."""
         n, r = self.n, self.rec
@@ -207,7 +208,7 @@ class SimWorld:
             got = sum(int(c["t1"]) - int(c["t0"]) for c in earlier if int(c["t1"]) <= self.rec_from)
             if got != self.rec_from:
                 raise ValueError(f"arrays() needs the journal of ticks 0..{self.rec_from - 1}, got {got} ticks")
-            old = {name: [] for name in r}
+            old: dict[str, list] = {name: [] for name in r}
             frames: dict[str, list] = {"tick": [], "union": [], "pos": []}
             old["pos"], old["vel"] = [self.spawn_state.pos.copy()], [self.spawn_state.vel.copy()]
             for c in earlier:
@@ -292,7 +293,9 @@ class Checkpointer:
                 "tick": w.tick, "coverage": w.coverage, "journal_bytes": self.journal_bytes, "counters": counters,
                 "wall": time.time()}
         buf = io.BytesIO()
-        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=json_default).encode(), np.uint8), **w.state_arrays())
+        # allow_pickle: the default, named so that mypy does not match **arrays against it
+        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=json_default).encode(), np.uint8), allow_pickle=True,
+                 **w.state_arrays())
         data = buf.getvalue()
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_bytes(data)

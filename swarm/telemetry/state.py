@@ -138,15 +138,18 @@ class TelemetryState:
         except KeyExprError as exc:
             self.rejects.reject(exc)
             return []
-        if parsed.kind == "mavlink_down":
-            return self._downlink(parsed.robot, payload)
-        if parsed.kind == "radio_tx":
-            r = self.robot(parsed.robot)
-            r.share_sent += 1
-            r.share_sent_bytes += len(payload)
-            r.link_dirty = True
-        elif parsed.kind == "radio_rx":
-            self._bundle(parsed.robot, payload)
+        if parsed.kind in ("mavlink_down", "radio_tx", "radio_rx"):
+            robot = parsed.robot
+            assert robot is not None  # Keys.parse gives every robot key its robot id
+            if parsed.kind == "mavlink_down":
+                return self._downlink(robot, payload)
+            if parsed.kind == "radio_tx":
+                r = self.robot(robot)
+                r.share_sent += 1
+                r.share_sent_bytes += len(payload)
+                r.link_dirty = True
+            else:
+                self._bundle(robot, payload)
         elif parsed.kind == "ctl":
             self._control(parsed.name or "", payload)
         return []

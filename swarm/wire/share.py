@@ -45,7 +45,7 @@ from .rejects import WireError
 
 __all__ = ["PAYLOAD_DTYPES", "RadioBundle", "encode_share", "decode_share", "encode_bundle", "decode_bundle"]
 
-PAYLOAD_DTYPES = {"float32": np.dtype("<f4"), "float16": np.dtype("<f2"), "int8": np.dtype("i1")}
+PAYLOAD_DTYPES: dict[str, np.dtype] = {"float32": np.dtype("<f4"), "float16": np.dtype("<f2"), "int8": np.dtype("i1")}
 
 _CODEC_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:+-]{0,63}\Z")
 

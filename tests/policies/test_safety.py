@@ -152,4 +152,5 @@ def test_the_plain_clone_records_no_safety_term_and_the_shaped_one_does(tmp_path
     ns = build_parser().parse_args(["train", "navigation", "--out", "runs/x.zip", "--bc-steps", "10", "--safety-weight", "0.2"])
     a = args_from_namespace(ns, "navigation")
     assert a.safety_weight == 0.2 and a.safety_margin == 0.5
-    assert args_from_namespace(build_parser().parse_args(["train", "navigation", "--out", "runs/x.zip", "--bc-steps", "10"]), "navigation").safety_weight == 0.0
+    plain = build_parser().parse_args(["train", "navigation", "--out", "runs/x.zip", "--bc-steps", "10"])
+    assert args_from_namespace(plain, "navigation").safety_weight == 0.0

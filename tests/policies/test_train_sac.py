@@ -421,3 +421,27 @@ def test_init_from_another_network_is_a_clear_error(tmp_path):
     train(_args(clone, steps=40), log=lambda s: None)
     with pytest.raises(ValueError, match="another network"):
         train(_args(tmp_path / "x" / "nav.zip", init_from=str(clone), net_arch=[16, 16], steps=40), log=lambda s: None)
+
+
+def test_shipped_file_drops_optimiser_moments_but_acts_and_loads_the_same(tmp_path):
+    import zipfile
+
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+
+    from policies.sac.outputs import save_policy
+
+    model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=50, batch_size=32, seed=0, device="cpu")
+    model.learn(120)
+    before = {k: v.clone() for k, v in model.actor.optimizer.state[next(iter(model.actor.optimizer.state))].items()}
+    model.save(tmp_path / "full.zip")
+    save_policy(model, tmp_path / "ship.zip")
+    with zipfile.ZipFile(tmp_path / "full.zip") as a, zipfile.ZipFile(tmp_path / "ship.zip") as b:
+        full, ship = a.getinfo("actor.optimizer.pth").file_size, b.getinfo("actor.optimizer.pth").file_size
+        assert a.read("policy.pth") == b.read("policy.pth")
+    assert ship < full / 3
+    after = model.actor.optimizer.state[next(iter(model.actor.optimizer.state))]
+    assert all(bool((before[k] == after[k]).all()) for k in before)  # the run itself keeps its moments
+    obs = np.random.default_rng(0).uniform(-1, 1, (5, 3)).astype(np.float32)
+    np.testing.assert_array_equal(SAC.load(tmp_path / "ship.zip", device="cpu").predict(obs, deterministic=True)[0],
+                                  model.predict(obs, deterministic=True)[0])

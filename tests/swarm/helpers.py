@@ -192,6 +192,20 @@ def wait_until(cond, timeout: float, what: str, poll: float = 0.05):
         time.sleep(poll)
 
 
+def happens_within(cond, bound: float, poll: float = 0.05) -> bool:
+    """Poll ``cond()`` for ``bound`` s: True as soon as it holds, False if it never did.  For
+    what no ordering can prove absent (a link that must never form, a world that must wait):
+    ``assert not happens_within(forbidden, bound)`` fails at once when it happens, and says
+    that the bound, not an ordering, is the evidence."""
+    end = time.monotonic() + bound
+    while True:
+        if cond():
+            return True
+        if time.monotonic() >= end:
+            return False
+        time.sleep(poll)
+
+
 def restart_command(cmd: list[str], *extra: str) -> list[str]:
     """A process's command from ``processes.json`` to start it again by hand: without
     ``--supervised`` (the launcher is not its parent), plus ``extra`` flags."""

@@ -163,12 +163,20 @@ def test_no_link_without_a_valid_credential(keys_dir, hub):
         zenoh.open(bad).close()
     # peer mode: the session opens but no link is made, so nothing it puts arrives
     anon = zenoh.open(_base("peer", connect=[hub.ep]))
+    good = _robot(keys_dir, hub, 2, "peer")  # dials the hub at the same time, with its credential
     try:
-        anon.put(K.mavlink_up(0), b"anonymous")
-        time.sleep(0.5)
-        assert list(anon.info.peers_zid()) == []
-        assert b"anonymous" not in hub.data.payloads()
+        assert _wait(lambda: list(good.info.peers_zid()) != []), "the hub accepts no link at all?"
+
+        def leaked():  # put again on every poll: a link made late would carry it
+            anon.put(K.mavlink_up(0), b"anonymous")
+            return list(anon.info.peers_zid()) != [] or b"anonymous" in hub.data.payloads()
+
+        # No ordering can show that a link never forms (there is no link for a later marker to
+        # follow), so a bound is the only way: poll for the link, or a put of it, for 1 s (a few
+        # connect retries of 100-500 ms) after a credentialed session dialling alongside linked.
+        assert not _wait(leaked, 1.0)
     finally:
+        good.close()
         anon.close()
 
 
@@ -182,11 +190,13 @@ def test_robot_cannot_publish_on_another_robots_keys(keys_dir, hub, mode):
                   K.faults: b"forged-faults", K.run: b"forged-stop", K.mavlink_up(2): b"forged-up2"}
         for key, payload in forged.items():
             r1.put(key, payload)
+        # markers on robot 1's own keys, after the forged puts: zenoh delivers one session's
+        # puts on its one link (to the hub) in order, so a forged put let through would have
+        # reached the hub's subscriber before them
         r1.put(K.mavlink_up(1), b"own-up")
         r1.put(K.radio_tx(1), b"own-tx")
         pub0.put(b"genuine")
         assert _wait(lambda: {b"genuine", b"own-up", b"own-tx"} <= set(hub.data.payloads()))
-        time.sleep(0.3)  # anything forged would have arrived by now, on the same link, in order
         got = hub.data.payloads()
         assert not set(forged.values()) & set(got), got
         assert hub.data.keys().count(K.mavlink_up(0)) == 1
@@ -203,17 +213,19 @@ def test_robot_cannot_fake_liveliness_or_eavesdrop(keys_dir, hub, mode):
         sub = r1.declare_subscriber(K.sensor(0), stolen)
         own = Log()
         sub_own = r1.declare_subscriber(K.sensor(1), own)
+        # the real token is the marker: declared after the fake one, on the same link, it
+        # reaches the hub after the fake one would have
         fake = r1.liveliness().declare_token(K.alive(0))
         real = r1.liveliness().declare_token(K.alive(1))
         assert _wait(lambda: K.alive(1) in hub.alive.keys())
-        time.sleep(0.3)
         assert K.alive(0) not in hub.alive.keys()
         pub1 = hub.session.declare_publisher(K.sensor(1))
         assert _wait(lambda: pub1.matching_status.matching)
+        # and robot 1's own sensor message, put after robot 0's on the hub's one link to robot
+        # 1: robot 0's, if it were routed there, would be delivered first
         hub.session.put(K.sensor(0), b"robot0-sensor")
         pub1.put(b"robot1-sensor")
         assert _wait(lambda: own.payloads() == [b"robot1-sensor"])
-        time.sleep(0.2)
         assert stolen.payloads() == []
         for x in (sub, sub_own, fake, real, pub1):
             x.undeclare()
@@ -281,19 +293,26 @@ def test_peer_listener_bypasses_the_hub(keys_dir, hub, robot0):
     try:
         seen = Log()
         sub = r0.declare_subscriber(K.sensor(0), seen)
-        anon_linked = _wait(lambda: len(list(anon.info.peers_zid())) == 1, 2.0 if robot0 == "open_listener" else 1.0)
-        authed_linked = len(list(authed.info.peers_zid())) == 1
-        assert anon_linked is (robot0 == "open_listener")
-        assert not authed_linked  # a credentialed session needs a listener with usrpwd and a dictionary
-        time.sleep(0.2)
-        anon.put(K.sensor(0), b"forged-anon")
-        authed.put(K.sensor(0), b"forged-authed")
+        refused = [(authed, b"forged-authed")]  # a credentialed session needs a listener with usrpwd and a dictionary
         if robot0 == "open_listener":
+            assert _wait(lambda: len(list(anon.info.peers_zid())) == 1), "the bypass no longer works?"
+            probe = anon.declare_publisher(K.sensor(0))
+            assert _wait(lambda: probe.matching_status.matching)  # robot 0's subscriber is known over the link
+            anon.put(K.sensor(0), b"forged-anon")
             assert _wait(lambda: b"forged-anon" in seen.payloads()), "the bypass no longer works?"
+            probe.undeclare()
         else:
-            time.sleep(0.4)
-            assert seen.payloads() == []
-        assert b"forged-authed" not in seen.payloads()
+            refused.append((anon, b"forged-anon"))
+
+        def leaked():  # put again on every poll: a link made late would carry it
+            for session, payload in refused:
+                session.put(K.sensor(0), payload)
+            return any(list(session.info.peers_zid()) != [] or payload in seen.payloads() for session, payload in refused)
+
+        # No ordering can show that a link never forms (there is no link for a later marker to
+        # follow), so a bound is the only way: poll for a link, or a put over one, for 1 s (a
+        # few connect retries of 100-500 ms).
+        assert not _wait(leaked, 1.0)
         sub.undeclare()
     finally:
         authed.close()

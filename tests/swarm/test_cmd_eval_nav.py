@@ -4,8 +4,8 @@ import argparse
 
 import pytest
 
+from swarm.args import seed_range
 from swarm.cli import main
-from swarm.cmd_eval_nav import seed_range
 
 
 def test_seed_ranges():

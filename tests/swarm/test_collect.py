@@ -94,3 +94,60 @@ def test_unusable_run_dirs_are_one_line_errors(finished_run, tmp_path, capsys):
     assert "--watch 5 names no robot" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["collect", "--run-dir", str(finished_run), "--wait", "-1"])
+
+
+def _local(cmd, root, router):
+    """A compose command on this machine: the volumes under ``root``, the router on loopback."""
+    swap = lambda a: a.replace("tcp/router:7447", router).replace("/runs/", f"{root}/runs/").replace(  # noqa: E731
+        "/broker", f"{root}/broker")
+    return [swap(a) for a in cmd]
+
+
+def test_a_compose_run_gives_the_launchers_results(finished_run, tmp_path):
+    """The compose file's services, run as local processes in their order (setup; sim, radio;
+    agents through their restart entrypoint; then the collector) against a zenoh router, give
+    the metrics the launcher gave for the same scenario (lockstep: the same run)."""
+    import os
+
+    import yaml
+    import zenoh
+
+    from swarm.transport import free_tcp_port, tcp_endpoint
+
+    text = (tmp_path / "c.yaml")
+    assert main(["compose", "--agents", "2", "--planner", "random", "--max-steps", "40", "--frame-every", "20",
+                 "--watch", "1", "--seed", "3", "--out", str(text)]) == 0
+    services = yaml.safe_load(text.read_text())["services"]
+    router = tcp_endpoint(free_tcp_port())
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"router"')
+    cfg.insert_json5("listen/endpoints", json.dumps([router]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    bin_dir = os.path.dirname(sys.executable)
+    procs = {}
+    with zenoh.open(cfg):
+        assert main(_local(services["setup"]["command"], tmp_path, router)) == 0
+        try:
+            for name in ("sim", "radio", "agent-0", "agent-1"):
+                s = services[name]
+                env = dict(os.environ, **s["environment"], PATH=f"{bin_dir}:{os.environ['PATH']}")
+                entry = [a.replace("$$", "$") for a in s.get("entrypoint", [])]
+                argv = (_local(entry, tmp_path, router) if entry else [sys.executable, "-m", "swarm.cli"])
+                procs[name] = subprocess.Popen(argv + _local(s["command"], tmp_path, router), env=env,
+                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            assert procs["sim"].wait(timeout=120) == 0
+            assert main(_local(services["collector"]["command"], tmp_path, router)) == 0
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.kill()
+                p.wait(10)
+    run = tmp_path / "runs" / "compose"
+    assert (run / "nodes" / "agent-1.started").is_file()  # the entrypoint marked the first start
+    for name in OUTPUTS:
+        assert (run / name).is_file(), name
+    got, ran = _metrics(run), _metrics(finished_run)
+    assert got["distributed"]["missing_maps"] == [] and got["distributed"]["agent_status"] == \
+        ran["distributed"]["agent_status"]
+    core = lambda m: {k: v for k, v in m.items() if k not in ("wall_s", "distributed")}  # noqa: E731
+    assert core(got) == core(ran)

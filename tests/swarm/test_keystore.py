@@ -1,10 +1,11 @@
+import hashlib
 import os
 import stat
 
 import pytest
 
 from swarm.cli import main as cli_main
-from swarm.keystore import KeyStore, KeyStoreError, key_path, load_key, load_keys, write_keys
+from swarm.keystore import KeyStore, KeyStoreError, key_path, load_key, load_keys, passphrase_key, write_keys
 from swarm.mavlink import MavlinkEncoder, MavlinkParser
 
 posix_only = pytest.mark.skipif(os.name != "posix", reason="file modes are POSIX")
@@ -78,3 +79,33 @@ def test_cli(tmp_path, capsys):
     assert cli_main(["keys", "--agents", "4", "--out", str(out), "--force"]) == 0
     with pytest.raises(SystemExit):
         cli_main(["keys", "--agents", "0", "--out", str(out)])
+
+
+def test_passphrase_key_is_mavproxys():
+    """MAVProxy's `signing setup WORD`: key = sha256(WORD as ASCII)."""
+    assert passphrase_key("correct-horse") == hashlib.sha256(b"correct-horse").digest()
+    assert passphrase_key("a") != passphrase_key("b")
+    for bad, why in (("", "empty"), ("two words", "whitespace"), ("tab\there", "whitespace"),
+                     ("gr\u00fcezi", "non-ASCII")):
+        with pytest.raises(KeyStoreError, match=why):
+            passphrase_key(bad)
+
+
+def test_write_keys_from_a_passphrase(tmp_path):
+    write_keys(tmp_path / "same", 3, passphrase="swarm")
+    assert load_keys(tmp_path / "same", range(3)) == {r: hashlib.sha256(b"swarm").digest() for r in range(3)}
+    write_keys(tmp_path / "each", 3, passphrase="r{id}-x")
+    keys = load_keys(tmp_path / "each", range(3))
+    assert keys == {r: hashlib.sha256(f"r{r}-x".encode()).digest() for r in range(3)}
+    with pytest.raises(KeyStoreError, match="whitespace"):
+        write_keys(tmp_path / "bad", 2, passphrase="not one word")
+    assert not (tmp_path / "bad").exists()  # refused before anything was written
+
+
+def test_cli_passphrase(tmp_path, capsys):
+    out = tmp_path / "keys"
+    assert cli_main(["keys", "--agents", "2", "--out", str(out), "--passphrase", "hunter2"]) == 0
+    assert "2 signing keys" in capsys.readouterr().out
+    assert load_key(key_path(out, 1)) == hashlib.sha256(b"hunter2").digest()
+    assert cli_main(["keys", "--agents", "2", "--out", str(tmp_path / "k2"), "--passphrase", "\u00e9t\u00e9"]) == 2
+    assert "non-ASCII" in capsys.readouterr().err

@@ -22,6 +22,7 @@ from tests.swarm.helpers import (
     BackgroundRun,
     compare_with_reference,
     embedded_reference,
+    happens_within,
     load_run,
     pids_alive,
     wait_for_file,
@@ -119,8 +120,18 @@ def test_hold_waits_for_the_robot_started_by_hand(tmp_path):
     bg = BackgroundRun(sc, out, hold=0, record=True, run_timeout=90).start()
     held = json.loads(wait_for_file(out / "hold.json", 60).read_text())
     assert held["robot"] == 0 and held["command"][1:4] == ["-m", "swarm.cli", "agent"]
-    time.sleep(1.5)
-    assert not (out / "nodes" / "sim.json").exists(), "the world did not wait"
+    # the other robots are up, waiting for the sim: a world that did not wait would start now
+    for r in (1, 2):
+        log_r = wait_for_file(out / "logs" / f"agent-{r}.log", 60)
+        assert happens_within(lambda r=r, log_r=log_r: f"robot {r} up" in log_r.read_text(), 60), f"robot {r} is not up"
+    sim_log = out / "logs" / "sim.log"
+
+    def started() -> bool:  # tick 0 (the sim's line before it), or the run's end
+        return (sim_log.is_file() and "everyone is here" in sim_log.read_text()) or (out / "nodes" / "sim.json").exists()
+
+    # Nothing the sim sends says "not yet", so no marker can prove that the world waits: a bound
+    # is the only way.  Poll for tick 0 for 1.5 s after the others are up.
+    assert not happens_within(started, 1.5), "the world did not wait"
     with open(tmp_path / "held.log", "wb") as log:
         proc = subprocess.Popen(held["command"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         try:

@@ -31,7 +31,14 @@ import zenoh
 from swarm import acl, cli  # noqa: E402
 from swarm.launcher import node_commands  # noqa: E402
 from swarm.scenario import small_scenario
-from tests.swarm.helpers import BackgroundRun, compare_with_reference, embedded_reference, load_run, wait_for_file
+from tests.swarm.helpers import (
+    BackgroundRun,
+    compare_with_reference,
+    embedded_reference,
+    happens_within,
+    load_run,
+    wait_for_file,
+)
 
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(240)]
 
@@ -109,7 +116,9 @@ def _wrong_password_sessions(endpoints: list[str], run_id: str) -> dict:
                     "transport/auth/usrpwd/user": "robot-1", "transport/auth/usrpwd/password": "guess"}.items():
         peer.insert_json5(name, json.dumps(v))
     with zenoh.open(peer) as s:
-        time.sleep(1.0)
+        # No ordering can show that a link never forms (there is no link for a later marker to
+        # follow): a bound is the only way.  Poll for a link for 1 s (a few connect retries).
+        happens_within(lambda: list(s.info.peers_zid()) != [], 1.0)
         out["peer_links"] = len(list(s.info.peers_zid()))
         for _ in range(3):
             s.put(Keys(run_id).mavlink_up(1), b"wrong-password-garbage")
@@ -241,14 +250,23 @@ def test_a_robot_claiming_the_sims_zid(tmp_path, sim_linked):
             assert [str(z) for z in radio.info.peers_zid()] == [acl.service_zid(run, "sim")]
         rogue = zenoh.open(acl.apply_connector(_peer([], [radio_ep], acl.service_zid(run, "sim")), keys, "agent", 1))
         sessions.insert(0, rogue)
-        time.sleep(1.0)
-        rogue.put(k.radio_tx(0), b"spoof-tx0")
-        rogue.put(k.faults, b"spoof-faults")
-        time.sleep(0.5)
         if sim_linked:
-            assert list(rogue.info.peers_zid()) == [] and seen == []
+            def leaked() -> bool:  # put again on every poll: a link made late would carry it
+                rogue.put(k.radio_tx(0), b"spoof-tx0")
+                rogue.put(k.faults, b"spoof-faults")
+                return list(rogue.info.peers_zid()) != [] or seen != []
+
+            # No ordering can show that a link never forms (there is no link for a later marker
+            # to follow): a bound is the only way.  Poll for a link, or a put over one, for 1.5 s.
+            assert not happens_within(leaked, 1.5)
         else:
-            assert b"spoof-tx0" in seen and b"spoof-faults" in seen, "the window closed? update the docs"
+            probe = rogue.declare_publisher(k.radio_tx(0))
+            sessions.insert(0, probe)
+            assert happens_within(lambda: probe.matching_status.matching, 10), "the window closed? update the docs"
+            rogue.put(k.radio_tx(0), b"spoof-tx0")
+            rogue.put(k.faults, b"spoof-faults")
+            assert happens_within(lambda: b"spoof-tx0" in seen and b"spoof-faults" in seen, 10), \
+                "the window closed? update the docs"
     finally:
         for s in sessions:
             try:

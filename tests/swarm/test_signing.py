@@ -9,6 +9,7 @@ key, and replayed frames, and accept a restarted robot (new process, new encoder
 going forward.
 """
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -208,3 +209,41 @@ def test_a_forged_huge_timestamp_does_not_lock_the_stream_out():
     frame[-12:-6] = (2**48 - 1).to_bytes(6, "little")
     assert parser.parse(bytes(frame)) == [] and parser.rejects["bad_signature"] == 1
     assert len(parser.parse(enc.setpoint(2, (0, 0)))) == 1
+
+
+def test_a_passphrase_key_signs_frames_a_pymavlink_peer_with_that_key_accepts():
+    """``swarm keys --passphrase WORD`` and MAVProxy's ``signing setup WORD`` hold the same key:
+    a pymavlink peer set up as MAVProxy does (sha256 of the passphrase) accepts our frames, one
+    with another passphrase does not, and frames that peer signs pass our parser."""
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from swarm.keystore import passphrase_key
+
+    key = passphrase_key("swarm-demo")
+    assert key == hashlib.sha256(b"swarm-demo").digest()
+    enc = MavlinkEncoder(3, "sim", key=key)
+    payload = enc.heartbeat(1) + enc.position(1, (10.0, 20.0), (1.0, 0.0))
+
+    def peer(secret):
+        mav = mavlink2.MAVLink(None, srcSystem=4, srcComponent=1)
+        mav.robust_parsing = True
+        mav.signing.secret_key = secret
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = 7
+        mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)  # as mavutil.setup_signing
+        return mav
+
+    good = peer(hashlib.sha256(b"swarm-demo").digest()).parse_buffer(payload)
+    assert [m.get_type() for m in good] == ["HEARTBEAT", "LOCAL_POSITION_NED"] and all(m._signed for m in good)
+    assert mavutil.mode_string_v10(good[0]) == "AUTO"
+    bad = peer(hashlib.sha256(b"swarm-demo2").digest()).parse_buffer(payload)
+    assert [m.get_type() for m in bad] == ["BAD_DATA", "BAD_DATA"]
+
+    theirs = peer(key)
+    frame = bytes(theirs.heartbeat_encode(mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                          0, 0, 4).pack(theirs))
+    parser = MavlinkParser(3, "sim", key=key)
+    (hb,) = parser.parse(frame)
+    assert isinstance(hb, Heartbeat) and hb.signed
+    assert MavlinkParser(3, "sim", key=passphrase_key("other")).parse(frame) == []

@@ -192,11 +192,16 @@ def test_no_discovery_without_endpoints():
         with open_session(TransportSettings()) as a, open_session(TransportSettings()) as b:
             ba, bb = Bridge(a), Bridge(b)
             inbox = ba.subscribe("swarm/t4/**")
+
+            def met() -> bool:
+                return inbox.qsize() > 0 or bb.has_subscribers("swarm/t4/x") or list(b.info.peers_zid()) != []
+
+            # No ordering can show that two sessions never meet (there is no link for a marker to
+            # follow): a bound is the only way.  Put for 0.4 s, failing at the first sign of a link.
             for _ in range(20):
                 bb.put("swarm/t4/x", b"hello?")
                 await asyncio.sleep(0.02)
-            assert inbox.qsize() == 0 and not bb.has_subscribers("swarm/t4/x")
-            assert list(b.info.peers_zid()) == []
+                assert not met()
 
     asyncio.run(main())
 
