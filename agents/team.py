@@ -17,6 +17,7 @@ import numpy as np
 from sim import kinematics, metrics, sensing
 from sim.config import Preset
 from sim.radio import RadioModel
+from sim.spawn import SpawnConfig, start_positions
 
 from . import bitmaps
 from .mind import Minds
@@ -65,7 +66,9 @@ class EmbeddedTeam:
     ``controller``: anything with ``reset(ids, seed)`` and ``act(view) -> (accel, targets)``
     (see :class:`agents.planning.controller.HierarchicalController`).
     ``codec``: how self maps travel on the radio.  ``watch``: robot whose maps are recorded
-    in frames.  ``frame_every``: ticks between frames (0: none).
+    in frames.  ``frame_every``: ticks between frames (0: none).  ``spawn``: where the robots
+    start (:class:`sim.spawn.SpawnConfig`; default the centre clearing), drawn from the run's
+    ``spawn`` stream; an impossible one raises :class:`sim.spawn.SpawnError` here, before tick 0.
     """
 
     grid: np.ndarray
@@ -77,6 +80,7 @@ class EmbeddedTeam:
     frame_every: int = 0
     watch: int = 0
     on_inputs: Callable[[TickInputs], None] | None = None
+    spawn: SpawnConfig = SpawnConfig()
     frames: list[Frame] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
@@ -93,8 +97,8 @@ class EmbeddedTeam:
         streams = run_seeds(self.seed)
         self.ids = np.arange(self.n_agents, dtype=np.int64)
         self.forbidden = kinematics.forbidden_grid(self.grid, cfg.world.collision_radius)
-        pos = kinematics.spawn(self.n_agents, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
-                               forbidden=self.forbidden)
+        pos = start_positions(self.spawn, self.n_agents, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
+                              forbidden=self.forbidden)
         self.state = kinematics.RobotState.at_rest(pos)
         self.radio = RadioModel(self.n_agents, cfg.radio, cfg.radio_range, streams["radio"])
         self.minds = Minds(self.ids, self.n_agents, self.grid.shape, cfg.mind, self.codec, comm_range=None)

@@ -136,6 +136,22 @@ class SingleRobotEnv(gym.Env):
         self.vec.close()
 
 
+def _vec_maker(task: str, preset: str | Preset, encoder: Any, n_agents: int,
+               config: dict[str, Any]) -> Callable[[int], TeamVecEnv]:
+    """``seed -> VecEnv`` of ``n_agents`` robots for ``task``, its config from ``config``
+    (checked now, so a wrong option fails before any world is built)."""
+    p = _preset(preset)
+    if task == "navigation":
+        nav = _config(NavEnvConfig, config, n_agents=int(n_agents))
+        enc = _encoder(encoder, p)
+        return lambda s: NavigationVecEnv(p, enc, nav, seed=s)
+    if task == "exploration":
+        expl = _config(ExplEnvConfig, config, n_agents=int(n_agents))
+        enc = _encoder(encoder, p)
+        return lambda s: ExplorationVecEnv(p, enc, expl, seed=s)
+    raise ValueError(f"task must be 'navigation' or 'exploration', got {task!r}")
+
+
 class NavigationEnv(SingleRobotEnv):
     """``swarm_explore/Navigation-v0``: one robot reaching random targets (paper Sec. 6.2).
 
@@ -145,10 +161,7 @@ class NavigationEnv(SingleRobotEnv):
 
     def __init__(self, preset: str | Preset = "small", encoder: Any = None, render_mode: str | None = None,
                  seed: int = 0, **config: Any) -> None:
-        p = _preset(preset)
-        cfg = _config(NavEnvConfig, config, n_agents=1)
-        enc = _encoder(encoder, p)
-        super().__init__(lambda s: NavigationVecEnv(p, enc, cfg, seed=s), seed=seed, render_mode=render_mode)
+        super().__init__(_vec_maker("navigation", preset, encoder, 1, config), seed=seed, render_mode=render_mode)
 
 
 class ExplorationEnv(SingleRobotEnv):
@@ -158,10 +171,7 @@ class ExplorationEnv(SingleRobotEnv):
 
     def __init__(self, preset: str | Preset = "small", encoder: Any = None, render_mode: str | None = None,
                  seed: int = 0, **config: Any) -> None:
-        p = _preset(preset)
-        cfg = _config(ExplEnvConfig, config, n_agents=1)
-        enc = _encoder(encoder, p)
-        super().__init__(lambda s: ExplorationVecEnv(p, enc, cfg, seed=s), seed=seed, render_mode=render_mode)
+        super().__init__(_vec_maker("exploration", preset, encoder, 1, config), seed=seed, render_mode=render_mode)
 
 
 class TeamParallelEnv(ParallelEnv):
@@ -255,12 +265,5 @@ def parallel_env(task: str = "exploration", preset: str | Preset = "small", n_ag
                  **config: Any) -> TeamParallelEnv:
     """A :class:`TeamParallelEnv` of ``n_agents`` robots: ``task`` "exploration" (default) or
     "navigation"; other keyword arguments are that task's env config fields."""
-    p = _preset(preset)
-    enc = _encoder(encoder, p)
-    if task == "navigation":
-        vec: TeamVecEnv = NavigationVecEnv(p, enc, _config(NavEnvConfig, config, n_agents=int(n_agents)), seed=int(seed))
-    elif task == "exploration":
-        vec = ExplorationVecEnv(p, enc, _config(ExplEnvConfig, config, n_agents=int(n_agents)), seed=int(seed))
-    else:
-        raise ValueError(f"task must be 'navigation' or 'exploration', got {task!r}")
+    vec = _vec_maker(task, preset, encoder, int(n_agents), config)(int(seed))
     return TeamParallelEnv(vec, max_cycles=max_cycles, render_mode=render_mode)

@@ -39,6 +39,7 @@ __all__ = [
     "in_forbidden",
     "step",
     "spawn",
+    "spawn_region",
 ]
 
 
@@ -199,10 +200,11 @@ def step(
     return StepResult(new_state, moved, obstacle_hit, robot_hit, rejected)
 
 
-def _spawn_region(
+def spawn_region(
     allowed: np.ndarray, centre: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Allowed cells (K, 2) (row, col) to spawn in, and the centre (x, y) actually used."""
+    """Cells (K, 2) (row, col) of ``allowed`` (H, W) bool within ``radius`` px of ``centre`` in
+    its 4-connected component, and the centre (x, y) actually used (see :func:`spawn`)."""
     h, w = allowed.shape
     labels, count = ndimage.label(allowed)  # 4-connectivity: robots cannot squeeze diagonally
     if count == 0:
@@ -242,6 +244,7 @@ def spawn(
     cell is forbidden (user maps), the largest free component is used instead, around its cell
     nearest to the requested centre.  Rejection sampling in batches: deterministic for a given
     ``rng`` state.  Raises ValueError if ``n`` robots do not fit after ``max_rounds`` batches.
+    Runs choose between this and the other start modes through :mod:`sim.spawn`.
     """
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
@@ -251,7 +254,7 @@ def spawn(
         forbidden = forbidden_grid(grid, cfg.collision_radius)
     centre = np.array([w / 2.0, h / 2.0] if centre is None else centre, dtype=np.float64)
     radius = float(cfg.clearing_radius)
-    cells, centre = _spawn_region(~forbidden, centre, radius)
+    cells, centre = spawn_region(~forbidden, centre, radius)
     min_dist = 2.0 * cfg.collision_radius + margin
     if n == 0:
         return np.zeros((0, 2))

@@ -121,7 +121,7 @@ from typing import Any
 
 from .errors import UsageError
 from .keys import CTL_FAULTS, CTL_RUN, SERVICE_ROLES, Keys, check_robot_id
-from .keystore import KeyStoreError, key_path, load_key
+from .keystore import KeyStoreError, key_path, load_key, write_private_text
 
 __all__ = [
     "ROLES",
@@ -242,13 +242,7 @@ def write_dictionary(keys_dir: PathLike, n_robots: int, path: PathLike | None = 
     (default ``keys_dir/zenoh-users.txt``).  Makes the service secret when missing."""
     ensure_service_secret(keys_dir)
     path = Path(path) if path is not None else Path(keys_dir) / DICTIONARY_FILE
-    text = "".join(f"{c.user}:{c.password}\n" for c in all_credentials(keys_dir, n_robots))
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, path)
+    write_private_text(path, "".join(f"{c.user}:{c.password}\n" for c in all_credentials(keys_dir, n_robots)))
     return path
 
 

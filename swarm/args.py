@@ -7,7 +7,11 @@ import argparse
 from sim.config import PRESETS
 
 __all__ = ["preset_name", "difficulty", "positive_int", "nonneg_int", "int_list", "float_list", "probability", "seed_range",
-           "add_scenario_args"]
+           "add_scenario_args", "add_spawn_arg", "SPAWN_HELP"]
+
+SPAWN_HELP = ("where the robots start: centre (the map's central clearing, as in the paper's tables; about 50 fit), "
+              "anywhere (seeded, across the largest free region of the map) or FILE of x,y px per robot "
+              "(.csv/.txt lines, .json list of [x, y], .npy (N, 2); see swarm/spawnfile.py)")
 
 
 def preset_name(text: str) -> str:
@@ -110,3 +114,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma on latent payloads")
     p.add_argument("--trust", type=probability, default=None, help="fusion trust beta (default: the preset's 0.8)")
     p.add_argument("--line-of-sight", action="store_true", help="ray-cast sensing instead of the paper's disk")
+    add_spawn_arg(p)
+
+
+def add_spawn_arg(p: argparse.ArgumentParser) -> None:
+    """``--spawn centre|anywhere|FILE`` (read by :func:`swarm.scenario.scenario_from_args`)."""
+    p.add_argument("--spawn", default="centre", metavar="centre|anywhere|FILE", help=SPAWN_HELP)

@@ -30,6 +30,8 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
+from .keystore import write_private_text
+
 __all__ = ["TELEMETRY_USER", "VIEWER_USER", "TELEMETRY_AUTH_FILE", "VIEWER_AUTH_FILE", "BrokerFiles",
            "mosquitto_hash", "mosquitto_check", "mosquitto_conf", "read_auth_file", "write_broker_files"]
 
@@ -105,13 +107,6 @@ def read_auth_file(path: str | os.PathLike) -> tuple[str, str]:
     return user, password
 
 
-def _write_private(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, path)
 
 
 def _password(path: Path, user: str) -> str:
@@ -134,9 +129,9 @@ def write_broker_files(broker_dir: str | os.PathLike, keys_dir: str | os.PathLik
                         viewer_auth=broker / VIEWER_AUTH_FILE, telemetry_auth=keys / TELEMETRY_AUTH_FILE)
     logins = {TELEMETRY_USER: _password(files.telemetry_auth, TELEMETRY_USER),
               VIEWER_USER: _password(files.viewer_auth, VIEWER_USER)}
-    _write_private(files.telemetry_auth, f"{TELEMETRY_USER}:{logins[TELEMETRY_USER]}\n")
-    _write_private(files.viewer_auth, f"{VIEWER_USER}:{logins[VIEWER_USER]}\n")
-    _write_private(files.passwd, "".join(f"{u}:{mosquitto_hash(p)}\n" for u, p in logins.items()))
-    _write_private(files.acl, _acl(prefix))
-    _write_private(files.conf, mosquitto_conf(config_dir, port))
+    write_private_text(files.telemetry_auth, f"{TELEMETRY_USER}:{logins[TELEMETRY_USER]}\n")
+    write_private_text(files.viewer_auth, f"{VIEWER_USER}:{logins[VIEWER_USER]}\n")
+    write_private_text(files.passwd, "".join(f"{u}:{mosquitto_hash(p)}\n" for u, p in logins.items()))
+    write_private_text(files.acl, _acl(prefix))
+    write_private_text(files.conf, mosquitto_conf(config_dir, port))
     return files

@@ -10,6 +10,9 @@ writes what ``swarm run`` writes once the sim has finished.  The project's servi
 image built from the repository's ``Dockerfile`` with the same commands as
 ``swarm run --runtime distributed``.  Ports are published on 127.0.0.1 unless ``--public``.
 ``--map FILE`` must exist here; it is mounted read-only into the containers that read it.
+``--spawn FILE`` is read and checked against the map here (one line, exit 2, when the robots
+cannot start there) and mounted read-only into ``setup``, which writes the positions into the
+run's ``scenario.json``.
 ``--secure`` is the launcher's ``--secure`` (peer topology, no router: see swarm/compose.py).
 ``--init-run-dir DIR`` is what the compose ``setup`` service runs: it writes the run's files
 into DIR instead.
@@ -74,8 +77,8 @@ def _check_map(path: str) -> None:
 
 
 def _map_source(path: str, out: Path | None) -> str:
-    """The map as the compose file names it: relative to the file's folder when it lies below
-    it (the checkout moves with it), else absolute."""
+    """A host file (map, start positions) as the compose file names it: relative to the file's
+    folder when it lies below it (the checkout moves with it), else absolute."""
     src = Path(path).resolve()
     base = (out.resolve().parent if out is not None else Path.cwd().resolve())
     try:
@@ -112,13 +115,14 @@ def main(args: argparse.Namespace) -> int:
         map_target,
         mavlink_target,
         scenario_argv,
+        spawn_target,
     )
     from .episode import frame_every_for
     from .errors import UsageError
     from .keys import KeyExprError, check_run_id
     from .launcher import DEFAULT_AGENT_RESTARTS
     from .nodes.timing import DEFAULT_DEADLINE_S
-    from .scenario import scenario_from_args
+    from .scenario import check_spawn, scenario_from_args
 
     try:
         check_run_id(args.run_id)
@@ -131,6 +135,7 @@ def main(args: argparse.Namespace) -> int:
     if args.map:
         _check_map(args.map)
     sc = scenario_from_args(args)  # validates the scenario flags (one-line errors)
+    check_spawn(sc)
     if args.init_run_dir:
         return _init(args, sc)
     out = None if args.out in (None, "-") else Path(args.out)
@@ -143,6 +148,11 @@ def main(args: argparse.Namespace) -> int:
         map_source = _map_source(args.map, out)
         i = scenario.index("--map")
         scenario[i + 1] = map_target(args.map)
+    spawn_source = None
+    if sc.spawn.mode == "given":
+        spawn_source = _map_source(args.spawn, out)
+        i = scenario.index("--spawn")
+        scenario[i + 1] = spawn_target(args.spawn)
     flags: list[tuple[str, object, object]] = [
         ("--run-id", args.run_id, DEFAULT_RUN_ID), ("--clock", args.clock, "lockstep"),
         ("--deadline", args.deadline, None), ("--startup-timeout", args.startup_timeout, 120.0),
@@ -161,7 +171,8 @@ def main(args: argparse.Namespace) -> int:
         opts = ComposeOptions(args.agents, tuple(scenario), args.run_id, args.clock, deadline,
                               None if args.startup_timeout == 0 else args.startup_timeout, args.mavlink_udp,
                               secure=args.secure, restart_agents=args.restart_agents, public=args.public,
-                              frame_every=frame_every_for(args.frame_every, sc), watch=args.watch, map_source=map_source)
+                              frame_every=frame_every_for(args.frame_every, sc), watch=args.watch, map_source=map_source,
+                              spawn_source=spawn_source)
         text = compose_text(opts, argv)
     except ValueError as exc:
         raise UsageError(str(exc)) from None

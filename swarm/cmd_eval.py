@@ -14,7 +14,8 @@
 Episode e of a cell uses run seed ``--seed + e``: the map, the spawns and the radio draws
 depend only on it, so every planner meets the same worlds.  Episodes run in parallel worker
 processes (``--workers``); results are simulated times, never wall clock (the protocol:
-:mod:`swarm.evaluation`).
+:mod:`swarm.evaluation`).  ``--spawn`` (default ``centre``, the paper's setting) applies to every
+episode; every episode's start positions are checked before the first one runs.
 """
 
 from __future__ import annotations
@@ -30,12 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .args import difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name
+from .args import add_spawn_arg, difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name
 from .cmd_eval_ae import register_autoencoder_eval
 from .cmd_eval_nav import register_navigation_eval
 from .cmd_results import register_results
 from .errors import UsageError
-from .evaluation import aggregate, mean_curve, run_all, seeded_scenarios
+from .evaluation import aggregate, check_spawns, mean_curve, run_all, seeded_scenarios
 from .noise_paired import run_paired_episode
 from .scenario import CODECS, Scenario, planner_list
 
@@ -53,6 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--max-steps", type=positive_int, default=None, help="tick limit (default: the preset's 9000)")
         q.add_argument("--workers", type=positive_int, default=max(1, min(2, os.cpu_count() or 1)))
         q.add_argument("--codec", choices=CODECS, default="lossless")
+        add_spawn_arg(q)
         q.add_argument("--out", required=True)
 
     g = esub.add_parser("grid", help="time and distance to 80 %% over N x d (Tables 3-4)")
@@ -100,8 +102,9 @@ def main_grid(args: argparse.Namespace) -> int:
     md = [f"# Exploration grid: preset `{args.preset}`, {args.episodes} episodes per cell, seeds "
           f"{args.seed}..{args.seed + args.episodes - 1}", ""]
     summary = {}
+    cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
+    check_spawns(seeded_scenarios(args, args.planner[0], cells))
     for planner in args.planner:
-        cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
         results = run_all(seeded_scenarios(args, planner, cells), args.workers, out / planner, f"eval {planner}")
         table = aggregate(results, ("n_agents", "difficulty"))
         summary[planner] = {f"{n},{d}": v for (n, d), v in table.items()}
@@ -158,6 +161,7 @@ def main_noise(args: argparse.Namespace) -> int:
         episode, how = None, "one episode per cell (the paper's protocol)"
     md = [f"# Noise test: accuracy over beta x sigma, N={args.agents}, d={args.difficulty}, codec {args.codec}, "
           f"{args.episodes} episodes, {how}", ""]
+    check_spawns(seeded_scenarios(args, args.planner[0], cells))
     for planner in args.planner:
         results = run_all(seeded_scenarios(args, planner, cells), args.workers, out / planner, f"noise {planner}", episode)
         acc: dict[tuple, list] = {}
@@ -201,6 +205,7 @@ def main_unfamiliar(args: argparse.Namespace) -> int:
     out = Path(args.out)
     cells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.agents for k in UNFAMILIAR_KINDS]
     md = [f"# Unfamiliar maps: preset `{args.preset}`, {args.episodes} episodes per kind", ""]
+    check_spawns(seeded_scenarios(args, args.planner[0], cells))
     for planner in args.planner:
         results = run_all(seeded_scenarios(args, planner, cells), args.workers, out / planner, f"unfamiliar {planner}")
         table = aggregate(results, ("n_agents", "unfamiliar"))

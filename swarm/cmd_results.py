@@ -30,7 +30,7 @@ from sim.config import get_preset
 
 from .args import difficulty_list, int_list, positive_int, seed_range
 from .errors import UsageError
-from .evaluation import NAV_ROWS, aggregate, map_in_workers, mean_curve, nav_args, nav_job, run_all, seeded_scenarios
+from .evaluation import NAV_ROWS, aggregate, check_spawns, map_in_workers, mean_curve, nav_args, nav_job, run_all, seeded_scenarios
 from .scenario import planner_list
 
 __all__ = ["register_results", "main_results", "DEFAULT_COLUMNS"]
@@ -219,6 +219,10 @@ def main_results(args: argparse.Namespace) -> int:
         load_learned_controller(args.preset, shield=True)  # the learned files exist and fit, before any episode runs
     except (FileNotFoundError, ValueError, ImportError) as exc:
         raise UsageError(f"the learned planner cannot be loaded: {str(exc).splitlines()[0]}") from None
+    cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
+    ucells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS]
+    uargs = argparse.Namespace(**{**vars(args), "episodes": args.unfamiliar_episodes})
+    check_spawns(seeded_scenarios(args, args.planners[0], cells) + seeded_scenarios(uargs, args.planners[0], ucells))
     page = Path(args.out)
     art = page.with_suffix("")
     art.mkdir(parents=True, exist_ok=True)
@@ -228,6 +232,7 @@ def main_results(args: argparse.Namespace) -> int:
           + (f" --max-steps {args.max_steps}" if args.max_steps else "")
           + (f" --planners {','.join(args.planners)}" if list(args.planners) != list(DEFAULT_COLUMNS) else "")
           + (f" --unfamiliar-episodes {args.unfamiliar_episodes}" if args.unfamiliar_episodes != 1 else "")
+          + (f" --spawn {args.spawn}" if args.spawn != "centre" else "")
           + f" --out {args.out}`.  Tick limit {_limit(args)} ticks ({_limit(args) * get_preset(args.preset).world.dt:.0f} s).  "
           "Simulated times; the same seeds (maps, spawns, radio draws) for every planner; lossless codec "
           f"unless `--codec` says otherwise (here: {args.codec}).", ""]
@@ -236,7 +241,6 @@ def main_results(args: argparse.Namespace) -> int:
     md += _training_section(args.preset)
     nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks), int(args.workers))
     md += nav_md
-    cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
     tables: dict[str, dict[tuple, dict[str, float]]] = {}
     curves: dict[int, dict[str, list[list[float]]]] = {}
     for planner in args.planners:
@@ -257,8 +261,6 @@ def main_results(args: argparse.Namespace) -> int:
     md.append("")
     md += [f"![coverage N={n}]({art.name}/coverage_N{n}.png)" for n in args.agents]
     md.append("")
-    ucells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS]
-    uargs = argparse.Namespace(**{**vars(args), "episodes": args.unfamiliar_episodes})
     utables = {}
     for planner in args.planners:
         res = run_all(seeded_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")

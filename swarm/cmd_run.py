@@ -19,7 +19,7 @@ from .scenario import CODECS, PLANNERS, Scenario, scenario_from_args
 __all__ = ["register", "SCENARIO_OPTIONS"]
 
 SCENARIO_OPTIONS = ("preset", "difficulty", "seed", "map", "unfamiliar", "loss", "latency", "noise", "trust",
-                    "line_of_sight", "planner", "agents", "codec", "max_steps")
+                    "line_of_sight", "planner", "agents", "codec", "max_steps", "spawn")
 """The options a ``scenario.json`` fixes (:meth:`swarm.scenario.Scenario.to_dict`)."""
 
 
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--watch", type=nonneg_int, default=0, help="robot whose four maps the animation shows")
     p.add_argument("--scenario", default=None, metavar="FILE",
                    help="re-run the scenario a run wrote (RUN_DIR/scenario.json): it replaces the scenario options "
-                        "(preset, map, seed, radio, planner, agents, codec, max steps), which must not be given too")
+                        "(preset, map, seed, radio, planner, agents, codec, max steps, spawn), which must not be given too")
     add_scenario_args(p)
     try:
         from .launcher import add_distributed_args

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 from .errors import UsageError
 
-__all__ = ["register", "register_autoencoder", "TRAINERS", "expand_argv"]
+__all__ = ["register", "register_autoencoder", "TRAINERS", "expand_argv", "check_team_fits"]
 
 _PARSERS: dict[str, argparse.ArgumentParser] = {}
 """``swarm train <what>`` parsers by name, for :func:`expand_argv`."""
@@ -61,7 +61,42 @@ def register_sac(sub: argparse._SubParsersAction) -> None:
     from policies.sac.cli import register_sac_commands
 
     for name, p in register_sac_commands(sub).items():
+        p.set_defaults(func=_team_fits_first(p.get_default("func")))
         _PARSERS[name] = p
+
+
+def check_team_fits(preset_name: str, n_agents: int) -> None:
+    """The training worlds start every robot in the centre clearing (the paper's setting: the
+    environments of :mod:`policies.envs` take no ``--spawn``): ``--n-agents`` robots must fit
+    there even when every cell outside the clearing is an obstacle, the tightest map
+    Algorithm 1 can draw.  :class:`UsageError` (one line) otherwise; an unknown preset is left
+    to the trainer's own message."""
+    import numpy as np
+
+    from sim.config import PRESETS
+    from sim.mapgen import clearing_mask
+    from sim.spawn import SpawnConfig, SpawnError, start_positions
+
+    if preset_name not in PRESETS or not isinstance(n_agents, int) or n_agents < 1:
+        return
+    world = PRESETS[preset_name].world
+    tightest = ~clearing_mask((world.size, world.size), int(world.clearing_radius))
+    try:
+        start_positions(SpawnConfig(), n_agents, tightest, world, np.random.default_rng(0))
+    except SpawnError as exc:
+        raise UsageError(f"--n-agents {n_agents}: {exc}; every training world starts its robots in the "
+                         f"{world.clearing_radius} px centre clearing") from None
+
+
+def _team_fits_first(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """``run`` after :func:`check_team_fits`, so a team too large for the clearing stops before
+    any model or world is built."""
+
+    def checked(ns: argparse.Namespace) -> int:
+        check_team_fits(ns.preset, ns.n_agents)
+        return run(ns)
+
+    return checked
 
 
 TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder, register_sac]

@@ -45,7 +45,9 @@ first start, cleared by ``setup`` for a new run) is there.  The ``command`` stay
 Host side.  Ports are published on 127.0.0.1 only, unless ``--public``.  ``--mavlink-udp`` to a
 loopback address means the user's machine, not the container: it is sent to
 ``host.docker.internal`` (``extra_hosts: host-gateway``).  ``--map FILE`` is mounted read-only
-at ``/maps/NAME`` into the services that read it (setup, sim, agents).
+at ``/maps/NAME`` into the services that read it (setup, sim, agents).  ``--spawn FILE`` is
+mounted read-only at ``/spawn/NAME`` into ``setup`` only: setup writes the positions into
+``scenario.json``, which is all the sim reads.
 
 One image: only ``setup`` has a ``build`` section (with the ``TORCH_INDEX_URL`` build argument,
 default PyTorch's CPU wheels); every other project service names the image it builds.  The
@@ -66,8 +68,8 @@ from .nodes.timing import DEFAULT_DEADLINE_S
 
 __all__ = [
     "ZENOH_IMAGE", "MOSQUITTO_IMAGE", "PROJECT_IMAGE", "ROUTER_ENDPOINT", "CLIENT_TRANSPORT", "RUNS_DIR",
-    "BROKER_DIR", "MAPS_DIR", "DEFAULT_RUN_ID", "HOST_GATEWAY", "TORCH_CPU_INDEX",
-    "ComposeOptions", "service_commands", "scenario_argv", "map_target", "mavlink_target", "compose_spec",
+    "BROKER_DIR", "MAPS_DIR", "SPAWN_DIR", "DEFAULT_RUN_ID", "HOST_GATEWAY", "TORCH_CPU_INDEX",
+    "ComposeOptions", "service_commands", "scenario_argv", "map_target", "spawn_target", "mavlink_target", "compose_spec",
     "compose_text", "render_yaml", "write_run_dir",
 ]
 
@@ -85,6 +87,7 @@ RUNS_DIR = "/runs"
 BROKER_DIR = "/broker"
 MOSQUITTO_CONFIG = "/mosquitto/config"
 MAPS_DIR = "/maps"
+SPAWN_DIR = "/spawn"
 DEFAULT_RUN_ID = "compose"
 DEFAULT_COLLECT_WAIT_S = 30.0
 HOST_GATEWAY = "host.docker.internal"
@@ -101,8 +104,9 @@ def _default_restarts() -> int:
 @dataclass(frozen=True)
 class ComposeOptions:
     """What one compose file runs.  ``scenario``: the scenario flags as the ``setup`` service
-    passes them (a map as its path in the containers); ``map_source``: the host file mounted
-    there (as the compose file names it: relative to the file's folder, or absolute)."""
+    passes them (a map or a start-position file as its path in the containers); ``map_source``,
+    ``spawn_source``: the host files mounted there (as the compose file names them: relative
+    to the file's folder, or absolute)."""
 
     n_agents: int
     scenario: tuple[str, ...] = ()
@@ -117,6 +121,7 @@ class ComposeOptions:
     frame_every: int = 0
     watch: int = 0
     map_source: str | None = None
+    spawn_source: str | None = None
     collect_wait: float = DEFAULT_COLLECT_WAIT_S
 
     def __post_init__(self) -> None:
@@ -212,6 +217,11 @@ def map_target(source: str) -> str:
     return f"{MAPS_DIR}/{Path(source).name}"
 
 
+def spawn_target(source: str) -> str:
+    """Where the start-position file ``source`` is mounted in the ``setup`` container."""
+    return f"{SPAWN_DIR}/{Path(source).name}"
+
+
 def scenario_argv(args: argparse.Namespace) -> list[str]:
     """The scenario flags of ``args`` (from :func:`swarm.args.add_scenario_args` plus the run
     flags) written back out, canonically: defaults omitted, so the same scenario gives the
@@ -231,6 +241,7 @@ def scenario_argv(args: argparse.Namespace) -> list[str]:
     flag("--seed", args.seed, 0)
     flag("--map", args.map, None)
     flag("--unfamiliar", args.unfamiliar, None)
+    flag("--spawn", getattr(args, "spawn", None), "centre")
     flag("--loss", args.loss, 0.0)
     flag("--latency", args.latency, 0)
     flag("--noise", float(args.noise), 0.0)
@@ -311,6 +322,8 @@ def compose_spec(opts: ComposeOptions) -> dict:
     runs = f"runs:{RUNS_DIR}"
     maps: list[Any] = ([{"type": "bind", "source": opts.map_source, "target": map_target(opts.map_source),
                          "read_only": True}] if opts.map_source else [])
+    spawn: list[Any] = ([{"type": "bind", "source": opts.spawn_source, "target": spawn_target(opts.spawn_source),
+                          "read_only": True}] if opts.spawn_source else [])
     nodes = f"{opts.run_dir}/nodes"
     setup_cmd = ["compose", "--agents", str(int(opts.n_agents)), *opts.scenario, "--run-id", opts.run_id,
                  *(["--secure"] if opts.secure else []), "--init-run-dir", opts.run_dir, "--init-broker-dir", BROKER_DIR]
@@ -330,7 +343,7 @@ def compose_spec(opts: ComposeOptions) -> dict:
         "build": {"context": ".", "dockerfile": "Dockerfile",
                   "args": {"TORCH_INDEX_URL": f"${{TORCH_INDEX_URL:-{TORCH_CPU_INDEX}}}"}},
         "command": setup_cmd,
-        "volumes": [runs, f"broker:{BROKER_DIR}", *maps],
+        "volumes": [runs, f"broker:{BROKER_DIR}", *maps, *spawn],
         "restart": "no",
     }
     services["mosquitto"] = _broker(opts)

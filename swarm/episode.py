@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .scenario import Scenario, build_grid, make_codec, make_controller
+from .scenario import Scenario, build_grid, make_codec, make_controller, spawn_usage_error
 
 __all__ = ["frame_every_for", "run_embedded", "write_outputs", "summary_line"]
 
@@ -22,12 +22,17 @@ def frame_every_for(frame_every: int | None, sc: Scenario) -> int:
 
 
 def run_embedded(sc: Scenario, frame_every: int = 0, watch: int = 0, progress: bool = True):
-    """Run ``sc`` in one process; returns (team, metrics)."""
+    """Run ``sc`` in one process; returns (team, metrics).  Robots that cannot start as
+    ``sc.spawn`` asks are a :class:`swarm.errors.UsageError` before the first tick."""
     from agents.team import EmbeddedTeam
+    from sim.spawn import SpawnError
 
     grid = build_grid(sc)
-    team = EmbeddedTeam(grid, sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed,
-                        frame_every=frame_every, watch=watch)
+    try:
+        team = EmbeddedTeam(grid, sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed,
+                            frame_every=frame_every, watch=watch, spawn=sc.spawn)
+    except SpawnError as exc:
+        raise spawn_usage_error(sc, exc) from None
     limit = sc.preset.episode.max_steps
     with tqdm(total=limit, desc=f"{sc.planner} N={sc.n_agents}", unit="tick", disable=not progress, leave=False) as bar:
         def tick(k: int, cov: float) -> None:

@@ -2,7 +2,10 @@
 processes, their aggregation per cell, and the navigation policy's held-out jobs.
 
 Episode e of a cell uses run seed ``--seed + e``: the map, the spawns and the radio draws
-depend only on it, so every planner meets the same worlds (:func:`seeded_scenarios`).
+depend only on it, so every planner meets the same worlds (:func:`seeded_scenarios`).  Every
+episode's start positions are drawn once in the parent before any episode runs
+(:func:`check_spawns`), so an impossible ``--spawn`` (or too many robots for the centre
+clearing) is one line, not a traceback from a worker an hour in.
 Episodes run in spawned one-thread worker processes (:func:`map_in_workers`); results are
 simulated times, never wall clock.  ``swarm eval grid / noise / unfamiliar``
 (:mod:`swarm.cmd_eval`), ``swarm eval results`` (:mod:`swarm.cmd_results`) and ``swarm eval
@@ -26,9 +29,10 @@ from tqdm import tqdm
 
 from sim.config import get_preset
 
-from .scenario import Scenario
+from .scenario import Scenario, build_grid, check_spawn, spawn_from_arg
 
 __all__ = ["run_episode", "map_in_workers", "run_all", "episode_time", "aggregate", "mean_curve", "seeded_scenarios",
+           "check_spawns",
            "NAV_ROWS", "nav_job", "nav_args"]
 
 
@@ -133,16 +137,42 @@ def mean_curve(curves: list[list[float]]) -> np.ndarray:
 
 def seeded_scenarios(args: argparse.Namespace, planner: str, cells: Sequence[Callable[..., Scenario]]) -> list[Scenario]:
     """``args.episodes`` scenarios per cell (seeds ``args.seed + e``) of ``planner`` on
-    ``args.preset`` (``args.max_steps``, ``args.codec``); each cell rewrites the base scenario."""
+    ``args.preset`` (``args.max_steps``, ``args.codec``, ``args.spawn``); each cell rewrites the
+    base scenario."""
     preset = get_preset(args.preset)
     if args.max_steps is not None:
         preset = preset.with_overrides(episode={"max_steps": args.max_steps})
+    spawn = spawn_from_arg(getattr(args, "spawn", "centre"))
     out = []
     for extra in cells:
         for e in range(args.episodes):
-            base = Scenario(preset=preset, difficulty=0.3, seed=args.seed + e, n_agents=1, planner=planner, codec=args.codec)
+            base = Scenario(preset=preset, difficulty=0.3, seed=args.seed + e, n_agents=1, planner=planner, codec=args.codec,
+                            spawn=spawn)
             out.append(extra(base))
     return out
+
+
+def check_spawns(scenarios: Sequence[Scenario]) -> None:
+    """Draw the start positions of every scenario (each map built once, each distinct team
+    once: planners and radio settings do not change them); :class:`swarm.errors.UsageError`
+    naming the episode for the first impossible one."""
+    from .errors import UsageError
+
+    grids: dict[tuple, np.ndarray] = {}
+    seen: set[tuple] = set()
+    for sc in scenarios:
+        where = (sc.preset.name, sc.preset.world, sc.seed, sc.difficulty, sc.map_path, sc.unfamiliar)
+        team = (*where, sc.n_agents, sc.spawn)
+        if team in seen:
+            continue
+        seen.add(team)
+        if where not in grids:
+            grids[where] = build_grid(sc)
+        try:
+            check_spawn(sc, grids[where])
+        except UsageError as exc:
+            kind = f"unfamiliar map {sc.unfamiliar}" if sc.unfamiliar else f"d={sc.difficulty:g}"
+            raise UsageError(f"episode seed {sc.seed}, N={sc.n_agents}, {kind}: {exc}") from None
 
 
 NAV_ROWS = ("learned", "learned + shield", "teacher (PathNavigator)")

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from .keys import MAX_ROBOT_ID, check_robot_id
 
-__all__ = ["KEY_BYTES", "KeyStoreError", "key_path", "passphrase_key", "write_keys", "load_key", "load_keys",
+__all__ = ["write_private_text", "KEY_BYTES", "KeyStoreError", "key_path", "passphrase_key", "write_keys", "load_key", "load_keys",
            "KeyStore"]
 
 KEY_BYTES = 32
@@ -41,6 +41,17 @@ PathLike = str | os.PathLike
 class KeyStoreError(Exception):
     """A key file that cannot be made or used; the message says which and why."""
 
+
+
+def write_private_text(path: Path, text: str) -> None:
+    """Replace ``path`` with ``text``, readable by its owner only (mode 0600 from the first
+    byte, whatever the umask), atomically: a reader sees the old file or the whole new one."""
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.chmod(tmp, 0o600)
+    os.replace(tmp, path)
 
 def key_path(directory: PathLike, robot: int) -> Path:
     return Path(directory) / f"robot-{check_robot_id(robot)}.key"

@@ -297,6 +297,9 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     def opt(name: str, default: Any = None) -> Any:
         return getattr(args, name, default)
 
+    from .scenario import check_spawn
+
+    check_spawn(sc)  # the sim's start positions: impossible ones end here, before any file or process
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = sc.n_agents

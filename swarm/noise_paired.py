@@ -62,7 +62,8 @@ def run_paired_episode(sc_dict: dict, betas: list[float]) -> dict:
             minds.sense(inputs.patches)
             minds.integrate(inputs.tick, inputs.pos, inputs.deliveries)
 
-    team = EmbeddedTeam(grid, sc.preset, sc.n_agents, make_controller(sc), codec, seed=sc.seed, on_inputs=feed)
+    team = EmbeddedTeam(grid, sc.preset, sc.n_agents, make_controller(sc), codec, seed=sc.seed, on_inputs=feed,
+                        spawn=sc.spawn)
     metrics = team.run()
     metrics["paired_accuracy"] = {b: collective_accuracy(grid, m) for b, m in shadows.items()}
     metrics["drive_accuracy"] = collective_accuracy(grid, team.minds)

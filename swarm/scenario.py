@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from sim.config import Preset, get_preset
+from sim.spawn import SpawnConfig, SpawnError
 
 from .errors import UsageError
 
 __all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS",
-           "planner_list", "small_scenario"]
+           "planner_list", "small_scenario", "check_spawn", "spawn_from_arg", "spawn_usage_error"]
 
 PLANNERS = ("frontier", "utility", "learned", "learned-shield", "frontier-learned-nav", "random")
 """``frontier-learned-nav``: nearest-frontier waypoints flown by the learned navigation policy
@@ -38,7 +39,12 @@ def planner_list(text: str) -> list[str]:
 
 @dataclass(frozen=True)
 class Scenario:
-    """Everything that defines a run except the runtime: same scenario, same result."""
+    """Everything that defines a run except the runtime: same scenario, same result.
+
+    ``spawn``: where the robots start (:class:`sim.spawn.SpawnConfig`); given positions are
+    stored in the scenario itself, so every process and container of a run reads the same ones
+    from ``scenario.json`` without the file they came from.
+    """
 
     preset: Preset
     difficulty: float
@@ -48,12 +54,14 @@ class Scenario:
     codec: str = "lossless"
     map_path: str | None = None
     unfamiliar: str | None = None
+    spawn: SpawnConfig = SpawnConfig()
 
     def to_dict(self) -> dict:
         p = self.preset
         return {
             "preset": p.name, "difficulty": self.difficulty, "seed": self.seed, "n_agents": self.n_agents,
             "planner": self.planner, "codec": self.codec, "map_path": self.map_path, "unfamiliar": self.unfamiliar,
+            "spawn": self.spawn.to_json(),
             "radio": {"loss": p.radio.loss, "latency_ticks": p.radio.latency_ticks, "noise_sigma": p.radio.noise_sigma},
             "trust": p.mind.trust, "soft_fusion": p.mind.soft_fusion, "line_of_sight": p.world.line_of_sight,
                 "max_steps": p.episode.max_steps,
@@ -70,6 +78,8 @@ class Scenario:
             raise ValueError(f"unknown planner {self.planner!r} (known: {', '.join(PLANNERS)})")
         if self.codec not in CODECS:
             raise ValueError(f"unknown codec {self.codec!r} (known: {', '.join(CODECS)})")
+        if not isinstance(self.spawn, SpawnConfig):
+            raise ValueError(f"spawn must be a SpawnConfig, got {type(self.spawn).__name__}")
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
@@ -93,13 +103,16 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, d: dict) -> Scenario:
+        """The inverse of :meth:`to_dict`; files written before robots could start elsewhere
+        have no ``spawn`` and start in the centre clearing."""
         preset = get_preset(d["preset"]).with_overrides(
             radio={"loss": d["radio"]["loss"], "latency_ticks": d["radio"]["latency_ticks"], "noise_sigma": d["radio"]["noise_sigma"]},
             mind={"trust": d["trust"], "soft_fusion": bool(d.get("soft_fusion", True))},
             world={"line_of_sight": d["line_of_sight"]},
             episode={"max_steps": d["max_steps"]},
         )
-        return cls(preset, d["difficulty"], d["seed"], d["n_agents"], d["planner"], d["codec"], d["map_path"], d["unfamiliar"])
+        return cls(preset, d["difficulty"], d["seed"], d["n_agents"], d["planner"], d["codec"], d["map_path"], d["unfamiliar"],
+                   SpawnConfig.from_json(d.get("spawn", "centre")))
 
 
 def small_scenario(n: int = 3, steps: int = 300, planner: str = "utility", seed: int = 1, difficulty: float = 0.3,
@@ -128,11 +141,49 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         overrides["episode"] = {"max_steps": args.max_steps}
     if args.map and args.unfamiliar:
         raise UsageError("--map and --unfamiliar are exclusive: choose one map source")
+    spawn = spawn_from_arg(getattr(args, "spawn", "centre"))
     return Scenario(
         preset=preset.with_overrides(**overrides), difficulty=args.difficulty, seed=args.seed,
         n_agents=getattr(args, "agents", 1), planner=getattr(args, "planner", "utility"),
-        codec=getattr(args, "codec", "lossless"), map_path=args.map, unfamiliar=args.unfamiliar,
+        codec=getattr(args, "codec", "lossless"), map_path=args.map, unfamiliar=args.unfamiliar, spawn=spawn,
     )
+
+
+def spawn_from_arg(text: str) -> SpawnConfig:
+    """``--spawn centre|anywhere|FILE`` (a file is read now: :mod:`swarm.spawnfile`)."""
+    from .spawnfile import SpawnFileError, parse_spawn
+
+    try:
+        return parse_spawn(text)
+    except (SpawnFileError, ValueError) as exc:
+        raise UsageError(f"--spawn: {exc}") from None
+
+
+def spawn_usage_error(sc: Scenario, exc: SpawnError) -> UsageError:
+    """The one-line error of a scenario whose robots cannot start (``exc``), saying which flag
+    to change: a full centre clearing suggests ``--spawn anywhere``."""
+    if sc.spawn.mode == "centre":
+        return UsageError(f"{exc}; --spawn anywhere starts the robots across the map instead")
+    if sc.spawn.mode == "anywhere":
+        return UsageError(f"--spawn anywhere: {exc} (try fewer --agents)")
+    if exc.index is None:
+        return UsageError(f"--spawn: {exc} (--agents {sc.n_agents})")
+    return UsageError(f"--spawn: {exc}")
+
+
+def check_spawn(sc: Scenario, grid: np.ndarray | None = None) -> np.ndarray:
+    """The start positions (N, 2) px of ``sc`` on ``grid`` (default :func:`build_grid`), drawn
+    as both runtimes draw them; :class:`UsageError` (one line) when they are impossible.
+    Commands call it before anything starts."""
+    from agents.team import run_seeds
+    from sim.spawn import start_positions
+
+    grid = build_grid(sc) if grid is None else grid
+    rng = np.random.default_rng(run_seeds(sc.seed)["spawn"])
+    try:
+        return start_positions(sc.spawn, sc.n_agents, grid, sc.preset.world, rng)
+    except SpawnError as exc:
+        raise spawn_usage_error(sc, exc) from None
 
 
 def build_grid(sc: Scenario) -> np.ndarray:

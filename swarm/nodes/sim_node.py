@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.spawn import SpawnError
+
 from ..keys import CTL_PROGRESS, CTL_READY, CTL_RUN, CTL_WORLD, KeyExprError
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
@@ -415,7 +417,11 @@ async def run_sim(opts: NodeOptions, keys_dir: Path | None = None, frame_every: 
 
     log = log or logging.getLogger("swarm.sim")
     sc = load_scenario(opts.run_dir)
-    world = SimWorld(sc, frame_every=frame_every)
+    try:
+        world = SimWorld(sc, frame_every=frame_every)
+    except SpawnError as exc:  # the launcher and compose check theirs; this is a hand-made run directory
+        log.error("%s/scenario.json: %s", opts.run_dir, exc)
+        return 2
     meta = None
     if resume:
         try:

@@ -21,6 +21,7 @@ import numpy as np
 from agents import bitmaps
 from agents.team import run_seeds
 from sim import kinematics, sensing
+from sim.spawn import start_positions
 
 from ..scenario import Scenario, build_grid
 from .common import json_default, results_dir
@@ -44,6 +45,8 @@ class SimWorld:
 
     ``sense()`` then ``step(accel, live)`` per tick; the arrays of :meth:`arrays` hold the
     trajectory and what :class:`sim.metrics.EpisodeRecorder` needs to summarise the episode.
+    The robots start where ``sc.spawn`` says, drawn from the run's spawn stream exactly as the
+    embedded team draws them (:func:`sim.spawn.start_positions`; SpawnError if impossible).
     """
 
     def __init__(self, sc: Scenario, grid: np.ndarray | None = None, frame_every: int = 0) -> None:
@@ -53,8 +56,8 @@ class SimWorld:
         self.grid = np.asarray(build_grid(sc) if grid is None else grid, dtype=bool)
         self.forbidden = kinematics.forbidden_grid(self.grid, cfg.world.collision_radius)
         streams = run_seeds(sc.seed)
-        pos = kinematics.spawn(self.n, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
-                               forbidden=self.forbidden)
+        pos = start_positions(sc.spawn, self.n, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
+                              forbidden=self.forbidden)
         self.state = kinematics.RobotState.at_rest(pos)
         self.spawn_state = self.state
         h, w = self.grid.shape

@@ -143,3 +143,21 @@ def test_unheard_robots_are_not_encoded_and_nothing_else_changes():
         assert np.array_equal(v, teams[1].minds.state_dict()[k]), k
     assert teams[0].codec.encoded == 2 * 4 * 150
     assert teams[1].codec.encoded < teams[0].codec.encoded
+
+
+def test_200_robots_start_anywhere_and_run():
+    """The centre clearing holds about 50 robots; ``anywhere`` starts 200 across the map."""
+    from sim.spawn import SpawnConfig, SpawnError
+
+    preset = get_preset("small")
+    grid = generate_map(256, 0.3, np.random.default_rng(1))
+    with pytest.raises(SpawnError, match="cannot spawn 200 robots"):
+        EmbeddedTeam(grid, preset, 200, RandomWaypointController(grid.shape), LosslessCodec(), seed=1)
+    team = EmbeddedTeam(grid, preset, 200, RandomWaypointController(grid.shape), LosslessCodec(), seed=1,
+                        spawn=SpawnConfig("anywhere"))
+    start = team.state.pos.copy()
+    centre = preset.world.size / 2
+    assert (np.hypot(*(start - centre).T) > preset.world.clearing_radius).mean() > 0.8
+    trace = _trace(team, 5)
+    assert trace.shape == (5, 200, 2) and team.tick == 5
+    assert team.state.distance.sum() > 0

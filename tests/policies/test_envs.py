@@ -20,12 +20,11 @@ from policies.envs import (
 )
 from sim import mapgen
 from sim.config import get_preset
+from tests.policies.tiny import TINY_SHORT
 
 torch.set_num_threads(1)
 warnings.filterwarnings("ignore", message=".*render_mode.*")
-PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
-                                            autoencoder={"input_size": 64, "blocks": 4},
-                                            episode={"max_steps": 150})
+PRESET = TINY_SHORT
 
 
 @pytest.fixture(scope="module")

@@ -13,11 +13,10 @@ from policies.autoencoder import MapAutoencoder
 from policies.envs import ExplEnvConfig, ExplorationVecEnv, NavEnvConfig, NavigationVecEnv
 from policies.gym_envs import ExplorationEnv, NavigationEnv, SingleRobotEnv, TeamParallelEnv, parallel_env
 from sim.config import get_preset
+from tests.policies.tiny import TINY_SHORT
 
 torch.set_num_threads(1)
-PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
-                                            autoencoder={"input_size": 64, "blocks": 4},
-                                            episode={"max_steps": 150})
+PRESET = TINY_SHORT
 
 
 @pytest.fixture(scope="module")

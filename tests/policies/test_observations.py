@@ -13,11 +13,10 @@ from policies.observations import (
     nav_bounds,
     nav_layout,
 )
-from sim.config import get_preset
+from tests.policies.tiny import TINY
 
 torch.set_num_threads(1)
-PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
-                                            autoencoder={"input_size": 64, "blocks": 4})
+PRESET = TINY
 
 
 @pytest.fixture(scope="module")

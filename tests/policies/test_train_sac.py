@@ -13,11 +13,11 @@ from policies.sac.factories import encoder_of, make_env, make_model
 from policies.sac.imitation import collect_demonstrations, warm_up_critic
 from policies.sac.training import train
 from sim.config import get_preset
+from tests.policies.tiny import TINY
 
 torch.set_num_threads(1)
 warnings.filterwarnings("ignore", message=".*render_mode.*")
-PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
-                                            autoencoder={"input_size": 64, "blocks": 4})
+PRESET = TINY
 
 
 def _args(out, **kw):

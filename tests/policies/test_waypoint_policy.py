@@ -7,11 +7,10 @@ from policies.sac.args import SacArgs
 from policies.sac.factories import encoder_of, make_env, make_model
 from policies.sac.training import train
 from policies.waypoint_policy import RESIDUAL, ProposalActor, ProposalSACPolicy
-from sim.config import get_preset
+from tests.policies.tiny import TINY
 
 torch.set_num_threads(1)
-PRESET = get_preset("small").with_overrides(world={"size": 64, "clearing_radius": 12},
-                                            autoencoder={"input_size": 64, "blocks": 4})
+PRESET = TINY
 
 
 def _model():

@@ -32,7 +32,8 @@ def embedded_reference(sc: Scenario, faults=None) -> dict[str, Any]:
     """Run ``sc`` embedded (``faults``: :class:`sim.radio.LinkFaults` from tick 0)."""
     from agents.team import EmbeddedTeam
 
-    team = EmbeddedTeam(build_grid(sc), sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed)
+    team = EmbeddedTeam(build_grid(sc), sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed,
+                        spawn=sc.spawn)
     if faults is not None:
         team.radio.set_faults(faults)
     pos = [team.state.pos.copy()]

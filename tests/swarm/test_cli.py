@@ -137,3 +137,113 @@ def test_plain_text_strips_inline_markup():
 
     assert plain_text("see :class:`~agents.team.EmbeddedTeam` and ``--out DIR``") == "see EmbeddedTeam and --out DIR"
     assert plain_text(":func:`swarm.scenario.build_grid` / :ref:`the clock <clock>`") == "swarm.scenario.build_grid / the clock"
+
+
+def _one_line_error(code, capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    return err[0]
+
+
+def test_too_many_robots_for_the_centre_clearing_is_one_line_suggesting_anywhere(tmp_path, capsys):
+    for runtime in ("embedded", "distributed"):
+        out = tmp_path / runtime
+        line = _one_line_error(main(["run", "--runtime", runtime, "--agents", "200", "--preset", "small", "--out", str(out)]),
+                               capsys)
+        assert "cannot spawn 200 robots" in line and "--spawn anywhere" in line
+        assert not out.exists()
+
+
+def test_spawn_anywhere_starts_200_robots(tmp_path):
+    import json
+
+    out = tmp_path / "r"
+    assert main(["run", "--agents", "200", "--preset", "small", "--spawn", "anywhere", "--max-steps", "5",
+                 "--frame-every", "0", "--out", str(out)]) == 0
+    assert json.loads((out / "scenario.json").read_text())["spawn"] == "anywhere"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 1 <= metrics["steps"] <= 5 and metrics["collisions_robot"] == 0  # 200 sensor disks cover 80 % at once
+
+
+def _room(tmp_path):
+    """A 64 x 64 map file with an obstacle block at rows 20..29, columns 30..39."""
+    grid = np.zeros((64, 64), dtype=bool)
+    grid[20:30, 30:40] = True
+    np.save(tmp_path / "room.npy", grid)
+    return str(tmp_path / "room.npy")
+
+
+@pytest.mark.parametrize("lines, agents, needle", [
+    ("10.5,10.5\n35,25\n", 2, "start position 1 (p.csv line 2) (35, 25) px lies in an obstacle"),
+    ("10.5,10.5\n70,10\n", 2, "start position 1 (p.csv line 2) (70, 10) px is outside the 64 x 64 px map"),
+    ("x,y\n10.5,10.5\n50,50\n10.5,10.5\n", 3, "(p.csv line 2) and start position 2 (p.csv line 4) are the same position"),
+    ("10.5,10.5\n12,10.5\n", 2, "are 1.5 px apart; robots start at least 7.0 px apart"),
+    ("10.5,10.5\n1.5,30\n", 2, "(p.csv line 2) (1.5, 30) px is within the collision radius"),
+    ("10.5,10.5\n50,50\n", 3, "--spawn: 2 start positions given for 3 robots (--agents 3)"),
+    ("10.5,10.5\n50,fifty\n", 2, "--spawn: "),
+])
+def test_bad_start_position_files_are_one_line_naming_the_line(tmp_path, capsys, lines, agents, needle):
+    room = _room(tmp_path)
+    (tmp_path / "p.csv").write_text(lines)
+    for runtime in ("embedded", "distributed"):
+        out = tmp_path / runtime
+        line = _one_line_error(main(["run", "--runtime", runtime, "--map", room, "--agents", str(agents), "--spawn",
+                                     str(tmp_path / "p.csv"), "--max-steps", "2", "--out", str(out)]), capsys)
+        assert needle in line, line
+        assert not out.exists()
+
+
+def test_unreadable_spawn_file_is_one_line(tmp_path, capsys):
+    for name, content, needle in (("none.csv", None, "no such start-position file"), ("p.json", "[[1, 2]", "not a JSON file"),
+                                  ("p.csv", "1,2\n3,x\n", "p.csv line 2: expected 'x,y'")):
+        if content is not None:
+            (tmp_path / name).write_text(content)
+        line = _one_line_error(main(["run", "--agents", "2", "--spawn", str(tmp_path / name), "--out", str(tmp_path / "r")]),
+                               capsys)
+        assert line.startswith("swarm run: error: --spawn: ") and needle in line, line
+    assert not (tmp_path / "r").exists()
+
+
+def test_spawn_file_run_keeps_its_positions_in_the_scenario(tmp_path, capsys):
+    import json
+
+    room = _room(tmp_path)
+    (tmp_path / "p.json").write_text("[[10.5, 10.5], [50.25, 50.0]]")
+    first = tmp_path / "a"
+    assert main(["run", "--map", room, "--agents", "2", "--spawn", str(tmp_path / "p.json"), "--max-steps", "3",
+                 "--frame-every", "0", "--out", str(first)]) == 0
+    assert json.loads((first / "scenario.json").read_text())["spawn"] == [[10.5, 10.5], [50.25, 50.0]]
+    (tmp_path / "p.json").unlink()  # the scenario carries the positions, not the file's name
+    again = tmp_path / "b"
+    assert main(["run", "--scenario", str(first / "scenario.json"), "--frame-every", "0", "--out", str(again)]) == 0
+    m1, m2 = (json.loads((d / "metrics.json").read_text()) for d in (first, again))
+    m1.pop("wall_s"), m2.pop("wall_s")
+    assert m1 == m2
+    capsys.readouterr()
+    line = _one_line_error(main(["run", "--scenario", str(first / "scenario.json"), "--spawn", "anywhere",
+                                 "--out", str(tmp_path / "c")]), capsys)
+    assert "drop --spawn" in line
+
+
+def test_evaluations_refuse_impossible_spawns_before_any_episode(tmp_path, capsys):
+    (tmp_path / "p.csv").write_text("120.5,128\n128,128\n")
+    cases = [(["grid", "--agents", "2,3", "--spawn", str(tmp_path / "p.csv")], "N=3, d=0.1: --spawn: 2 start positions given for 3"),
+             (["unfamiliar", "--agents", "100"], "N=100, unfamiliar map"),
+             (["noise", "--agents", "100", "--beta", "0.5", "--sigma", "0"], "cannot spawn 100 robots"),
+             (["grid", "--agents", "3", "--spawn", str(tmp_path / "none.csv")], "--spawn: ")]
+    for extra, needle in cases:
+        out = tmp_path / "e"
+        line = _one_line_error(main(["eval", *extra, "--episodes", "1", "--difficulty", "0.1", "--max-steps", "2",
+                                     "--workers", "1", "--out", str(out)] if extra[0] == "grid" else
+                                    ["eval", *extra, "--episodes", "1", "--max-steps", "2", "--workers", "1", "--out", str(out)]),
+                               capsys)
+        assert needle in line, line
+        assert not out.exists()
+
+
+def test_trainers_refuse_a_team_too_large_for_the_clearing(tmp_path, capsys):
+    for task in ("navigation", "exploration"):
+        line = _one_line_error(main(["train", task, "--n-agents", "200", "--steps", "0", "--out", str(tmp_path / f"{task}.zip")]),
+                               capsys)
+        assert "--n-agents 200: cannot spawn 200 robots" in line and "centre clearing" in line
+    assert not list(tmp_path.iterdir())

@@ -222,6 +222,33 @@ def test_map_is_checked_and_mounted_read_only(tmp_path, capsys):
     assert setup[setup.index("--map") + 1] == "/maps/room.npy"
 
 
+def test_spawn_file_is_checked_and_reaches_the_scenario_through_setup(tmp_path, capsys):
+    from swarm.nodes.common import load_scenario
+
+    (tmp_path / "spawn").mkdir()
+    pos = tmp_path / "spawn" / "start.csv"
+    pos.write_text("120.5,128\n128,128\n")
+    for argv, needle in ((["--agents", "3", "--spawn", str(pos)], "2 start positions given for 3 robots"),
+                         (["--agents", "200"], "--spawn anywhere starts the robots across the map"),
+                         (["--agents", "2", "--spawn", str(tmp_path / "none.csv")], "no such start-position file")):
+        assert main(["compose", *argv, "--out", str(tmp_path / "c.yaml")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "c.yaml").exists()
+    doc = _load(_generate(tmp_path, "--agents", "2", "--spawn", str(pos)))
+    mount = {"type": "bind", "source": "./spawn/start.csv", "target": "/spawn/start.csv", "read_only": True}
+    assert {name for name, s in doc["services"].items() if mount in s.get("volumes", [])} == {"setup"}
+    setup = doc["services"]["setup"]["command"]
+    assert setup[setup.index("--spawn") + 1] == "/spawn/start.csv"
+    run_dir = tmp_path / "run"
+    setup = [str(pos) if a == "/spawn/start.csv" else a for a in setup]
+    assert main([*setup[:setup.index("--init-run-dir")], "--init-run-dir", str(run_dir)]) == 0
+    assert load_scenario(run_dir).spawn.positions == ((120.5, 128.0), (128.0, 128.0))  # what the sim reads
+    anywhere = _load(_generate(tmp_path, "--agents", "2", "--spawn", "anywhere"))["services"]["setup"]
+    assert anywhere["command"][anywhere["command"].index("--spawn") + 1] == "anywhere"
+    assert not any("/spawn" in str(v) for v in anywhere["volumes"])
+
+
 def test_setup_writes_what_the_nodes_read(tmp_path):
     from swarm.broker import read_auth_file
     from swarm.keystore import KeyStore

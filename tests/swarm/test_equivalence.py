@@ -45,3 +45,24 @@ def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, rec
         final = replayed.core.state_dict()
         for name in ("self_obs", "fused_obs", "fused_exp", "peer_last_tick"):
             assert (final[name] == run["agents"][1][name]).all(), name
+
+
+def test_distributed_equals_embedded_with_spawn_anywhere(tmp_path):
+    """Robots started across the map (``--spawn anywhere``): the sim node draws the embedded
+    team's start positions from scenario.json, and the runs stay equal bit for bit."""
+    from dataclasses import replace
+
+    from sim.spawn import SpawnConfig
+
+    sc = replace(small_scenario(n=3, steps=150, planner="random"), spawn=SpawnConfig("anywhere"))
+    out = tmp_path / "run"
+    grid, metrics, curve, frames = run_distributed(sc, out, distributed_options(run_timeout=120))
+    assert not pids_alive(out), "processes left behind"
+    ref = embedded_reference(sc)
+    centre = sc.preset.world.size / 2
+    assert (abs(ref["pos"][0] - centre) > sc.preset.world.clearing_radius).any()  # not the clearing's draw
+    run = load_run(out, 3)
+    assert compare_with_reference(ref, run) == []
+    assert curve == ref["curve"]
+    for key in SAME_METRICS:
+        assert metrics[key] == ref["metrics"][key], key
