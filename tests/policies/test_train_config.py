@@ -25,8 +25,9 @@ def test_config_reproduces_the_shipped_policy_arguments(task, name):
     ns = _namespace(["train", task, "--config", str(CONFIGS / f"{name}_small.toml")])
     args = dataclasses.asdict(args_from_namespace(ns, task))
     meta = json.loads((WEIGHTS_DIR / f"{name}_small.json").read_text())["args"]
+    # where the file goes and whether a progress bar is drawn do not change the weights
     differ = {k: (args.get(k), v) for k, v in meta.items()
-              if k != "out" and (list(args[k]) if isinstance(args.get(k), tuple) else args.get(k)) != v}
+              if k not in ("out", "progress") and (list(args[k]) if isinstance(args.get(k), tuple) else args.get(k)) != v}
     assert differ == {}
     assert not args["out"].startswith("policies/weights")  # a rerun never overwrites the shipped file
 
