@@ -22,7 +22,9 @@ exploration: the waypoint in normalised map coordinates).  Rewards are the paper
 the target timeout or the world's end truncates).  Exploration: until the team's stop
 coverage (terminated) or ``max_ticks`` (truncated).  In the ``ParallelEnv`` the episode is the
 world: a navigating robot that reaches its target gets a new one (``infos[agent]["arrived"]``
-says so) and every agent ends together when the world does, or after ``max_cycles`` steps.
+says so), one that collides restarts at rest at a free spot (``infos[agent]["respawned"]``),
+and every agent ends together when the world does (truncated; exploration terminates at the
+stop coverage), or after ``max_cycles`` steps.
 
 **Seeding.**  ``reset(seed=s)`` starts world 0 of seed ``s`` (same seed, same world, same
 targets); ``reset()`` without a seed moves on to the next world of the current seed.
@@ -79,6 +81,9 @@ def _config(kind: type, config: dict[str, Any], **fixed: Any):
     wrong = sorted(set(config) - known)
     if wrong:
         raise TypeError(f"unknown {kind.__name__} option(s) {', '.join(wrong)}; known: {', '.join(sorted(known))}")
+    clash = sorted(set(config) & set(fixed))
+    if clash:
+        raise TypeError(f"{', '.join(clash)} is fixed by this env ({', '.join(f'{k}={fixed[k]!r}' for k in clash)})")
     return kind(**{**config, **fixed})
 
 
@@ -86,7 +91,7 @@ def _render(vec: TeamVecEnv, watch: int = 0) -> np.ndarray:
     team = vec.team
     if team is None:
         raise RuntimeError("render() before reset()")
-    return render_frame(team.grid, team.frame(watch=watch), vec.preset.world.sensing_radius, watch)
+    return render_frame(team.grid, team.frame(watch=watch), vec.preset.world.sensing_radius, watch, dt=vec.preset.world.dt)
 
 
 class SingleRobotEnv(gym.Env):
@@ -94,7 +99,9 @@ class SingleRobotEnv(gym.Env):
 
     ``make_vec(seed) -> VecEnv`` builds the one-robot VecEnv.  ``step`` returns the
     sub-episode's end as ``terminated`` / ``truncated`` with the final observation, not the
-    auto-reset one.  Seeding as in the module docstring.
+    auto-reset one.  Seeding as in the module docstring.  After an episode that ended with its
+    world, the VecEnv has already built the next world; an unseeded ``reset()`` starts there
+    (no world is skipped), and ``render()`` already shows it.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
@@ -109,18 +116,25 @@ class SingleRobotEnv(gym.Env):
             raise ValueError(f"SingleRobotEnv needs a one-robot VecEnv, got {self.vec.num_envs}")
         self.observation_space = self.vec.observation_space
         self.action_space = self.vec.action_space
-        self._pending: np.ndarray | None = None
+        self._next_world: np.ndarray | None = None
+        """The first observation of the world the VecEnv built when the last episode ended."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
             self.vec.seed(int(seed))
+        elif self._next_world is not None:
+            obs, self._next_world = self._next_world, None
+            return obs, {}
+        self._next_world = None
         return self.vec.reset()[0], {}
 
     def step(self, action):
+        world = self.vec.episode
         obs, rew, done, infos = self.vec.step(np.asarray(action, dtype=np.float32).reshape(1, 2))
         info = dict(infos[0])
         if done[0]:
+            self._next_world = obs[0] if self.vec.episode != world else None
             final = info.pop("terminal_observation")
             truncated = bool(info.get("TimeLimit.truncated", False))
             return final, float(rew[0]), not truncated, truncated, info
@@ -142,6 +156,10 @@ def _vec_maker(task: str, preset: str | Preset, encoder: Any, n_agents: int,
     (checked now, so a wrong option fails before any world is built)."""
     p = _preset(preset)
     if task == "navigation":
+        if int(n_agents) == 1:
+            # one robot: its episode ends on a collision, so it is not moved away first (its
+            # final observation is where it collided; the user's reset() starts afresh)
+            config = {"respawn": False, **config}
         nav = _config(NavEnvConfig, config, n_agents=int(n_agents))
         enc = _encoder(encoder, p)
         return lambda s: NavigationVecEnv(p, enc, nav, seed=s)
@@ -235,7 +253,9 @@ class TeamParallelEnv(ParallelEnv):
             end = world_over or capped
             out_obs[a] = final if (end and final is not None) else obs[i]
             rewards[a] = float(rew[i])
-            terminated = world_over and not bool(info.get("TimeLimit.truncated", False))
+            # a navigating robot's arrival or collision is no end (a new target, or a fresh
+            # spot); only the exploration team's stop coverage terminates the episode
+            terminated = world_over and self.task == "exploration" and not bool(info.get("TimeLimit.truncated", False))
             terms[a] = bool(terminated)
             truncs[a] = bool(end and not terminated)
             out_infos[a] = info

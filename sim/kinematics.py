@@ -37,6 +37,7 @@ __all__ = [
     "clip_norm",
     "forbidden_grid",
     "in_forbidden",
+    "largest_component",
     "step",
     "spawn",
     "spawn_region",
@@ -200,27 +201,34 @@ def step(
     return StepResult(new_state, moved, obstacle_hit, robot_hit, rejected)
 
 
+def largest_component(allowed: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the largest 4-connected component of ``allowed`` (robots cannot squeeze
+    diagonally), the lowest-labelled on ties; ValueError when ``allowed`` has no cell."""
+    labels, count = ndimage.label(allowed)
+    if count == 0:
+        raise ValueError("the map has no cell where a robot fits (everything is forbidden)")
+    sizes = np.bincount(labels.ravel())[1:]
+    return labels == int(np.argmax(sizes)) + 1
+
+
 def spawn_region(
     allowed: np.ndarray, centre: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Cells (K, 2) (row, col) of ``allowed`` (H, W) bool within ``radius`` px of ``centre`` in
     its 4-connected component, and the centre (x, y) actually used (see :func:`spawn`)."""
     h, w = allowed.shape
-    labels, count = ndimage.label(allowed)  # 4-connectivity: robots cannot squeeze diagonally
-    if count == 0:
-        raise ValueError("the map has no cell where a robot fits (everything is forbidden)")
     row, col = int(np.floor(centre[1])), int(np.floor(centre[0]))
     if 0 <= row < h and 0 <= col < w and allowed[row, col]:
-        comp = labels[row, col]
+        labels, _ = ndimage.label(allowed)  # 4-connectivity: robots cannot squeeze diagonally
+        region = labels == labels[row, col]
     else:
         # The centre is blocked (a user map): use the largest free component, around its cell
         # nearest the requested centre, so the team still starts together.
-        sizes = np.bincount(labels.ravel())[1:]
-        comp = int(np.argmax(sizes)) + 1
-        rr, cc = np.nonzero(labels == comp)
+        region = largest_component(allowed)
+        rr, cc = np.nonzero(region)
         k = int(np.argmin((cc + 0.5 - centre[0]) ** 2 + (rr + 0.5 - centre[1]) ** 2))
         centre = np.array([cc[k] + 0.5, rr[k] + 0.5])
-    rr, cc = np.nonzero(labels == comp)
+    rr, cc = np.nonzero(region)
     near = (cc + 0.5 - centre[0]) ** 2 + (rr + 0.5 - centre[1]) ** 2 <= radius * radius
     return np.stack([rr[near], cc[near]], axis=1), centre
 

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 from . import kinematics
 from .config import WorldConfig
 
-__all__ = ["SpawnConfig", "SpawnError", "SPAWN_MODES", "start_positions", "spawn_anywhere", "check_given",
+__all__ = ["SpawnConfig", "SpawnError", "SPAWN_MODES", "json_point", "start_positions", "spawn_anywhere", "check_given",
            "packing_bound", "min_separation"]
 
 SPAWN_MODES = ("centre", "anywhere", "given")
@@ -82,16 +82,36 @@ class SpawnConfig:
             return cls(str(value))
         if not isinstance(value, list) or not value:
             raise ValueError(f"spawn must be 'centre', 'anywhere' or a non-empty list of [x, y], got {value!r:.60}")
+        points = []
         for i, p in enumerate(value):
-            ok = isinstance(p, list) and len(p) == 2 and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in p)
-            if not ok:
+            point = json_point(p)
+            if point is None:
                 raise ValueError(f"spawn position {i} must be [x, y] of finite numbers, got {p!r:.60}")
-        return cls("given", tuple((float(p[0]), float(p[1])) for p in value))
+            points.append(point)
+        return cls("given", tuple(points))
 
     def name(self, i: int) -> str:
         """How messages name given position ``i``: ``start position 3`` or ``start position 3 (line 5)``."""
         return f"start position {i}" + (f" ({self.labels[i]})" if self.labels else "")
+
+
+def json_point(p: object) -> tuple[float, float] | None:
+    """``p`` as (x, y) if it is a decoded JSON pair of finite numbers, else None.  A bool is
+    no number, and an integer too large for a float is not finite (``float`` would raise)."""
+    if not isinstance(p, list) or len(p) != 2:
+        return None
+    out: list[float] = []
+    for v in p:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return None
+        try:
+            f = float(v)
+        except OverflowError:
+            return None
+        if not math.isfinite(f):
+            return None
+        out.append(f)
+    return out[0], out[1]
 
 
 def min_separation(cfg: WorldConfig, margin: float = 1.0) -> float:
@@ -113,16 +133,6 @@ def packing_bound(region: np.ndarray, min_dist: float) -> int:
     dist = ndimage.distance_transform_edt(~np.pad(np.asarray(region, dtype=bool), pad))
     area = int((dist <= r + math.sqrt(2.0)).sum())
     return int(area / (math.pi * r * r))
-
-
-def _largest_component(allowed: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the largest 4-connected component of ``allowed`` (robots cannot squeeze
-    diagonally); SpawnError when there is none."""
-    labels, count = ndimage.label(allowed)
-    if count == 0:
-        raise SpawnError("the map has no cell where a robot fits (everything is forbidden)")
-    sizes = np.bincount(labels.ravel())[1:]
-    return labels == int(np.argmax(sizes)) + 1
 
 
 def _sample(cells: np.ndarray, n: int, rng: np.random.Generator, min_dist: float, max_rounds: int) -> np.ndarray:
@@ -184,7 +194,10 @@ def spawn_anywhere(
     grid = np.asarray(grid, dtype=bool)
     if forbidden is None:
         forbidden = kinematics.forbidden_grid(grid, cfg.collision_radius)
-    region = _largest_component(~forbidden)
+    try:
+        region = kinematics.largest_component(~forbidden)
+    except ValueError as exc:
+        raise SpawnError(str(exc)) from None
     min_dist = min_separation(cfg, margin)
     where = f"in the largest free region of the {grid.shape[1]} x {grid.shape[0]} px map ({int(region.sum())} cells)"
     bound = packing_bound(region, min_dist)

@@ -7,11 +7,21 @@ import argparse
 from sim.config import PRESETS
 
 __all__ = ["preset_name", "difficulty", "positive_int", "nonneg_int", "int_list", "float_list", "probability", "seed_range",
-           "add_scenario_args", "add_spawn_arg", "SPAWN_HELP"]
+           "add_scenario_args", "add_spawn_arg", "SPAWN_HELP", "argv_word"]
 
 SPAWN_HELP = ("where the robots start: centre (the map's central clearing, as in the paper's tables; about 50 fit), "
               "anywhere (seeded, across the largest free region of the map) or FILE of x,y px per robot "
               "(.csv/.txt lines, .json list of [x, y], .npy (N, 2); see swarm/spawnfile.py)")
+
+
+def argv_word(value: object) -> str:
+    """``value`` as a command-line word that parses back to the very same value: a float in
+    its short ``:g`` form where that is exact (``30``, ``0.3``), else by ``repr``, which always
+    round-trips (``:g`` alone keeps 6 digits, so 0.123456789 would reach the nodes as 0.123457)."""
+    if not isinstance(value, float):
+        return str(value)
+    short = f"{value:g}"
+    return short if float(short) == value else repr(value)
 
 
 def preset_name(text: str) -> str:

@@ -107,8 +107,6 @@ def read_auth_file(path: str | os.PathLike) -> tuple[str, str]:
     return user, password
 
 
-
-
 def _password(path: Path, user: str) -> str:
     """The password kept in ``path`` for ``user``, or a fresh one (when missing or unusable)."""
     try:

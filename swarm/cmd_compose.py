@@ -24,7 +24,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .args import add_scenario_args, nonneg_int, positive_int
+from .args import add_scenario_args, argv_word, nonneg_int, positive_int
 
 __all__ = ["register", "main"]
 
@@ -160,7 +160,7 @@ def main(args: argparse.Namespace) -> int:
         ("--frame-every", args.frame_every, None), ("--watch", args.watch, 0)]
     for name, value, default in flags:
         if value != default:
-            argv += [name, f"{value:g}" if isinstance(value, float) else str(value)]
+            argv += [name, argv_word(value)]
     argv += [f for f, on in (("--secure", args.secure), ("--public", args.public)) if on]
     deadline = DEFAULT_DEADLINE_S if args.deadline is None else (None if args.deadline == 0 else args.deadline)
     target, to_host = mavlink_target(args.mavlink_udp)

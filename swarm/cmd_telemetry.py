@@ -7,7 +7,7 @@ Per-robot pose (``swarm/RUN/robot/ID/pose``), link statistics (``.../link``), co
 retained swarm summary (``swarm/RUN/summary``); with ``--mavlink-udp`` every robot's MAVLink
 downlink goes to a ground station as one vehicle per robot (system id = robot id + 1), placed
 on its map by ``--gcs-origin LAT,LON[,ALT]`` and ``--gcs-m-per-px M``, on a link signed with
-``--gcs-passphrase WORD`` (MAVProxy: ``signing setup WORD``) or ``--gcs-key FILE`` if given.
+``--gcs-passphrase TEXT`` (MAVProxy: ``signing setup TEXT``) or ``--gcs-key FILE`` if given.
 ``--endpoints DIR/endpoints.json`` (written by ``swarm run --runtime distributed``) supplies the
 run id and the endpoints to connect to.  A ``--secure`` run (the endpoints file says so, or
 ``--secure``) is joined with the read-only ``telemetry`` credential from ``--keys DIR``
@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from .transport import add_transport_args
 
     p = sub.add_parser("telemetry", help="bridge a running swarm to MQTT / a MAVLink ground station",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("--mqtt", type=host_port_arg, default=None, metavar="HOST:PORT",
                    help="MQTT broker to publish to (aiomqtt)")
     p.add_argument("--mavlink-udp", type=host_port_arg, default=None, metavar="HOST:PORT",

@@ -22,6 +22,7 @@ exit codes belong to the container runtime).
 from __future__ import annotations
 
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,29 @@ def _read_json(path: Path) -> Any:
     return read_json(path)
 
 
+_NPZ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
+"""What ``np.load`` of a truncated or corrupt ``.npz`` raises (numpy does not wrap them)."""
+
+
+def _load_npz(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` at ``path``; CollectError naming the file when it is
+    unreadable (a node killed mid-write leaves a truncated one) or lacks a ``required`` array."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except _NPZ_ERRORS as exc:
+        raise CollectError(f"{path} is unreadable ({exc.__class__.__name__}: {exc})") from None
+    return _require(path, arrays, required)
+
+
+def _require(path: Path, arrays: dict[str, np.ndarray], required: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """``arrays`` (read from ``path``), or CollectError naming the ``required`` ones it lacks."""
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise CollectError(f"{path} lacks the array(s) {', '.join(missing)}")
+    return arrays
+
+
 def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 0):
     """(grid, metrics, curve, frames) from the files the nodes wrote into ``out/nodes``."""
     from agents import bitmaps
@@ -53,7 +77,7 @@ def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 
     nodes = Path(out) / "nodes"
     if not (nodes / "sim.npz").is_file():
         raise CollectError(f"the sim wrote no results ({nodes}/sim.npz missing; see {out}/logs/sim.log)")
-    simz = dict(np.load(nodes / "sim.npz"))
+    simz = _load_npz(nodes / "sim.npz", ("grid", "coverage", "moved", "obstacle_hit", "robot_hit", "self_exp"))
     simj = _read_json(nodes / "sim.json") or {}
     radj = _read_json(nodes / "radio.json") or {}
     grid = simz["grid"]
@@ -61,7 +85,7 @@ def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 
     n = sc.n_agents
     bytes_at: dict[int, int] = {}
     if (nodes / "radio.npz").is_file():
-        radz = np.load(nodes / "radio.npz")
+        radz = _load_npz(nodes / "radio.npz", ("tick", "bytes"))
         bytes_at = dict(zip(radz["tick"].tolist(), radz["bytes"].tolist()))
     cfg = sc.preset
     rec = EpisodeRecorder(n, cfg.world.dt, horizon_s=cfg.episode.max_steps * cfg.world.dt)
@@ -69,11 +93,12 @@ def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 
     for k in range(steps):
         rec.record(float(simz["coverage"][k]), simz["moved"][k], simz["obstacle_hit"][k], simz["robot_hit"][k],
                    bytes_sent=int(bytes_at.get(k, 0)))
+    agent_frame_keys = ("ticks", "targets", "self_obs", "self_exp") if frame_every else ()
     agents: dict[int, dict] = {}
     agent_json: dict[int, dict] = {}
     for r in range(n):
         if (nodes / f"agent-{r}.npz").is_file():
-            agents[r] = dict(np.load(nodes / f"agent-{r}.npz"))
+            agents[r] = _load_npz(nodes / f"agent-{r}.npz", ("fused_obs", "fused_exp", *agent_frame_keys))
             agent_json[r] = _read_json(nodes / f"agent-{r}.json") or {}
     wq = bitmaps.words_per_row(w)
     fused_obs = np.zeros((h, wq), np.uint64)
@@ -106,6 +131,7 @@ def collect_results(out: Path, sc: Scenario, frame_every: int = 0, watch: int = 
     }
     frames = []
     if frame_every and len(simz.get("frame_tick", [])):
+        _require(nodes / "sim.npz", simz, ("pos", "frame_union", "frame_pos"))
         targets = {r: dict(zip(a["ticks"].tolist(), a["targets"])) for r, a in agents.items()}
         wa = agents.get(watch)
         snaps = dict(zip(wa["snap_ticks"].tolist(), wa["snaps"])) if wa is not None and "snaps" in wa else {}
@@ -171,14 +197,14 @@ def recorded_view(run_dir: Path, n_agents: int) -> tuple[int, int | None]:
     try:
         with np.load(nodes / "sim.npz") as simz:
             frames = int("frame_tick" in simz.files and len(simz["frame_tick"]) > 0)
-    except (OSError, ValueError):
+    except _NPZ_ERRORS:  # collect_results names the unreadable file
         frames = 0
     for r in range(n_agents):
         try:
             with np.load(nodes / f"agent-{r}.npz") as z:
                 if "snaps" in z.files:
                     return frames, r
-        except (OSError, ValueError):
+        except _NPZ_ERRORS:
             continue
     return frames, None
 

@@ -26,7 +26,7 @@ service        image                 what it runs
 
 Commands.  A project service's ``command`` is the argument list after ``swarm`` (the image's
 entrypoint) and comes from the launcher's own :func:`swarm.launcher.node_commands` and
-:func:`swarm.telemetry.telemetry_command` (:func:`service_commands`), less ``--supervised``
+:func:`swarm.telemetry.launch.telemetry_command` (:func:`service_commands`), less ``--supervised``
 (the container runtime supervises) and with the transport of the container network: every
 process a client of ``tcp/router:7447``.
 
@@ -62,6 +62,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .args import add_scenario_args, argv_word
 from .compose_setup import write_run_dir
 from .compose_yaml import render_yaml
 from .nodes.timing import DEFAULT_DEADLINE_S
@@ -176,7 +177,7 @@ def _listen_anywhere(cmd: list[str]) -> list[str]:
 
 def service_commands(opts: ComposeOptions) -> dict[str, list[str]]:
     """The ``swarm`` argument lists of the run's processes, built by the launcher's own
-    :func:`swarm.launcher.node_commands` and :func:`swarm.telemetry.telemetry_command`, not
+    :func:`swarm.launcher.node_commands` and :func:`swarm.telemetry.launch.telemetry_command`, not
     supervised, as zenoh clients of the router (or, with ``secure``, as the launcher's peers
     around the sim's and the radio's listeners, see the module docstring)."""
     from .launcher import node_commands
@@ -222,31 +223,36 @@ def spawn_target(source: str) -> str:
     return f"{SPAWN_DIR}/{Path(source).name}"
 
 
+_SCENARIO_FLAGS = ("planner", "codec", "max_steps", "preset", "difficulty", "seed", "map", "unfamiliar", "spawn",
+                   "loss", "latency", "noise", "trust")
+"""The valued scenario options in the order :func:`scenario_argv` writes them."""
+
+
+def _scenario_defaults() -> dict[str, Any]:
+    """The defaults of the scenario options, read from the parser that defines them
+    (:func:`swarm.args.add_scenario_args`, and :class:`swarm.scenario.Scenario` for the run
+    flags), so the options a compose file leaves out are the ones the nodes assume."""
+    from .scenario import Scenario
+
+    p = argparse.ArgumentParser(add_help=False)
+    add_scenario_args(p)
+    return {"planner": Scenario.planner, "codec": Scenario.codec, "max_steps": None,
+            **{d: p.get_default(d) for d in _SCENARIO_FLAGS[3:] + ("line_of_sight",)}}
+
+
 def scenario_argv(args: argparse.Namespace) -> list[str]:
     """The scenario flags of ``args`` (from :func:`swarm.args.add_scenario_args` plus the run
     flags) written back out, canonically: defaults omitted, so the same scenario gives the
     same text."""
+    defaults = _scenario_defaults()
     out: list[str] = []
-
-    def flag(name: str, value: Any, default: Any) -> None:
-        if value is None or value == default:
-            return
-        out.extend([name, f"{value:g}" if isinstance(value, float) else str(value)])
-
-    flag("--planner", getattr(args, "planner", None), "utility")
-    flag("--codec", getattr(args, "codec", None), "lossless")
-    flag("--max-steps", getattr(args, "max_steps", None), None)
-    flag("--preset", args.preset, "small")
-    flag("--difficulty", args.difficulty, 0.3)
-    flag("--seed", args.seed, 0)
-    flag("--map", args.map, None)
-    flag("--unfamiliar", args.unfamiliar, None)
-    flag("--spawn", getattr(args, "spawn", None), "centre")
-    flag("--loss", args.loss, 0.0)
-    flag("--latency", args.latency, 0)
-    flag("--noise", float(args.noise), 0.0)
-    flag("--trust", args.trust, None)
-    if args.line_of_sight:
+    for dest in _SCENARIO_FLAGS:
+        value = getattr(args, dest, None)
+        if dest == "noise" and value is not None:
+            value = float(value)
+        if value is not None and value != defaults[dest]:
+            out.extend(["--" + dest.replace("_", "-"), argv_word(value)])
+    if getattr(args, "line_of_sight", False) != defaults["line_of_sight"]:
         out.append("--line-of-sight")
     return out
 
@@ -369,7 +375,7 @@ def compose_spec(opts: ComposeOptions) -> dict:
     if mavlink_target(opts.mavlink_udp)[1]:
         tel["extra_hosts"] = [f"{HOST_GATEWAY}:host-gateway"]
     services["telemetry"] = tel
-    collect = ["collect", "--run-dir", opts.run_dir, "--wait", f"{opts.collect_wait:g}"]
+    collect = ["collect", "--run-dir", opts.run_dir, "--wait", argv_word(opts.collect_wait)]
     services["collector"] = _project(collect, _after(sim="completed"), [runs])
     return {"services": services, "volumes": {"runs": {}, "broker": {}}}
 

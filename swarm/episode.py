@@ -55,7 +55,7 @@ def write_outputs(out: Path, sc: Scenario, grid, metrics: dict, curve, frames, w
     plot_coverage(curve, sc.preset.world.dt, out / "coverage.png", sc.preset.episode.stop_coverage,
                   title=f"{sc.planner}, N={sc.n_agents}, {sc.preset.name}, d={sc.difficulty:g}, seed {sc.seed}")
     if frames:
-        write_animation(grid, frames, out / "animation.gif", sc.preset.world.sensing_radius, watch)
+        write_animation(grid, frames, out / "animation.gif", sc.preset.world.sensing_radius, watch, dt=sc.preset.world.dt)
 
 
 def summary_line(metrics: dict) -> str:

@@ -25,6 +25,8 @@ import argparse
 import math
 from dataclasses import dataclass
 
+from .mavframe import check_key
+
 __all__ = ["EARTH_RADIUS_M", "GeoOrigin", "GcsLinkConfig", "origin_arg", "m_per_px_arg"]
 
 EARTH_RADIUS_M = 6_378_137.0
@@ -83,8 +85,8 @@ class GcsLinkConfig:
     link_id: int = 3
 
     def __post_init__(self) -> None:
-        if self.key is not None and len(self.key) != 32:
-            raise ValueError(f"a MAVLink 2 signing key has 32 bytes, got {len(self.key)}")
+        if self.key is not None:
+            check_key(self.key)
         if not 0 <= self.link_id <= 255:
             raise ValueError(f"signing link id must be 0..255, got {self.link_id}")
 

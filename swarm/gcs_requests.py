@@ -16,7 +16,8 @@ MISSION_REQUEST_LIST                MISSION_COUNT 0 of the asked ``mission_type`
 COMMAND_LONG / COMMAND_INT:
   REQUEST_AUTOPILOT_CAPABILITIES    COMMAND_ACK ACCEPTED, AUTOPILOT_VERSION
   REQUEST_MESSAGE (param1 = id)     COMMAND_ACK ACCEPTED and the message; TEMPORARILY_REJECTED
-                                    for a position or home not yet known; UNSUPPORTED otherwise
+                                    for a position or home not yet known; DENIED for a param1
+                                    that is no message id; UNSUPPORTED otherwise
   GET_HOME_POSITION                 COMMAND_ACK ACCEPTED, HOME_POSITION (or TEMPORARILY_REJECTED)
   anything else                     COMMAND_ACK UNSUPPORTED (the GCS view is read-only)
 ==================================  ==========================================================

@@ -30,10 +30,15 @@ def plain_text(text: str) -> str:
     return _LITERAL.sub(r"\1", _ROLE.sub(role, text))
 
 
+_SAYS_DEFAULT = re.compile(r"\bdefault\b", re.IGNORECASE)
+
+
 def _shows_default(action: argparse.Action) -> bool:
     if not action.option_strings or action.nargs == 0:
         return False  # positionals, flags (store_true / store_false), --help, --version
-    return action.default not in (None, argparse.SUPPRESS) and action.default != []
+    if action.help and action.help != _NO_HELP and _SAYS_DEFAULT.search(action.help):
+        return False  # the help text already says what the default is, in its own words
+    return action.default not in (None, "", argparse.SUPPRESS) and action.default != []
 
 
 class HelpFormatter(argparse.HelpFormatter):

@@ -42,16 +42,19 @@ class KeyStoreError(Exception):
     """A key file that cannot be made or used; the message says which and why."""
 
 
-
 def write_private_text(path: Path, text: str) -> None:
     """Replace ``path`` with ``text``, readable by its owner only (mode 0600 from the first
-    byte, whatever the umask), atomically: a reader sees the old file or the whole new one."""
+    byte, whatever the umask), atomically: a reader sees the old file or the whole new one.
+    A stale temporary file is removed first, so the new one is always created with 0600
+    (``O_EXCL``) rather than reused with whatever mode it had."""
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
-    os.chmod(tmp, 0o600)
+    os.chmod(tmp, 0o600)  # whatever the umask did
     os.replace(tmp, path)
+
 
 def key_path(directory: PathLike, robot: int) -> Path:
     return Path(directory) / f"robot-{check_robot_id(robot)}.key"
@@ -102,15 +105,8 @@ def write_keys(directory: PathLike, agents: int, overwrite: bool = False,
                                 f"use --force to replace them")
     for r, path in enumerate(paths):
         text = (secrets.token_bytes(KEY_BYTES) if keys is None else keys[r]).hex() + "\n"
-        tmp = path.with_name(path.name + ".tmp")
         try:
-            if tmp.exists():
-                tmp.unlink()
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "w") as fh:
-                fh.write(text)
-            os.chmod(tmp, 0o600)  # whatever the umask did
-            os.replace(tmp, path)
+            write_private_text(path, text)
         except OSError as exc:
             raise KeyStoreError(f"cannot write key file {path}: {exc.strerror or exc}") from None
     return paths

@@ -45,6 +45,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .args import argv_word
 from .collect import CollectError, collect_results, run_facts
 from .errors import UsageError
 from .scenario import Scenario
@@ -132,8 +133,8 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: str | None, co
     py = python or sys.executable
     base = [py, "-m", "swarm.cli"]
     common = ["--run-dir", str(run_dir), "--run-id", run_id, "--clock", clock,
-              "--deadline", "0" if deadline is None else f"{deadline:g}",
-              "--startup-timeout", "0" if startup_timeout is None else f"{startup_timeout:g}"]
+              "--deadline", "0" if deadline is None else argv_word(deadline),
+              "--startup-timeout", "0" if startup_timeout is None else argv_word(startup_timeout)]
     if mode:
         common += ["--zenoh-mode", mode]
     if zenoh_config:
@@ -244,6 +245,22 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
+def _check_mqtt_auth(mqtt: str | None, mqtt_auth: str | None) -> None:
+    """``--mqtt-auth FILE`` refused in one line before any process starts: without ``--mqtt``
+    it would log in to no broker, and an unreadable file would fail in the telemetry process
+    only, after the nodes started."""
+    if not mqtt_auth:
+        return
+    if not mqtt:
+        raise UsageError("--mqtt-auth needs --mqtt HOST:PORT (the broker it logs in to)")
+    from .broker import read_auth_file
+
+    try:
+        read_auth_file(mqtt_auth)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _telemetry_command(run_id: str, opt, hub, connect, mode) -> list[str] | None:
     if not (opt("mqtt") or opt("mavlink_udp")):
         return None
@@ -330,6 +347,7 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     listen = list(opt("listen") or [])
     if mode == "client" and not connect:
         raise UsageError("--zenoh-mode client needs --connect ROUTER")
+    _check_mqtt_auth(opt("mqtt"), opt("mqtt_auth"))
     # clean outputs of an earlier run in the same directory
     for stale in list((out / "nodes").glob("*")) if (out / "nodes").is_dir() else []:
         stale.unlink()

@@ -45,7 +45,7 @@ Signing (MAVLink 2, per-robot 32-byte key, see :mod:`swarm.keystore`)
 
 Parsing never raises: :meth:`MavlinkParser.parse` takes one zenoh payload (one or more whole
 frames), returns the good messages, and counts everything else per kind in a
-:class:`~swarm.wire.RejectCounter` (kinds in :data:`REJECT_KINDS`).
+:class:`~swarm.wire.rejects.RejectCounter` (kinds in :data:`REJECT_KINDS`).
 """
 
 from __future__ import annotations

@@ -55,11 +55,12 @@ def plot_curves(curves: Mapping[str, ArrayLike], dt: float, path: str | Path, ti
     plt.close(fig)
 
 
-def write_animation(grid: np.ndarray, frames: Sequence, path: str | Path, sensing_radius: float, watch: int = 0, fps: int = 8) -> None:
-    """GIF of the run's frames (see :func:`render_frame`)."""
+def write_animation(grid: np.ndarray, frames: Sequence, path: str | Path, sensing_radius: float, watch: int = 0,
+                    fps: int = 8, dt: float = 0.1) -> None:
+    """GIF of the run's frames (see :func:`policies.render.render_frame`; ``dt``: s per tick)."""
     import imageio.v2 as imageio
 
-    images: list[ArrayLike] = [render_frame(grid, f, sensing_radius, watch) for f in frames]
+    images: list[ArrayLike] = [render_frame(grid, f, sensing_radius, watch, dt=dt) for f in frames]
     if images:
         imageio.mimsave(path, images, duration=1.0 / fps, loop=0)
 

@@ -98,7 +98,7 @@ class Scenario:
             return cls.from_dict(d)
         except KeyError as exc:
             raise ValueError(f"{path}: the scenario lacks the key {exc}") from None
-        except (TypeError, ValueError, AttributeError) as exc:
+        except (TypeError, ValueError, AttributeError, OverflowError) as exc:
             raise ValueError(f"{path}: {exc}") from None
 
     @classmethod

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.spawn import SpawnConfig
+from sim.spawn import SpawnConfig, json_point
 
 __all__ = ["SpawnFileError", "parse_spawn", "load_spawn_file", "MAX_POSITIONS"]
 
@@ -76,11 +76,10 @@ def _json_positions(path: Path, text: str) -> tuple[list[tuple[float, float]], l
         raise SpawnFileError(f"{path}: expected a JSON list of [x, y] pairs, got {type(data).__name__}")
     pos: list[tuple[float, float]] = []
     for i, p in enumerate(data):
-        ok = isinstance(p, list) and len(p) == 2 and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in p)
-        if not ok:
+        point = json_point(p)
+        if point is None:
             raise SpawnFileError(f"{path} entry {i}: expected [x, y] (two finite numbers, px), got {json.dumps(p)[:60]}")
-        pos.append((float(p[0]), float(p[1])))
+        pos.append(point)
     return pos, [f"entry {i}" for i in range(len(pos))]
 
 
@@ -89,6 +88,9 @@ def _npy_positions(path: Path) -> tuple[list[tuple[float, float]], list[str]]:
         arr = np.load(path, allow_pickle=False)
     except Exception as exc:  # numpy raises several types for bad files
         raise SpawnFileError(f"{path}: not a readable .npy file ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(arr, np.ndarray):  # np.load reads an .npz archive whatever the file is named
+        arr.close()
+        raise SpawnFileError(f"{path}: an .npz archive, not an .npy array (save one (N, 2) array with np.save)")
     if arr.ndim != 2 or arr.shape[1] != 2 or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise SpawnFileError(f"{path}: expected an (N, 2) array of numbers, got shape {arr.shape} of dtype {arr.dtype}")
     arr = arr.astype(np.float64)

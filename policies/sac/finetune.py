@@ -31,10 +31,12 @@ from typing import Any
 __all__ = ["AnchoredOptimizer", "load_start", "install_anchor"]
 
 
-def load_start(model: Any, path: str | Path) -> dict[str, Any]:
+def load_start(model: Any, path: str | Path, encoder_sha256: str | None = None) -> dict[str, Any]:
     """Copy the policy weights (actor, critics, targets, features extractors) of the SB3 SAC
     file ``path`` into ``model``; returns a record of where they came from.  ValueError (one
-    line) when the file is missing, unreadable or of another architecture."""
+    line) when the file is missing, unreadable or of another architecture, or when its
+    metadata names another autoencoder than the run's (``encoder_sha256``): its crop probe and
+    frozen decoder were fitted to those latents."""
     import json
 
     from stable_baselines3 import SAC
@@ -53,6 +55,10 @@ def load_start(model: Any, path: str | Path) -> dict[str, Any]:
         raise ValueError(f"--init-from {path}: another network ({first}); give the flags it was trained with") from None
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    theirs = meta.get("autoencoder_sha256")
+    if encoder_sha256 and theirs and theirs != encoder_sha256:
+        raise ValueError(f"--init-from {path} was trained on the latents of {meta.get('autoencoder')}, not of this "
+                         f"run's autoencoder: pass --autoencoder {meta.get('autoencoder')}")
     return {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
             "its_timesteps": int(meta.get("timesteps", 0)),
             "its_imitation": bool((meta.get("tricks") or {}).get("behaviour_cloning"))}

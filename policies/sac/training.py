@@ -98,7 +98,7 @@ def train(args: SacArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
         model, arch, buf = make_model(args, env, preset, encoder)
         state.update(task=args.task, preset=preset.name, net_arch=arch, buffer_size=buf)
         if args.init_from:
-            state["init_from"] = load_start(model, args.init_from)
+            state["init_from"] = load_start(model, args.init_from, ae_sha)
             model.learning_starts = 0  # the buffer fills with the starting policy's own actions
             log(f"starting from {args.init_from} ({state['init_from']['its_timesteps']} SAC transitions in it)")
         if use_teacher:

@@ -66,9 +66,8 @@ def encode_checkpoint(ckpt: Checkpoint) -> bytes:
     arrays = {f"state.{k}": v for k, v in ckpt.state.items()}
     arrays.update({f"history.{k}": v for k, v in ckpt.history.items()})
     buf = io.BytesIO()
-    # allow_pickle: the default, named so that mypy does not match **arrays against it
-    np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_json_value).encode(), np.uint8), allow_pickle=True,
-             **arrays)
+    np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=_json_value).encode(), np.uint8),
+             **arrays)  # type: ignore[arg-type]  # numpy's stubs type **kwds against its keyword-only parameters
     return buf.getvalue()
 
 

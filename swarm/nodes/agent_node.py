@@ -343,7 +343,7 @@ class _Agent:
         for name, arr in self.restored_maps.items():  # what the last restart restored
             arrays[f"restored_{name}"] = arr
         tmp = out / f"agent-{r}.tmp.npz"
-        np.savez_compressed(tmp, allow_pickle=True, **arrays)  # the default, named so that mypy does not match **arrays against it
+        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # numpy's stubs type **kwds against its keyword-only parameters
         tmp.replace(out / f"agent-{r}.npz")
         write_json(out / f"agent-{r}.json", {
             "robot": r, "status": status, "last_tick": self.done_tick, **self.counts,

@@ -512,7 +512,7 @@ def write_results(run_dir: Path, radio: _Radio, summary: dict) -> None:
               "bytes": np.asarray([radio.bytes_per_tick[t] for t in ticks], np.int64)}
     arrays.update({f"count_{k}": v for k, v in radio.core.model.counts.items()})
     tmp = out / "radio.tmp.npz"
-    np.savez(tmp, allow_pickle=True, **arrays)  # the default, named so that mypy does not match **arrays against it
+    np.savez(tmp, **arrays)  # type: ignore[arg-type]  # numpy's stubs type **kwds against its keyword-only parameters
     tmp.replace(out / "radio.npz")
     write_json(out / "radio.json", summary)
 

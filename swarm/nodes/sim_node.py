@@ -404,7 +404,7 @@ def write_results(run_dir: Path, world: SimWorld, summary: dict, tick_wall=(), e
     out = results_dir(run_dir)
     tmp = out / "sim.tmp.npz"
     # allow_pickle: the default, named so that mypy does not match **arrays against it
-    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), allow_pickle=True, **world.arrays(earlier))
+    np.savez_compressed(tmp, tick_wall=np.asarray(tick_wall, np.float64), **world.arrays(earlier))  # type: ignore[arg-type]  # numpy's stubs type **kwds against its keyword-only parameters
     tmp.replace(out / "sim.npz")
     write_json(out / "sim.json", summary)
 

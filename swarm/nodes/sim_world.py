@@ -296,9 +296,8 @@ class Checkpointer:
                 "tick": w.tick, "coverage": w.coverage, "journal_bytes": self.journal_bytes, "counters": counters,
                 "wall": time.time()}
         buf = io.BytesIO()
-        # allow_pickle: the default, named so that mypy does not match **arrays against it
-        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=json_default).encode(), np.uint8), allow_pickle=True,
-                 **w.state_arrays())
+        np.savez(buf, meta=np.frombuffer(json.dumps(meta, default=json_default).encode(), np.uint8),
+                 **w.state_arrays())  # type: ignore[arg-type]  # numpy's stubs type **kwds against its keyword-only parameters
         data = buf.getvalue()
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_bytes(data)

@@ -9,7 +9,6 @@ import torch
 from agents.codec import LosslessCodec
 from agents.simple import RandomWaypointController
 from agents.team import EmbeddedTeam
-from policies.autoencoder import MapAutoencoder
 from policies.envs import (
     ExplEnvConfig,
     ExplorationVecEnv,
@@ -20,7 +19,7 @@ from policies.envs import (
 )
 from sim import mapgen
 from sim.config import get_preset
-from tests.policies.tiny import TINY_SHORT
+from tests.policies.tiny import TINY_SHORT, tiny_autoencoder
 
 torch.set_num_threads(1)
 warnings.filterwarnings("ignore", message=".*render_mode.*")
@@ -29,8 +28,7 @@ PRESET = TINY_SHORT
 
 @pytest.fixture(scope="module")
 def ae():
-    torch.manual_seed(0)
-    return MapAutoencoder(PRESET.autoencoder).eval()
+    return tiny_autoencoder(0)
 
 
 def test_scale_action_keeps_direction():

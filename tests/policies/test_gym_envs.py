@@ -9,11 +9,10 @@ import pytest
 import torch
 
 import policies
-from policies.autoencoder import MapAutoencoder
 from policies.envs import ExplEnvConfig, ExplorationVecEnv, NavEnvConfig, NavigationVecEnv
 from policies.gym_envs import ExplorationEnv, NavigationEnv, SingleRobotEnv, TeamParallelEnv, parallel_env
 from sim.config import get_preset
-from tests.policies.tiny import TINY_SHORT
+from tests.policies.tiny import TINY_SHORT, tiny_autoencoder
 
 torch.set_num_threads(1)
 PRESET = TINY_SHORT
@@ -21,8 +20,7 @@ PRESET = TINY_SHORT
 
 @pytest.fixture(scope="module")
 def ae():
-    torch.manual_seed(0)
-    return MapAutoencoder(PRESET.autoencoder).eval()
+    return tiny_autoencoder(0)
 
 
 def _nav1(ae, **kw):
@@ -91,6 +89,24 @@ def test_seeded_reset_repeats_and_unseeded_reset_moves_on(ae):
     np.testing.assert_array_equal(env.vec.team.grid, grid_a)
 
 
+def test_unseeded_reset_after_a_finished_world_starts_the_world_already_built(ae):
+    env = ExplorationEnv(preset=PRESET, encoder=ae, max_ticks=150)
+    env.reset(seed=2)
+    for _ in range(10):
+        _, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+        if term or trunc:
+            break
+    assert term or trunc
+    built = env.vec.episode                       # the VecEnv moved on when the episode ended
+    obs, _ = env.reset()
+    assert env.vec.episode == built == 1 and env.observation_space.contains(obs)
+
+
+def test_single_robot_envs_refuse_a_team_size(ae):
+    with pytest.raises(TypeError, match="n_agents is fixed"):
+        NavigationEnv(preset=PRESET, encoder=ae, n_agents=5)
+
+
 def test_vecenv_methods_act_once_on_the_shared_world_and_refuse_a_subset(ae):
     env = NavigationVecEnv(PRESET, ae, NavEnvConfig(n_agents=3, world_ticks=40), seed=1)
     env.reset()
@@ -129,7 +145,7 @@ def test_parallel_env_world_is_the_episode_and_targets_renew(ae):
         ends += [a for a, i in infos.items() if "arrived" in i and not i["world_over"]]
         if t < 29:
             assert env.agents == ["robot_0", "robot_1"] and not any(term.values()) and not any(trunc.values())
-    assert env.agents == [] and all(trunc.values())  # the world's end truncates everyone together
+    assert env.agents == [] and all(trunc.values()) and not any(term.values())  # the world's end truncates all
     assert ends                                      # a target episode ended inside the world (collided at least)
     assert env.render().shape[2] == 3
     with pytest.raises(RuntimeError, match="reset"):

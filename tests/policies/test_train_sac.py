@@ -423,6 +423,24 @@ def test_init_from_another_network_is_a_clear_error(tmp_path):
         train(_args(tmp_path / "x" / "nav.zip", init_from=str(clone), net_arch=[16, 16], steps=40), log=lambda s: None)
 
 
+def test_init_from_a_policy_of_other_latents_is_a_clear_error(tmp_path):
+    import json
+
+    from stable_baselines3 import SAC
+
+    from policies.sac.finetune import load_start
+
+    clone = tmp_path / "clone" / "nav.zip"
+    train(_args(clone, steps=40), log=lambda s: None)
+    meta = json.loads(clone.with_suffix(".json").read_text())
+    meta.update(autoencoder="runs/other_ae.pt", autoencoder_sha256="0" * 64)
+    clone.with_suffix(".json").write_text(json.dumps(meta))
+    model = SAC.load(clone, device="cpu")
+    with pytest.raises(ValueError, match="latents of runs/other_ae.pt"):
+        load_start(model, clone, encoder_sha256="f" * 64)
+    assert load_start(model, clone, encoder_sha256="0" * 64)["path"] == str(clone)
+
+
 def test_shipped_file_drops_optimiser_moments_but_acts_and_loads_the_same(tmp_path):
     import zipfile
 

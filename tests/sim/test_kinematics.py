@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from sim.config import WorldConfig
-from sim.kinematics import RobotState, clip_norm, forbidden_grid, in_forbidden, spawn, step
+from sim.kinematics import RobotState, clip_norm, forbidden_grid, in_forbidden, largest_component, spawn, step
 
 CFG = WorldConfig(size=64, clearing_radius=12)
 
@@ -164,3 +164,14 @@ def test_spawn_errors():
     with pytest.raises(ValueError, match="no cell"):
         spawn(1, np.ones((10, 10), dtype=bool), CFG, np.random.default_rng(0))
     assert spawn(0, grid, CFG, np.random.default_rng(0)).shape == (0, 2)
+
+
+def test_largest_component_is_4_connected_and_refuses_an_empty_mask():
+    allowed = np.zeros((6, 6), dtype=bool)
+    allowed[0, 0:2] = True  # 2 cells
+    allowed[2:5, 3:6] = True  # 9 cells
+    allowed[1, 2] = True  # touches the first block only diagonally
+    comp = largest_component(allowed)
+    assert comp.sum() == 9 and comp[2:5, 3:6].all()
+    with pytest.raises(ValueError, match="no cell where a robot fits"):
+        largest_component(np.zeros((4, 4), dtype=bool))

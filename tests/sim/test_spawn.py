@@ -2,12 +2,11 @@
 ``anywhere`` in the largest free component; given positions checked one by one; impossible
 teams refused at once."""
 
-import time
-
 import numpy as np
 import pytest
 from scipy import ndimage
 
+import sim.spawn as spawn_module
 from sim.config import WorldConfig
 from sim.kinematics import forbidden_grid, in_forbidden, spawn
 from sim.spawn import SpawnConfig, SpawnError, check_given, packing_bound, spawn_anywhere, start_positions
@@ -82,14 +81,19 @@ def test_anywhere_holds_far_more_than_the_centre_clearing():
     assert p.shape == (200, 2) and pairwise_min(p) >= SEP
 
 
-def test_impossible_teams_fail_at_once_in_one_line():
+def test_impossible_teams_fail_at_once_in_one_line(monkeypatch):
     grid = two_rooms()
-    for mode, n in (("centre", 3000), ("anywhere", 50_000)):
-        t = time.perf_counter()
-        with pytest.raises(SpawnError, match="at most [0-9]+ fit there") as exc:
-            start_positions(SpawnConfig(mode), n, grid, CFG, np.random.default_rng(0))
-        assert time.perf_counter() - t < 5.0
-        assert "\n" not in str(exc.value) and exc.value.index is None
+
+    def no_sampling(*args, **kwargs):
+        raise AssertionError("the packing bound should refuse before any sampling")
+
+    with monkeypatch.context() as m:  # refused by the bound alone: nothing is drawn
+        m.setattr(spawn_module, "_sample", no_sampling)
+        m.setattr(spawn_module.kinematics, "spawn", no_sampling)
+        for mode, n in (("centre", 3000), ("anywhere", 50_000)):
+            with pytest.raises(SpawnError, match="at most [0-9]+ fit there") as exc:
+                start_positions(SpawnConfig(mode), n, grid, CFG, np.random.default_rng(0))
+            assert "\n" not in str(exc.value) and exc.value.index is None
     with pytest.raises(SpawnError, match="no cell where a robot fits"):
         start_positions(SpawnConfig("anywhere"), 1, np.ones((32, 32), bool), CFG, np.random.default_rng(0))
     with pytest.raises(SpawnError, match="placed"):  # under the bound, beyond what random placement reaches
@@ -134,7 +138,8 @@ def test_spawn_config_json_round_trip_and_errors():
         assert SpawnConfig.from_json(spec.to_json()) == spec
     assert SpawnConfig().to_json() == "centre"
     assert SpawnConfig("given", ((1, 2),)).to_json() == [[1.0, 2.0]]
-    for bad in ("middle", [], [[1, 2, 3]], [["a", 1]], [[1, float("nan")]], {"x": 1}, [[True, 1]]):
+    for bad in ("middle", [], [[1, 2, 3]], [["a", 1]], [[1, float("nan")]], {"x": 1}, [[True, 1]],
+                [[1, 10 ** 400]]):
         with pytest.raises(ValueError):
             SpawnConfig.from_json(bad)
     with pytest.raises(ValueError, match="unknown spawn mode"):

@@ -215,7 +215,7 @@ def restart_command(cmd: list[str], *extra: str) -> list[str]:
 
 def maps_accuracy(out: Path, sc: Scenario) -> float | None:
     """Map accuracy (paper Sec. 7.3) of the agents' collective fused maps in ``out/nodes`` against
-    the ground truth, as :func:`swarm.launcher.collect_results` computes it (None: no maps);
+    the ground truth, as :func:`swarm.collect.collect_results` computes it (None: no maps);
     for runs whose sim wrote no results."""
     from agents import bitmaps
     from sim.metrics import map_accuracy
@@ -307,8 +307,8 @@ class ManualRun:
         return self.group.returncodes()
 
     def results(self):
-        """(grid, metrics, curve, frames) of :func:`swarm.launcher.collect_results`."""
-        from swarm.launcher import collect_results
+        """(grid, metrics, curve, frames) of :func:`swarm.collect.collect_results`."""
+        from swarm.collect import collect_results
 
         return collect_results(self.out, self.sc)
 

@@ -247,3 +247,31 @@ def test_trainers_refuse_a_team_too_large_for_the_clearing(tmp_path, capsys):
                                capsys)
         assert "--n-agents 200: cannot spawn 200 robots" in line and "centre clearing" in line
     assert not list(tmp_path.iterdir())
+
+
+def _all_parsers(parser, name="swarm"):
+    import argparse
+
+    yield name, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub_name, sub in action.choices.items():
+                yield from _all_parsers(sub, f"{name} {sub_name}")
+
+
+def test_every_command_states_each_default_once():
+    import re
+
+    from swarm.cli import build_parser
+
+    seen = 0
+    for name, parser in _all_parsers(build_parser()):
+        fmt = parser._get_formatter()
+        for action in parser._actions:
+            if not action.option_strings or not action.help:
+                continue
+            text = fmt._get_help_string(action) % {**vars(action), "prog": name}
+            seen += "(default: " in text
+            assert len(re.findall(r"\bdefault\b", text, re.IGNORECASE)) <= 1, (name, action.option_strings, text)
+            assert "(default: )" not in text and "``" not in text, (name, action.option_strings, text)
+    assert seen > 50  # the defaults are there, once

@@ -96,6 +96,29 @@ def test_unusable_run_dirs_are_one_line_errors(finished_run, tmp_path, capsys):
         main(["collect", "--run-dir", str(finished_run), "--wait", "-1"])
 
 
+@pytest.mark.parametrize("name, damage", [
+    ("sim.npz", "truncate"), ("agent-0.npz", "truncate"), ("radio.npz", "garbage"), ("sim.npz", "no grid")])
+def test_corrupt_node_files_are_one_line_errors_naming_the_file(finished_run, tmp_path, capsys, name, damage):
+    import numpy as np
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    path = run / "nodes" / name
+    if damage == "truncate":  # a node killed while writing
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"not an npz at all")
+    else:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files if k != "grid"}
+        np.savez(path, **arrays)
+    assert main(["collect", "--run-dir", str(run), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert name in err and len(err.strip().splitlines()) == 1, err
+    if damage == "no grid":
+        assert "lacks the array(s) grid" in err
+
+
 def _local(cmd, root, router):
     """A compose command on this machine: the volumes under ``root``, the router on loopback."""
     swap = lambda a: a.replace("tcp/router:7447", router).replace("/runs/", f"{root}/runs/").replace(  # noqa: E731

@@ -297,6 +297,27 @@ def test_secure_setup_writes_the_credentials(tmp_path):
     assert ep["secure"] is True and ep["connect"] == ["tcp/sim:7447", "tcp/radio:7448"] and ep["mode"] == "peer"
 
 
+def test_float_flags_reach_the_containers_exactly(tmp_path):
+    """Scenario and timing floats are written so they parse back to the same number: a
+    rounded difficulty would be another map."""
+    doc = _load(_generate(tmp_path, "--agents", "2", "--difficulty", "0.123456789", "--noise", "0.0123456789",
+                          "--deadline", "1.23456789"))
+    setup = doc["services"]["setup"]["command"]
+    assert setup[setup.index("--difficulty") + 1] == "0.123456789"
+    assert setup[setup.index("--noise") + 1] == "0.0123456789"
+    sim = doc["services"]["sim"]["command"]
+    assert sim[sim.index("--deadline") + 1] == "1.23456789"
+
+
+def test_scenario_argv_omits_the_parsers_defaults():
+    from swarm.compose import scenario_argv
+
+    args = build_parser().parse_args(["compose", "--agents", "2"])
+    assert scenario_argv(args) == []
+    args = build_parser().parse_args(["compose", "--agents", "2", "--seed", "3", "--line-of-sight", "--trust", "0.5"])
+    assert scenario_argv(args) == ["--seed", "3", "--trust", "0.5", "--line-of-sight"]
+
+
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert main(["compose", "--agents", "3", "--run-id", "bad/id", "--out", str(tmp_path / "c.yaml")]) == 2
     assert "run id" in capsys.readouterr().err

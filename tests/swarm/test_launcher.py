@@ -62,6 +62,19 @@ def test_node_without_a_run_dir_is_a_usage_error(tmp_path, capsys):
     assert cli.main(["faults", "show", "--run-dir", str(tmp_path)]) == 2
 
 
+def test_mqtt_auth_is_checked_before_any_process_starts(tmp_path, capsys):
+    auth = tmp_path / "telemetry.auth"
+    auth.write_text("telemetry:secret\n")
+    run = ["run", "--runtime", "distributed", "--agents", "1", "--out", str(tmp_path / "out")]
+    assert cli.main([*run, "--mqtt-auth", str(auth)]) == 2
+    err = capsys.readouterr().err
+    assert "--mqtt-auth needs --mqtt" in err and len(err.strip().splitlines()) == 1
+    assert cli.main([*run, "--mqtt", "127.0.0.1:1", "--mqtt-auth", str(tmp_path / "none.auth")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read MQTT credentials" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "logs").exists(), "no process was started"
+
+
 def test_swarm_run_distributed_cli_writes_the_embedded_outputs(tmp_path):
     out = tmp_path / "demo"
     with open(tmp_path / "launcher.log", "wb") as log:

@@ -47,6 +47,7 @@ def test_text_json_and_npy_files_give_the_same_positions(tmp_path):
     ("p.json", '{"x": 1}', "expected a JSON list"),
     ("p.json", "[[1, 2]", "not a JSON file"),
     ("p.npy", b"not numpy", "not a readable .npy file"),
+    ("p.json", "[[1, 2], [3, 1" + "0" * 400 + "]]", "p.json entry 1: expected [x, y]"),
 ])
 def test_unusable_files_are_one_line_errors(tmp_path, name, content, needle):
     path = tmp_path / name
@@ -62,6 +63,11 @@ def test_npy_shape_and_missing_file(tmp_path):
         load_spawn_file(tmp_path / "bad.npy")
     with pytest.raises(SpawnFileError, match="no such start-position file"):
         parse_spawn(str(tmp_path / "none.csv"))
+    np.savez(tmp_path / "archive.npz", np.zeros((3, 2)))
+    (tmp_path / "archive.npz").rename(tmp_path / "archive.npy")
+    with pytest.raises(SpawnFileError, match=r"archive.npy: an .npz archive, not an .npy array") as exc:
+        load_spawn_file(tmp_path / "archive.npy")
+    assert "\n" not in str(exc.value)
 
 
 @pytest.mark.parametrize("spawn", [SpawnConfig(), SpawnConfig("anywhere"), SpawnConfig("given", tuple(POS))])
@@ -81,6 +87,15 @@ def test_old_scenario_files_start_in_the_centre_and_bad_spawns_name_the_file(tmp
     (tmp_path / "scenario.json").write_text(json.dumps(d))
     with pytest.raises(ValueError, match=r"scenario.json: spawn position 1 must be \[x, y\]"):
         Scenario.from_file(tmp_path / "scenario.json")
+    d["spawn"] = [[1.0, 2.0], [3.0, 10 ** 400]]  # an integer no float holds
+    (tmp_path / "scenario.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=r"scenario.json: spawn position 1 must be \[x, y\]"):
+        Scenario.from_file(tmp_path / "scenario.json")
+    d["spawn"], d["difficulty"] = "centre", 10 ** 400
+    (tmp_path / "scenario.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="scenario.json: ") as exc:
+        Scenario.from_file(tmp_path / "scenario.json")
+    assert "\n" not in str(exc.value)
 
 
 @pytest.mark.parametrize("spawn", [SpawnConfig(), SpawnConfig("anywhere"), SpawnConfig("given", tuple(CLEAR))])
