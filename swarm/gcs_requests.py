@@ -43,7 +43,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .gcs_vehicle import NO_PARAMS_ID, GcsVehicle
-from .mavframe import HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, SignatureCheck, cut_frames, x25
+from .mavframe import HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, SignatureCheck, cut_frames, payload_bytes, x25
 from .mavlink import COMP_SIM
 from .wire.rejects import RejectCounter
 
@@ -91,10 +91,8 @@ class GcsReader:
 
     def read(self, datagram: bytes | bytearray | memoryview) -> list[Any]:
         """The good messages in one datagram (pymavlink message objects)."""
-        try:
-            buf = bytes(datagram)
-        except Exception:  # not bytes-like at all
-            self.rejects.count("not_bytes", f"datagram of type {type(datagram).__name__}")
+        buf = payload_bytes(datagram, self.rejects, "not_bytes", "datagram")
+        if buf is None:
             return []
         out = []
         for cut in cut_frames(buf, mavlink1=True):

@@ -30,8 +30,10 @@ import hmac
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 __all__ = [
+    "payload_bytes",
     "MAGIC_V1",
     "MAGIC_V2",
     "HDR_V1",
@@ -85,6 +87,16 @@ class Cut:
     data: bytes
     kind: str | None = None
     detail: str = ""
+
+
+def payload_bytes(data: object, rejects: Any, kind: str, what: str) -> bytes | None:
+    """``data`` as bytes, or None after counting it in ``rejects`` (a RejectCounter) as
+    ``kind`` when it is not bytes-like at all (``what`` names it in the reject's detail)."""
+    try:
+        return bytes(data)  # type: ignore[call-overload]
+    except Exception:  # noqa: BLE001 - anything that is not a buffer is the same reject
+        rejects.count(kind, f"{what} of type {type(data).__name__}")
+        return None
 
 
 def cut_frames(buf: bytes, mavlink1: bool = False) -> Iterator[Cut]:

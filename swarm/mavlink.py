@@ -60,7 +60,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .keys import check_robot_id
 from .mavframe import HDR_V2 as _HDR
-from .mavframe import IFLAG_SIGNED, SignatureCheck, check_key, cut_frames, signing_timestamp_now
+from .mavframe import IFLAG_SIGNED, SignatureCheck, check_key, cut_frames, payload_bytes, signing_timestamp_now
 from .mavframe import x25 as _x25
 from .wire.rejects import RejectCounter
 
@@ -303,10 +303,8 @@ class MavlinkParser:
     # -- framing ---------------------------------------------------------------------------
     def parse(self, data: bytes | bytearray | memoryview) -> list[Message]:
         """All good messages in ``data`` (one zenoh payload: whole frames, back to back)."""
-        try:
-            buf = bytes(data)
-        except Exception:  # not bytes-like at all
-            self.rejects.count("garbage", f"payload of type {type(data).__name__}")
+        buf = payload_bytes(data, self.rejects, "garbage", "payload")
+        if buf is None:
             return []
         out: list[Message] = []
         for cut in cut_frames(buf):
