@@ -1,4 +1,5 @@
-"""``swarm sim``, ``swarm radio``, ``swarm agent --id K``: the processes of the distributed runtime.
+"""``swarm sim``, ``swarm radio``, ``swarm agent --id K``: the processes of the distributed runtime;
+``swarm router``: a zenoh router for client-mode runs across hosts, for machines without ``zenohd``.
 
 Each reads ``RUN_DIR/scenario.json`` (every process builds the same scenario), the run id
 (``--run-id``, default from ``RUN_DIR/endpoints.json``) and the zenoh flags.  ``swarm run
@@ -66,6 +67,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_sim_grace(p)
     p.set_defaults(func=_main_agent)
 
+    p = sub.add_parser("router", help="a zenoh router for --zenoh-mode client runs (no zenohd needed)",
+                       description="A zenoh router: every process of a client-mode run (--zenoh-mode client "
+                                   "--connect ENDPOINT) meets the others through it.  Runs until SIGINT/SIGTERM.")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on, repeatable (default tcp/0.0.0.0:7447)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a zenoh JSON5 config file to start from")
+    p.add_argument("--ready-file", default=None, metavar="PATH",
+                   help="write this file once the router listens (for scripts that must wait for it)")
+    p.set_defaults(func=_main_router)
+
 
 def _add_sim_grace(p: argparse.ArgumentParser) -> None:
     """``--sim-grace S`` of the radio and the agents (what they do when the sim vanishes)."""
@@ -124,3 +135,33 @@ def _main_agent(args: argparse.Namespace) -> int:
     return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
                           snapshot_every=args.snapshot_every, log=log, checkpoint_every=args.checkpoint_every,
                           resume=args.resume, sim_grace=args.sim_grace), f"agent-{args.robot}")
+
+
+ROUTER_DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+
+
+def _main_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from .errors import UsageError
+    from .transport import TransportError, TransportSettings, open_session
+
+    try:
+        settings = TransportSettings(mode="router", listen=tuple(args.listen or (ROUTER_DEFAULT_LISTEN,)),
+                                     config_file=args.zenoh_config, multicast_scouting=False)
+    except TransportError as exc:
+        raise UsageError(str(exc)) from None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        with open_session(settings):
+            print(f"swarm router: listening on {', '.join(settings.listen or ())} (Ctrl-C to stop)", flush=True)
+            if args.ready_file:
+                Path(args.ready_file).write_text("ready\n")
+            stop.wait()
+    except TransportError as exc:
+        raise UsageError(str(exc)) from None
+    print("swarm router: stopped", flush=True)
+    return 0

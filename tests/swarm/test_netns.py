@@ -7,7 +7,9 @@ sim and the radio only through the explicit Zenoh endpoints ``tcp/10.X.Y.1:PORT`
 see the root namespace's loopback, where an ordinary run lives).  A short lockstep episode
 must finish with every process's status ok and every trajectory and map equal to the
 embedded reference; once with plain links, once with ``--secure`` (usrpwd + ACL across the
-"hosts").  The recipe is in docs/distributed.md ("Several hosts").
+"hosts").  A third test is the compose topology at the paper's team size: 20 robots in 20
+namespaces, every process (sim and radio too) a zenoh *client* of one router (``swarm router``)
+on the bridge, so all traffic crosses it.  The recipe is in docs/distributed.md ("Several hosts").
 
 Needs root and iproute2 (``ip``); skips with the reason otherwise.  Names are unique per test
 (pid + counter) and every namespace, veth and bridge made is removed, whatever happens.
@@ -21,6 +23,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -37,6 +40,7 @@ from tests.swarm.helpers import compare_with_reference, embedded_reference, load
 pytestmark = [pytest.mark.distributed, pytest.mark.timeout(240)]
 
 N_AGENTS = 3
+ROUTER_AGENTS = 20
 _COUNTER = itertools.count()
 
 
@@ -90,13 +94,12 @@ class NetnsLab:
         return [ns for ns in self.namespaces if ns in names] + [x for x in [self.bridge] if f" {x}:" in links]
 
 
-@pytest.fixture
-def lab():
+def _make_lab(n: int):
     if os.geteuid() != 0:
         pytest.skip("network namespaces need root (ip netns add)")
     if shutil.which("ip") is None:
         pytest.skip("iproute2's `ip` is not installed (Debian: apt-get install iproute2)")
-    lab = NetnsLab(N_AGENTS)
+    lab = NetnsLab(n)
     try:
         try:
             lab.up()
@@ -109,6 +112,16 @@ def lab():
     finally:
         lab.down()
         assert lab.leftovers() == [], "namespaces / links left behind"
+
+
+@pytest.fixture
+def lab():
+    yield from _make_lab(N_AGENTS)
+
+
+@pytest.fixture
+def lab20():
+    yield from _make_lab(ROUTER_AGENTS)
 
 
 def _start(cmd: list[str], log: Path, netns: str | None = None) -> subprocess.Popen:
@@ -198,3 +211,52 @@ def _netns_of(pid: int) -> str | None:
         return os.readlink(f"/proc/{pid}/ns/net")
     except OSError:
         return None
+
+
+@pytest.mark.timeout(600)
+def test_twenty_agents_as_clients_of_one_router_across_namespaces(lab20, tmp_path):
+    n = ROUTER_AGENTS
+    sc = small_scenario(n=n, steps=80, planner="utility")
+    run_id = f"netns-router-{os.getpid()}"
+    out = tmp_path / "run"
+    (out / "logs").mkdir(parents=True)
+    (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
+    write_keys(out / "keys", n, overwrite=True)
+    router = f"tcp/{lab20.hub_ip}:{free_tcp_port(lab20.hub_ip)}"
+    (out / "endpoints.json").write_text(json.dumps({"run_id": run_id, "hub": None, "radio": None,
+                                                    "connect": [router], "mode": "client", "secure": False}))
+    cmds = node_commands(out, run_id, n, None, [router], mode="client", deadline=30.0, startup_timeout=240.0,
+                         supervised=False)
+    for name, cmd in cmds.items():  # nobody listens or dials anything but the router
+        assert "--listen" not in cmd and cmd.count("--connect") == 1 and router in cmd, name
+    procs: dict[str, subprocess.Popen] = {}
+    ready = out / "router.ready"
+    try:
+        procs["router"] = _start([sys.executable, "-m", "swarm.cli", "router", "--listen", router,
+                                  "--ready-file", str(ready)], out / "logs" / "router.log")
+        assert _wait(ready.is_file, 30), (out / "logs" / "router.log").read_text()[-2000:]
+        for role in ("sim", "radio"):
+            procs[role] = _start(cmds[role], out / "logs" / f"{role}.log")
+        for k, ns in enumerate(lab20.namespaces):
+            procs[f"agent-{k}"] = _start(cmds[f"agent-{k}"], out / "logs" / f"agent-{k}.log", netns=ns)
+        own = os.readlink("/proc/self/ns/net")
+        for k in range(n):
+            p = procs[f"agent-{k}"]
+            assert _wait(lambda p=p: p.poll() is not None or _netns_of(p.pid) not in (None, own), 20), f"agent-{k}"
+            assert _netns_of(p.pid) != own, f"agent-{k} runs in the root namespace"
+        try:
+            assert procs["sim"].wait(timeout=480) == 0, (out / "logs" / "sim.log").read_text()[-3000:]
+        except subprocess.TimeoutExpired:
+            pytest.fail("the sim did not finish: " + (out / "logs" / "sim.log").read_text()[-3000:])
+        nodes = [name for name in procs if name != "router"]
+        assert _wait(lambda: all(procs[x].poll() is not None for x in nodes), 60), "a node did not stop"
+        codes = {name: procs[name].returncode for name in nodes}
+        assert procs["router"].poll() is None, "the router died during the run"
+    finally:
+        _stop(procs)
+    assert codes == {name: 0 for name in codes}, codes
+    run = load_run(out, n)
+    assert run["sim_json"]["status"] == "ok" and run["sim_json"]["failsafe"] == 0
+    for k in range(n):
+        assert run["agents_json"][k]["status"] == "stopped", (k, run["agents_json"][k]["status"])
+    assert compare_with_reference(embedded_reference(sc), run) == []
