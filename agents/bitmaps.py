@@ -9,7 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["words_per_row", "pack", "unpack", "popcount", "unpack_region", "or_region", "assign_region"]
+__all__ = [
+    "words_per_row",
+    "pack",
+    "unpack",
+    "popcount",
+    "unpack_region",
+    "or_region",
+    "assign_region",
+    "write_patches",
+]
 
 
 def words_per_row(width: int) -> int:
@@ -90,3 +99,66 @@ def assign_region(packed: np.ndarray, row0: int, col0: int, cells: np.ndarray, w
     view = packed[row0 : row0 + h, q0 : q0 + wq]
     view &= ~sel_words
     view |= set_words
+
+
+def write_patches(
+    obstacles_map: np.ndarray,
+    explored_map: np.ndarray,
+    width: int,
+    origin: np.ndarray,
+    sensed: np.ndarray,
+    obstacles: np.ndarray,
+) -> np.ndarray:
+    """In place, for every robot at once: its sensed window written into its packed maps.
+
+    ``obstacles_map``/``explored_map``: (n, H, Wq) uint64 packed maps of n robots, ``width``
+    cells wide; ``origin``: (n, 2) int, the (row, col) map cell of each window's top-left
+    corner (a window may reach outside the map: only its part inside is written);
+    ``sensed``/``obstacles``: (n, p, p) bool windows.  Where ``sensed[i]`` is True inside the
+    map, robot i's ``obstacles_map`` takes ``obstacles[i]`` and its ``explored_map`` is set:
+    the same bits as :func:`assign_region` and :func:`or_region` on each robot's clipped
+    window, with no Python loop over robots (the windows are packed together, each shifted
+    to its first word's bit offset, then OR-ed/assigned word by word).
+
+    Returns (2, n) bool: whether robot i's obstacle map (row 0) and explored map (row 1)
+    changed, found on the touched words only (a cheap change flag for the encoder, see
+    :meth:`agents.codec.LosslessCodec.encode`).
+    """
+    n, h, wq = explored_map.shape
+    sensed = np.asarray(sensed, dtype=bool)
+    if n == 0 or sensed.size == 0:
+        return np.zeros((2, n), dtype=bool)
+    p = sensed.shape[-1]
+    origin = np.asarray(origin).reshape(n, 2).astype(np.int64)
+    rows = origin[:, :1] + np.arange(p)  # (n, p) map row of each window row
+    cols = origin[:, 1:] + np.arange(p)  # (n, p) map column of each window column
+    inside = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < int(width)))[:, None, :]
+    seen = sensed & inside
+    q0 = np.floor_divide(origin[:, 1], 64)  # (n,) first word of each window (may be < 0)
+    lead = (origin[:, 1] - 64 * q0).astype(np.uint64)[None, :, None, None]  # bit offset, 0..63
+    wpp = words_per_row(p)
+    buf = np.zeros((2, n, p, 64 * wpp), dtype=bool)
+    buf[0, :, :, :p] = seen
+    buf[1, :, :, :p] = seen & np.asarray(obstacles, dtype=bool)
+    packed = pack(buf)  # (2, n, p, wpp), each window from bit 0
+    # shift each window to its bit offset: word k spills its high bits into word k + 1
+    wp = wpp + 1
+    words = np.zeros((2, n, p, wp), dtype=np.uint64)
+    words[..., :wpp] = packed << lead
+    spill = packed >> ((np.uint64(64) - lead) % np.uint64(64))
+    words[..., 1:] |= np.where(lead == 0, np.uint64(0), spill)
+    word_cols = q0[:, None] + np.arange(wp)  # (n, wp)
+    ok = ((rows >= 0) & (rows < h))[:, :, None] & ((word_cols >= 0) & (word_cols < wq))[:, None, :]
+    ok &= (words[0] != 0)  # words the window does not touch change nothing
+    robot, r, k = np.nonzero(ok)
+    # (robot, row, word) are distinct, so fancy-indexed read-modify-write is exact
+    at_map = (robot, rows[robot, r], word_cols[robot, k])
+    sel, val = words[0][robot, r, k], words[1][robot, r, k]
+    old_exp, old_obs = explored_map[at_map], obstacles_map[at_map]
+    new_exp, new_obs = old_exp | sel, (old_obs & ~sel) | val
+    explored_map[at_map] = new_exp
+    obstacles_map[at_map] = new_obs
+    changed = np.zeros((2, n), dtype=bool)
+    changed[0, robot[new_obs != old_obs]] = True
+    changed[1, robot[new_exp != old_exp]] = True
+    return changed

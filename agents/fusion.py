@@ -572,8 +572,9 @@ def fuse_packed(
     ``out``: optional ``(obs, exp)`` (n, H, Wq) uint64 arrays to write into; passing
     ``(fused_obs, fused_exp)`` updates the fused maps in place.  Returns ``out`` or new arrays.
 
-    Robots with no real neighbour take a shortcut: ``E_hat = E_s``, ``O_hat = O_s & E_s``
-    (per block of robots, see :func:`_fuse_blocks`).
+    Robots with no real neighbour take a shortcut: ``E_hat = E_s``, ``O_hat = O_s & E_s``;
+    the others run the program compiled for their number of real neighbours
+    (:func:`_fuse_blocks`).
     """
     _check_inputs(np.uint64, self_obs, self_exp, fused_obs, fused_exp, nbr_obs, nbr_exp, nbr_real)
     beta = _check_beta(beta)
@@ -600,6 +601,12 @@ def _fuse_alone(
     np.bitwise_or(fused_exp, self_exp, out=out[1])
 
 
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[start, stop)`` of each maximal run of True in the (n,) bool ``mask``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[False], mask, [False]]).astype(np.int8)))
+    return list(zip(edges[0::2].tolist(), edges[1::2].tolist()))
+
+
 def _fuse_blocks(
     self_obs: np.ndarray,
     self_exp: np.ndarray,
@@ -611,29 +618,74 @@ def _fuse_blocks(
     beta: float,
     out: tuple[np.ndarray, np.ndarray],
 ) -> None:
-    """Run the compiled program block by block; blocks whose robots all lack a real
-    neighbour take :func:`_fuse_alone` instead (blocks are views: nothing is gathered)."""
-    m = nbr_obs.shape[1]
-    program = _compile(beta, m)
-    talking = np.any(nbr_real, axis=1)
-    ones = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
-    slots: list[np.ndarray] = []
-    for robots, rows in _blocks(*self_obs.shape):
-        own = [a[robots, rows] for a in (self_exp, self_obs, fused_obs, fused_exp)]
-        dst = (out[0][robots, rows], out[1][robots, rows])
-        if not talking[robots].any():
-            _fuse_alone(own[1], own[0], own[2], own[3], dst)
+    """Fuse every robot with the program for its number ``r`` of real neighbours.
+
+    The thresholded ``O_hat`` depends on the neighbours only through the counts ``n`` and
+    ``c`` over the real ones (virtual slots add zero to both), and a truth-table entry
+    depends on ``(e, o, n, c)`` alone, not on M: so a robot with ``r`` real neighbours gets
+    the same bits from the program compiled for ``r`` slots fed only those, which is much
+    shorter (M = 3, beta = 0.5: 7 operations for ``r = 1``, 19 for 2, 33 for 3).  Robots with
+    no real neighbour (cases 1 and 2: :func:`_fuse_alone`) and robots whose M slots are all
+    real run on views of contiguous runs of robots; the others are gathered per ``r``, a few
+    robots at a time (each robot's outputs depend on its own inputs only, so writing them
+    back block by block is safe even when ``out`` is the fused maps themselves).
+    """
+    n, m = nbr_obs.shape[:2]
+    h, wq = self_obs.shape[1:]
+    real_count = nbr_real.sum(axis=1)
+    own_maps = (self_exp, self_obs, fused_obs, fused_exp)
+    for start, stop in _runs(real_count == 0):
+        for robots, rows in _blocks(stop - start, h, wq):
+            sel = slice(start + robots.start, min(stop, start + robots.stop))
+            own = [a[sel, rows] for a in own_maps]
+            _fuse_alone(own[1], own[0], own[2], own[3], (out[0][sel, rows], out[1][sel, rows]))
+    for r in range(1, m + 1):
+        program = _compile(beta, r)
+        slots: list[np.ndarray] = []
+        if r == m:
+            for start, stop in _runs(real_count == m):
+                for robots, rows in _blocks(stop - start, h, wq):
+                    sel = slice(start + robots.start, min(stop, start + robots.stop))
+                    x = nbr_exp[sel, :, rows]
+                    y = nbr_obs[sel, :, rows] & x  # decision (a)
+                    own = [a[sel, rows] for a in own_maps]
+                    slots = _run_block(program, own, x, y, (out[0][sel, rows], out[1][sel, rows]), slots)
             continue
-        x = nbr_exp[robots, :, rows]
-        real = nbr_real[robots]
-        if not real.all():
-            x = x & np.where(real, ones, np.uint64(0))[:, :, None, None]
-        y = nbr_obs[robots, :, rows] & x  # decision (a)
-        inputs = own + [x[:, k] for k in range(m)] + [y[:, k] for k in range(m)]
-        shape = own[0].shape
-        if not slots:  # the first block is the largest
-            slots = [np.empty(shape, dtype=np.uint64) for _ in range(program.n_slots)]
-        _run(program, inputs, dst, [s[: shape[0], : shape[1]] for s in slots])
+        group = np.flatnonzero(real_count == r)
+        if group.size == 0:
+            continue
+        # the real slots of each robot in the group, in slot order: (g, r)
+        real_slots = np.argsort(~nbr_real[group], axis=1, kind="stable")[:, :r]
+        for robots, rows in _blocks(group.size, h, wq):
+            idx = group[robots]
+            pick = idx[:, None], real_slots[robots], rows
+            x = nbr_exp[pick]
+            y = nbr_obs[pick]
+            y &= x  # decision (a)
+            own = [a[idx, rows] for a in own_maps]
+            dst = (np.empty_like(own[0]), np.empty_like(own[0]))
+            slots = _run_block(program, own, x, y, dst, slots)
+            out[0][idx, rows] = dst[0]
+            out[1][idx, rows] = dst[1]
+
+
+def _run_block(
+    program: _Program,
+    own: list[np.ndarray],
+    x: np.ndarray,
+    y: np.ndarray,
+    dst: tuple[np.ndarray, np.ndarray],
+    slots: list[np.ndarray],
+) -> list[np.ndarray]:
+    """One block through ``program``: ``own`` = [E_s, O_s, O_f, E_f] (b, rows, Wq), ``x``/``y``
+    (b, r, rows, Wq) the real neighbours' E_k and O_k & E_k.  ``slots``: scratch buffers of an
+    earlier block of the same program, reused if large enough; returns the ones used."""
+    shape = own[0].shape
+    if not slots or slots[0].shape[0] < shape[0] or slots[0].shape[1] < shape[1]:
+        slots = [np.empty(shape, dtype=np.uint64) for _ in range(program.n_slots)]
+    inputs = own + [x[:, k] for k in range(x.shape[1])] + [y[:, k] for k in range(y.shape[1])]
+    _run(program, inputs, dst, [s[: shape[0], : shape[1]] for s in slots])
+    return slots
 
 
 # --------------------------------------------------------------------------- soft neighbours

@@ -8,7 +8,8 @@ independent of the others in the batch, so both give bit-identical maps.
 Per tick, in this order (docs/design.md "One clock"):
 1. :meth:`Minds.sense`      - own sensor patch -> self maps (O_s, E_s);
 2. :meth:`Minds.integrate`  - this tick's deliveries -> Algorithm 2 -> decode -> fusion;
-3. :meth:`Minds.view`       - what the controller may look at;
+3. :meth:`Minds.view`       - what the controller may look at (with the robots the range
+   sensor saw this tick: they steer avoidance, never the fusion, which needs maps);
 4. :meth:`Minds.share`      - the outgoing share message (self maps only, encoded).
 """
 
@@ -26,7 +27,7 @@ from . import bitmaps
 from .codec import DecodeCache
 from .fusion import fuse_packed, fuse_soft
 from .neighbours import choose_neighbours, virtual_neighbours
-from .types import MapCodec, MindView, NeighbourSet, PeerMemory, SensorPatches, ShareMessage
+from .types import MapCodec, MindView, NeighbourSet, PeerMemory, SensedRobots, SensorPatches, ShareMessage
 
 __all__ = ["Minds"]
 
@@ -72,6 +73,8 @@ class Minds:
         self.soft = bool(getattr(cfg, "soft_fusion", False)) and self._cache.soft
         """Neighbours' obstacle maps enter the fusion as probabilities (:func:`fuse_soft`)."""
         self._row = {int(r): i for i, r in enumerate(self.ids)}
+        self.sensed: SensedRobots | None = None
+        """The robots the range sensors saw at the last :meth:`sense` (None: robot sensing off)."""
 
     @property
     def n(self) -> int:
@@ -79,7 +82,9 @@ class Minds:
 
     # ------------------------------------------------------------------ sensing
     def sense(self, patches: SensorPatches) -> None:
-        """Write each robot's sensed window into its self maps (O_s, E_s)."""
+        """Write each robot's sensed window into its self maps (O_s, E_s) and keep the robots
+        its sensor sees (``patches.robots``) for this tick's :meth:`view`."""
+        self.sensed = patches.robots
         h, w = self.shape
         p = patches.sensed.shape[-1]
         for i in range(self.n):
@@ -214,7 +219,7 @@ class Minds:
         return MindView(
             tick=int(tick), ids=self.ids, pos=np.asarray(pos, dtype=np.float64), vel=np.asarray(vel, dtype=np.float64),
             shape=self.shape, fused_obs=self.fused_obs, fused_exp=self.fused_exp, self_obs=self.self_obs,
-            self_exp=self.self_exp, neighbours=neighbours, peers=self.peers,
+            self_exp=self.self_exp, neighbours=neighbours, peers=self.peers, sensed=self.sensed,
         )
 
     def share(self, tick: int, pos: np.ndarray, vel: np.ndarray, targets: np.ndarray,

@@ -11,15 +11,19 @@ A virtual agent stands at the map corner opposite the robot's quadrant (:func:`o
 with zero velocity, its target that same corner and id -1.  Distances are Euclidean between
 reported positions (px); equal distances are ordered by the lower robot id, so the choice is
 deterministic and independent of the order in which messages arrived.
+
+:func:`with_sensed` is the robots' *nearby* view for steering (not for fusion, which needs the
+radio's maps): Algorithm 2's real neighbours merged with the robots the range sensor sees this
+tick, the sensed position and velocity replacing the older radio report of the same robot.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .types import NeighbourSet
+from .types import NeighbourSet, SensedRobots
 
-__all__ = ["opposite_corner", "choose_neighbours", "virtual_neighbours"]
+__all__ = ["opposite_corner", "choose_neighbours", "virtual_neighbours", "with_sensed"]
 
 
 def _check_shape(shape: tuple[int, int]) -> tuple[int, int]:
@@ -151,3 +155,35 @@ def choose_neighbours(
     velocity = np.where(real3, np.pad(gather(cand_vel), pad3), 0.0)
     target = np.where(real3, np.pad(gather(cand_target), pad3), corner)
     return NeighbourSet(ids=ids.astype(np.int64), position=position, velocity=velocity, target=target)
+
+
+def with_sensed(neighbours: NeighbourSet, sensed: SensedRobots | None, own_pos: np.ndarray, own_ids: np.ndarray,
+                shape: tuple[int, int], replace_heard: bool = True) -> NeighbourSet:
+    """The M nearest robots each of n robots knows of now (module docstring): the real
+    entries of ``neighbours`` (n, M) and the ``sensed`` robots (n, K), a robot both heard and
+    sensed counted once, ordered as Algorithm 2 orders them (nearest first, ties by lower id,
+    virtual agents after).  ``replace_heard``: such a robot takes its sensed (true, current)
+    position and velocity; False keeps its radio report, so only robots the radio did not
+    deliver are added (with a working radio the result is then ``neighbours`` as it was).  A
+    sensed robot's target is its radio report's when it was heard, else its own position (a
+    sensor does not see intent).  ``sensed`` None: ``neighbours`` itself, unchanged."""
+    if sensed is None:
+        return neighbours
+    own_pos = np.asarray(own_pos, dtype=np.float64)
+    n, m = neighbours.ids.shape
+    nb_ids, s_ids = neighbours.ids, sensed.ids
+    s_valid = (s_ids >= 0) & (s_ids != np.asarray(own_ids)[:, None])
+    # (n, M, K): radio neighbour j is sensed robot k
+    same = (nb_ids[:, :, None] == s_ids[:, None, :]) & (nb_ids[:, :, None] >= 0) & s_valid[:, None, :]
+    heard_target = np.where(same[..., None], neighbours.target[:, :, None, :], 0.0).sum(axis=1)
+    heard = same.any(axis=1)
+    s_target = np.where(heard[..., None], heard_target, sensed.position)
+    if not replace_heard:
+        s_valid = s_valid & ~heard
+    keep_nb = (nb_ids >= 0) & ~(same.any(axis=2) & replace_heard)
+    cand_ids = np.concatenate([np.where(keep_nb, nb_ids, -1), np.where(s_valid, s_ids, -1)], axis=1)
+    cand_pos = np.concatenate([neighbours.position, sensed.position], axis=1)
+    cand_vel = np.concatenate([neighbours.velocity, sensed.velocity], axis=1)
+    cand_tgt = np.concatenate([neighbours.target, s_target], axis=1)
+    return choose_neighbours(own_pos, np.asarray(own_ids, dtype=np.int64), cand_ids, cand_pos, cand_vel, cand_tgt,
+                             m, shape)

@@ -9,28 +9,31 @@ The team holds the ground truth (the world); the minds only get what a robot wou
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from sim import kinematics, metrics, sensing
 from sim.config import Preset
-from sim.radio import RadioModel
+from sim.radio import LinkFaults, RadioModel
 from sim.spawn import SpawnConfig, start_positions
 
 from . import bitmaps
 from .mind import Minds
-from .types import Controller, MapCodec, MindView, SensorPatches, ShareMessage
+from .types import Controller, MapCodec, MindView, SensedRobots, SensorPatches, ShareMessage
 
 __all__ = ["EmbeddedTeam", "Frame", "TickInputs", "run_seeds"]
 
 
 def run_seeds(seed: int) -> dict[str, np.random.SeedSequence]:
-    """The named random streams of a run, all derived from one seed (both runtimes)."""
+    """The named random streams of a run, all derived from one seed (both runtimes).
+
+    ``sensor`` keys the imperfect sensors' draws (:func:`sim.sensing.cell_uniforms`); the
+    children of ``SeedSequence.spawn`` are numbered, so adding it left the others unchanged."""
     root = np.random.SeedSequence(int(seed))
-    spawn, radio, world = root.spawn(3)
-    return {"spawn": spawn, "radio": radio, "world": world}
+    spawn, radio, world, sensor = root.spawn(4)
+    return {"spawn": spawn, "radio": radio, "world": world, "sensor": sensor}
 
 
 @dataclass
@@ -69,6 +72,9 @@ class EmbeddedTeam:
     in frames.  ``frame_every``: ticks between frames (0: none).  ``spawn``: where the robots
     start (:class:`sim.spawn.SpawnConfig`; default the centre clearing), drawn from the run's
     ``spawn`` stream; an impossible one raises :class:`sim.spawn.SpawnError` here, before tick 0.
+    ``fault_schedule``: tick -> the radio faults in force from that tick on, set just before
+    the radio schedules the messages sent at that tick (as the distributed radio does);
+    ``faults_applied`` lists ``(tick, radio totals just before)`` for each one set.
     """
 
     grid: np.ndarray
@@ -81,6 +87,7 @@ class EmbeddedTeam:
     watch: int = 0
     on_inputs: Callable[[TickInputs], None] | None = None
     spawn: SpawnConfig = SpawnConfig()
+    fault_schedule: Mapping[int, LinkFaults] | None = None
     frames: list[Frame] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
@@ -95,12 +102,14 @@ class EmbeddedTeam:
     def reset(self) -> None:
         cfg = self.preset
         streams = run_seeds(self.seed)
+        self._sensor_seed = streams["sensor"]
         self.ids = np.arange(self.n_agents, dtype=np.int64)
         self.forbidden = kinematics.forbidden_grid(self.grid, cfg.world.collision_radius)
         pos = start_positions(self.spawn, self.n_agents, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
                               forbidden=self.forbidden)
         self.state = kinematics.RobotState.at_rest(pos)
-        self.radio = RadioModel(self.n_agents, cfg.radio, cfg.radio_range, streams["radio"])
+        self.radio = RadioModel(self.n_agents, cfg.radio, cfg.radio_range, streams["radio"], dt=cfg.world.dt)
+        self.faults_applied: list[tuple[int, dict[str, int]]] = []
         self.minds = Minds(self.ids, self.n_agents, self.grid.shape, cfg.mind, self.codec, comm_range=None)
         self.controller.reset(self.ids, int(self.seed))
         self.targets = pos.copy()
@@ -124,8 +133,9 @@ class EmbeddedTeam:
         controller acts on.  Training environments call this, act, then :meth:`end_tick`."""
         cfg, k = self.preset, self.tick
         pos, vel = self.state.pos.copy(), self.state.vel.copy()
-        origin, sensed, obstacles = sensing.sense(self.grid, pos, cfg.world.sensing_radius, cfg.world.line_of_sight)
-        patches = SensorPatches(origin, sensed, obstacles)
+        seen = sensing.observe(self.grid, pos, vel, cfg.world, k, self._sensor_seed)
+        robots = None if seen.robots is None else SensedRobots(*seen.robots)
+        patches = SensorPatches(seen.origin, seen.sensed, seen.obstacles, robots)
         inbox = self._inbox(k)
         if self.on_inputs is not None:
             self.on_inputs(TickInputs(k, pos, vel, patches, inbox))
@@ -148,6 +158,9 @@ class EmbeddedTeam:
         accel = np.asarray(accel, dtype=np.float64).astype(np.float32).astype(np.float64)
         result = kinematics.step(self.state, accel, self.grid, cfg.world, self.forbidden)
         self.state = result.state
+        if self.fault_schedule is not None and k in self.fault_schedule:
+            self.faults_applied.append((k, self.radio.totals()))
+            self.radio.set_faults(self.fault_schedule[k])
         self._broadcast(k, messages, pos)
         # Collective coverage = union of what the robots really sensed (their self maps).
         # With the lossless codec it equals the paper's union of fused maps; with latents it
@@ -182,7 +195,8 @@ class EmbeddedTeam:
         """Hand this tick's share messages to the radio (true positions at send time)."""
         # The message itself rides along as a third, opaque payload: the radio only noises
         # float vectors, so the header reaches the receiver unchanged.
-        self.radio.schedule(tick, [m.sender for m in messages], pos, [[m.obstacles, m.explored, m] for m in messages])
+        self.radio.schedule(tick, [m.sender for m in messages], pos, [[m.obstacles, m.explored, m] for m in messages],
+                            sizes=[self._message_bytes(m) for m in messages])
 
     def _inbox(self, tick: int) -> list[list[ShareMessage]]:
         """Messages delivered at ``tick``, per robot, with the radio's (noisy) payloads."""

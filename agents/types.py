@@ -20,6 +20,7 @@ from . import bitmaps
 
 __all__ = [
     "Payload",
+    "SensedRobots",
     "SensorPatches",
     "ShareMessage",
     "NeighbourSet",
@@ -45,18 +46,56 @@ def robot_rng(seed: int, robot_id: int, stream: int = 0) -> np.random.Generator:
 
 
 @dataclass
+class SensedRobots:
+    """The other robots each robot's range sensor saw at one tick (:func:`sim.sensing.sense_robots`).
+
+    ``ids``: (n, K) int64, ascending per row, -1 in the empty slots after them.
+    ``position``/``velocity``: (n, K, 2) float64 px, px/s (true, now; zero in empty slots).
+    K may differ between batches (the largest count of the batch): consumers treat empty
+    slots as absent, so a robot alone and the same robot in a batch see the same robots.
+    """
+
+    ids: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+
+    def __post_init__(self) -> None:
+        n, k = self.ids.shape if self.ids.ndim == 2 else (-1, -1)
+        if n < 0 or self.position.shape != (n, k, 2) or self.velocity.shape != (n, k, 2):
+            raise ValueError(f"sensed robots disagree in shape: ids {self.ids.shape}, "
+                             f"position {self.position.shape}, velocity {self.velocity.shape}")
+
+    @classmethod
+    def none(cls, n: int) -> SensedRobots:
+        """n rows that see nobody."""
+        return cls(np.full((n, 0), -1, dtype=np.int64), np.zeros((n, 0, 2)), np.zeros((n, 0, 2)))
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.ids >= 0
+
+    def select(self, index: np.ndarray | Sequence[int]) -> SensedRobots:
+        idx = np.asarray(index, dtype=np.int64)
+        return SensedRobots(self.ids[idx], self.position[idx], self.velocity[idx])
+
+
+@dataclass
 class SensorPatches:
     """What the range sensors saw at one tick, one square window per robot.
 
     ``origin``: (n, 2) int64, ``(row0, col0)`` of each window's top-left cell (may be
     negative or past the map edge: cells outside the map are never ``sensed``).
     ``sensed``: (n, P, P) bool, cells the sensor covered this tick (P = 2 * ceil(Rs) + 1).
-    ``obstacles``: (n, P, P) bool, ground truth in the sensed cells (False elsewhere).
+    ``obstacles``: (n, P, P) bool, the obstacles reported in the sensed cells (ground truth
+    with an exact sensor; False elsewhere).
+    ``robots``: the other robots in range (:class:`SensedRobots`), None when robot sensing is
+    off (the paper's model: robots know each other through the radio only).
     """
 
     origin: np.ndarray
     sensed: np.ndarray
     obstacles: np.ndarray
+    robots: SensedRobots | None = None
 
     def __post_init__(self) -> None:
         n = self.origin.shape[0]
@@ -65,10 +104,13 @@ class SensorPatches:
                 f"sensor patches disagree in shape: origin {self.origin.shape}, "
                 f"sensed {self.sensed.shape}, obstacles {self.obstacles.shape}"
             )
+        if self.robots is not None and self.robots.ids.shape[0] != n:
+            raise ValueError(f"sensed robots have {self.robots.ids.shape[0]} rows, the windows {n}")
 
     def select(self, index: np.ndarray | Sequence[int]) -> SensorPatches:
         idx = np.asarray(index, dtype=np.int64)
-        return SensorPatches(self.origin[idx], self.sensed[idx], self.obstacles[idx])
+        robots = None if self.robots is None else self.robots.select(idx)
+        return SensorPatches(self.origin[idx], self.sensed[idx], self.obstacles[idx], robots)
 
 
 @dataclass
@@ -144,13 +186,15 @@ class PeerMemory:
 class MindView:
     """Everything a controller may look at for a batch of robots at one tick.
 
-    It never holds ground truth: only own state, own maps (built from own sensing and from
-    what the radio delivered), and what peers said about themselves.
+    It never holds ground truth beyond what the robot's own sensor measures: own state, own
+    maps (built from own sensing and from what the radio delivered), what peers said about
+    themselves, and the robots the range sensor sees this tick.
 
     ``ids``: (n,) int64 robot ids.  ``pos``/``vel``: (n, 2) float64 (px, px/s).
     ``fused_obs``/``fused_exp``/``self_obs``/``self_exp``: (n, H, Wq) uint64 packed maps
     (see :mod:`agents.bitmaps`); use :meth:`map` for a boolean (H, W) copy.
     ``shape``: (H, W).  ``neighbours``: this tick's Algorithm 2 choice.  ``peers``: memory.
+    ``sensed``: the robots the range sensor sees now (None: robot sensing off).
     """
 
     tick: int
@@ -164,6 +208,7 @@ class MindView:
     self_exp: np.ndarray
     neighbours: NeighbourSet
     peers: PeerMemory
+    sensed: SensedRobots | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     def map(self, name: str, i: int) -> np.ndarray:
@@ -186,6 +231,7 @@ class MindView:
             fused_obs=self.fused_obs[r], fused_exp=self.fused_exp[r], self_obs=self.self_obs[r], self_exp=self.self_exp[r],
             neighbours=NeighbourSet(ids=nb.ids[r], position=nb.position[r], velocity=nb.velocity[r], target=nb.target[r]),
             peers=PeerMemory(last_tick=pm.last_tick[r], position=pm.position[r], velocity=pm.velocity[r], target=pm.target[r]),
+            sensed=None if self.sensed is None else self.sensed.select(r),
         )
 
 

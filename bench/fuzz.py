@@ -112,8 +112,13 @@ def valid_sensor(rng: random.Random, robot: int = ROBOT) -> bytes:
     g = np.random.default_rng(rng.getrandbits(32))
     sensed = g.random((WINDOW, WINDOW)) < 0.7
     obst = sensed & (g.random((WINDOW, WINDOW)) < 0.3)
+    k = rng.choice([None, 0, 1, 3])  # None: a run without robot sensing
+    robots = None
+    if k is not None:
+        ids = np.sort(g.choice([r for r in range(TEAM) if r != robot], size=k, replace=False))
+        robots = (ids, g.uniform(0, 200, (k, 2)), g.normal(0, 2, (k, 2)))
     return encode_sensor(rng.randrange(0, 10_000), robot, g.uniform(0, 200, 2), g.normal(0, 2, 2),
-                         g.integers(-20, 200, 2), sensed, obst)
+                         g.integers(-20, 200, 2), sensed, obst, robots)
 
 
 def lossless_payloads(rng: random.Random, shape=SHAPE) -> tuple[bytes, bytes]:
@@ -224,7 +229,8 @@ def byte_mutant(valid: bytes, other: bytes, rng: random.Random, how: str | None 
 
 # ---- structural msgpack mutants -------------------------------------------------------------
 
-OPTIONAL = {"run": ("reason", "tick", "seq"), "faults": ("loss", "noise", "latency", "down", "link", "partition", "seq")}
+OPTIONAL = {"sensor": ("rid", "rpos", "rvel"),
+            "run": ("reason", "tick", "seq"), "faults": ("loss", "noise", "latency", "down", "link", "partition", "seq")}
 _JUNK = [None, True, -1, 0, 2**63 - 1, -(2**63), 1.5, float("nan"), float("inf"), "", "x" * 300, b"",
          b"\x00" * 7, [], [1, 2], {}, {"a": 1}]
 
@@ -303,6 +309,21 @@ def structural_mutants(valid: bytes, rng: random.Random, expect_id_field: str | 
         add("padding_bits", {**obj, "obst": bytes(bits)}, {"bad_value"})
         add("obst_outside_sensed", {**obj, "sensed": bytes(len(obj["sensed"])), "obst": b"\xff" * len(obj["obst"])},
             {"bad_value"})
+        if "rid" in obj:
+            k = len(obj["rid"])
+            add("robots_partial", {f: x for f, x in obj.items() if f != "rvel"}, {"missing_field"})
+            add("robots_self", {**obj, "rid": bytes([ROBOT]) + obj["rid"][1:]} if k else
+                {**obj, "rid": bytes([ROBOT]), "rpos": bytes(16), "rvel": bytes(16)}, {"bad_value"})
+            add("robots_id_range", {**obj, "rid": bytes([255]) + obj["rid"][1:]} if k else
+                {**obj, "rid": bytes([255]), "rpos": bytes(16), "rvel": bytes(16)}, {"bad_value"})
+            add("robots_length", {**obj, "rpos": obj["rpos"] + bytes(16)}, {"bad_shape"})
+            add("robots_too_many", {**obj, "rid": bytes(range(256)) + b"\x00"}, {"too_large"})
+            if k:
+                nan = struct.pack("<2d", float("nan"), 0.0)
+                add("robots_nan", {**obj, "rvel": nan + obj["rvel"][16:]}, {"not_finite"})
+                add("robots_huge", {**obj, "rpos": struct.pack("<2d", 1e300, 0.0) + obj["rpos"][16:]}, {"bad_value"})
+            if k >= 2:
+                add("robots_unsorted", {**obj, "rid": obj["rid"][::-1]}, {"bad_value"})
     if obj.get("t") == "rx":
         if obj["msgs"]:
             msgs = list(obj["msgs"])
@@ -362,6 +383,13 @@ def _check_sensor(f) -> None:
         raise Crash("accepted an inconsistent sensor window")
     if not (np.isfinite(f.pos).all() and np.isfinite(f.vel).all()):
         raise Crash("accepted a non-finite state")
+    r = f.patch.robots
+    if r is not None:
+        ids = r.ids[0]
+        if (ids == ROBOT).any() or (np.diff(ids) <= 0).any() or (ids > 254).any():
+            raise Crash(f"accepted sensed robots {ids.tolist()}")
+        if not (np.isfinite(r.position).all() and np.isfinite(r.velocity).all()):
+            raise Crash("accepted a non-finite sensed robot")
 
 
 def _check_bundle(b) -> None:

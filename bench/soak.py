@@ -5,6 +5,12 @@ their memory.
     python bench/soak.py --smoke                           # N = 5, 300 ticks (the default suite's)
     make soak                                              # the full soak under pytest (marker soak)
     python bench/soak.py --agents 20 --ticks 2000 --json runs/soak.json
+    python bench/soak.py --agents 100 --explore --preset paper --planner utility --spawn anywhere --ticks 3000
+
+``--explore``: a real exploration run instead of the memory soak: the Algorithm 1 map as it is,
+the chosen preset, planner and spawn, stopping at the preset's 80 % (``--ticks`` is the tick
+limit). OK when it reached 80 %, no setpoint was missed and every process stopped cleanly;
+the per-process RSS is reported the same way (maps fill, so RSS growth is expected there).
 
 What it runs: ``swarm run --runtime distributed`` (:func:`swarm.launcher.run_distributed`),
 lockstep, the cheapest controller (``--planner random``), lossless radio, small preset (256 x
@@ -189,17 +195,19 @@ def by_role(per: dict[str, dict]) -> dict[str, dict]:
 
 def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warmup: int | None = None,
              seed: int = 2, difficulty: float = 0.3, max_drift: float = 10.0, planner: str = "random",
-             echo: bool = True) -> dict[str, Any]:
-    """Run the soak (see the module doc) and return its report (also the JSON's content)."""
+             echo: bool = True, explore: bool = False, preset: str = "small", spawn: str = "centre") -> dict[str, Any]:
+    """Run the soak (see the module doc) and return its report (also the JSON's content);
+    ``explore``: the exploration run of the module doc instead."""
+    from sim.config import get_preset
     from swarm.launcher import distributed_options, run_distributed
-    from swarm.scenario import Scenario, small_scenario
+    from swarm.scenario import Scenario, spawn_from_arg
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     warmup = max(1, ticks // 10) if warmup is None else int(warmup)
-    base = small_scenario(n=agents, steps=ticks, planner=planner, seed=seed, difficulty=difficulty)
-    sc = Scenario(preset=base.preset, difficulty=difficulty, seed=seed, n_agents=agents, planner=planner,
-                  map_path=str(soak_map(out, seed, difficulty)))
+    p = get_preset(preset).with_overrides(episode={"max_steps": ticks})
+    sc = Scenario(preset=p, difficulty=difficulty, seed=seed, n_agents=agents, planner=planner,
+                  map_path=None if explore else str(soak_map(out, seed, difficulty)), spawn=spawn_from_arg(spawn))
     opts = distributed_options(startup_timeout=900.0, run_timeout=max(600.0, ticks * 2.0), progress=False)
     sampler = Sampler(out, sample_every, ticks, echo=echo)
     sampler.start()
@@ -224,11 +232,20 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
     flat = [r for name, r in per.items() if name != "sim"]
     max_drift_flat = max((abs(r["drift_pct"]) for r in flat), default=float("nan"))
     failsafe = dist.get("failsafe")
-    ok = (error is None and steps == ticks and failsafe == 0 and bool(per) and len(per) == agents + 2
-          and max_drift_seen <= max_drift)
+    statuses = {"sim": dist.get("sim_status"), "radio": dist.get("radio_status"),
+                **{f"agent-{k}": v for k, v in (dist.get("agent_status") or {}).items()}}
+    clean = statuses["sim"] == "ok" and all(v in ("stopped", "ok") for k, v in statuses.items() if k != "sim")
+    reached = metrics.get("t80_s") is not None
+    if explore:
+        ok = error is None and reached and clean and failsafe == 0 and bool(per) and len(per) == agents + 2
+    else:
+        ok = (error is None and steps == ticks and failsafe == 0 and bool(per) and len(per) == agents + 2
+              and max_drift_seen <= max_drift)
     report = {
         "ok": ok, "error": error or sampler.error, "agents": agents, "ticks": ticks, "steps": steps, "planner": planner,
-        "preset": "small", "seed": seed, "difficulty": difficulty, "map": sc.map_path, "clock": "lockstep",
+        "preset": preset, "spawn": spawn, "explore": explore, "t80_s": metrics.get("t80_s"), "clean_stop": clean,
+        "statuses": statuses,
+        "seed": seed, "difficulty": difficulty, "map": sc.map_path, "clock": "lockstep",
         "sample_every_s": sample_every, "warmup_tick": warmup, "wall_s": round(wall, 1),
         "ticks_per_s_sim": None if dist.get("ticks_per_s") is None else round(float(dist["ticks_per_s"]), 2),
             "ticks_per_s_steady": ana.get("ticks_per_s_steady"),
@@ -244,8 +261,14 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
 
 
 def summary_lines(r: dict[str, Any]) -> list[str]:
-    lines = [f"soak: N={r['agents']} agents, {r['steps']}/{r['ticks']} ticks lockstep ({r['planner']}, small preset) "
-             f"in {r['wall_s']:.0f} s: {'OK' if r['ok'] else 'FAILED'}" + (f" ({r['error']})" if r.get("error") else "")]
+    kind = "exploration run" if r.get("explore") else "soak"
+    lines = [f"{kind}: N={r['agents']} agents, {r['steps']}/{r['ticks']} ticks lockstep ({r['planner']}, "
+             f"{r.get('preset', 'small')} preset, spawn {r.get('spawn', 'centre')}) in {r['wall_s']:.0f} s: "
+             f"{'OK' if r['ok'] else 'FAILED'}" + (f" ({r['error']})" if r.get("error") else "")]
+    if r.get("explore"):
+        t80 = r.get("t80_s")
+        lines.append(f"  reached 80 %: {'yes, T80 ' + format(t80, '.1f') + ' s' if t80 is not None else 'no'}; "
+                     f"coverage {r.get('coverage')}; every process stopped cleanly: {r.get('clean_stop')}")
     lines.append(f"  ticks/s: {r['ticks_per_s_sim']} (sim), {r['ticks_per_s_steady']} (steady, after warm-up); "
                  f"tick median {r['tick_ms_median']} ms; failsafe (missed setpoints): {r['failsafe']}")
     for role, x in r["roles"].items():
@@ -268,6 +291,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-drift", type=float, default=10.0, metavar="PCT", help="allowed RSS drift per process (%%)")
     p.add_argument("--seed", type=int, default=2)
     p.add_argument("--difficulty", type=float, default=0.3)
+    p.add_argument("--explore", action="store_true",
+                   help="an exploration run to 80 %% on the generated map (see the module doc) instead of the soak")
+    p.add_argument("--preset", default="small", choices=("small", "paper"))
+    p.add_argument("--planner", default="random", help="controller of every agent (default random: the cheapest)")
+    p.add_argument("--spawn", default="centre", help="centre, anywhere or a file of start positions")
     p.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/soak or runs/soak-smoke)")
     p.add_argument("--json", default=None, metavar="FILE", help="report (default OUT/soak.json)")
     a = p.parse_args(argv)
@@ -280,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out or ("runs/soak-smoke" if a.smoke else "runs/soak"))
     print(f"soak: {a.agents} agents, {a.ticks} ticks, a sample every {every:g} s -> {out}", flush=True)
     report = run_soak(a.agents, a.ticks, out, sample_every=every, warmup=a.warmup, seed=a.seed,
-                      difficulty=a.difficulty, max_drift=a.max_drift)
+                      difficulty=a.difficulty, max_drift=a.max_drift, planner=a.planner, explore=a.explore,
+                      preset=a.preset, spawn=a.spawn)
     path = Path(a.json) if a.json else out / "soak.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2) + "\n")

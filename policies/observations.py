@@ -12,7 +12,11 @@ Exploration (length ``D + 4 + 4 M``, 2064): the latent of the whole fused explor
 own position / velocity, then the neighbours as above.
 
 Neighbours are this tick's Algorithm 2 choice (``view.neighbours``): real ones first, nearest
-first, then virtual agents at the opposite corner with zero velocity.
+first, then virtual agents at the opposite corner with zero velocity.  With robot sensing on,
+the robots the range sensor sees and the radio did not deliver join them
+(:func:`agents.neighbours.with_sensed` with ``replace_heard=False``: the M nearest of both),
+so the policy sees a robot beside it even when the radio is silent, while with a working
+radio (range = Rs) it observes what it was trained on.
 
 The crop (paper: "centered on the agent and has a radius of 0.6 x Rs. The obstacles are dilated
 to help the encoder"): the square window of half-side ``round(0.6 Rs)`` cells (18 px with
@@ -31,6 +35,7 @@ import math
 import numpy as np
 
 from agents import bitmaps
+from agents.neighbours import with_sensed
 from agents.types import MindView
 from sim.config import Preset
 
@@ -185,7 +190,11 @@ class ObservationBuilder:
     def neighbour_state(self, view: MindView) -> np.ndarray:
         """(n, 4M): per neighbour position / map size, velocity / vmax (virtual ones included)."""
         h, w = view.shape
-        nb = view.neighbours
+        # A robot the radio delivered keeps its radio report: the policies were trained on those,
+        # and replacing them by the sensed state slowed the learned team down (learned-shield,
+        # small preset, N = 5: T80 +23 s mean over 5 seeds).  Robots only the sensor sees fill
+        # the slots the radio left virtual.
+        nb = with_sensed(view.neighbours, view.sensed, view.pos, view.ids, view.shape, replace_heard=False)
         p = nb.position / np.array([w, h], dtype=np.float64)
         v = nb.velocity / self.vmax
         return np.concatenate([p, v], axis=2).reshape(view.n, 4 * self.m)

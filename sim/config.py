@@ -45,6 +45,17 @@ class WorldConfig:
     gives none; 32 px holds 20 non-overlapping robots with room to spare."""
     line_of_sight: bool = False
     """False: the paper's disk sensor (sees through obstacles). True: ray-cast visibility."""
+    robot_sensing: bool = True
+    """The range sensor also reports the other robots within Rs (their true position and
+    velocity, :func:`sim.sensing.sense_robots`), so robots avoid each other without the radio.
+    Ours: the paper's robots know each other only through the radio; False restores that."""
+    sensor_fp: float = 0.0
+    """False-positive rate in [0, 1): probability that a sensed free cell is reported as an
+    obstacle, drawn per cell and tick (:func:`sim.sensing.corrupt`). Ours: the paper's
+    sensors are exact (0)."""
+    sensor_fn: float = 0.0
+    """False-negative rate in [0, 1): probability that a sensed obstacle cell is reported
+    free. Ours: 0, exact."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +70,16 @@ class RadioConfig:
     """Extra delay: a message sent at tick k is delivered at k + 1 + latency_ticks."""
     noise_sigma: float = 0.0
     """Std of the Gaussian noise added to latent payload vectors (paper Sec. 7.3)."""
+    bandwidth: float | None = None
+    """Airtime budget of each transmitter (bytes/s); None: unlimited (the paper's radio).
+    A token bucket per robot (see :mod:`sim.radio`); a message that does not fit is dropped."""
+    channel: float | None = None
+    """Capacity of the channel around each receiver (bytes/s), shared by every transmitter
+    within its range; None: unlimited (the paper's radio).  A token bucket per receiver."""
+    airtime_burst_s: float = 1.0
+    """Depth of both token buckets, in seconds of their rate: a message larger than
+    ``rate * airtime_burst_s`` bytes never fits.  Ours: 1 s lets a map larger than one tick's
+    budget through at a lower rate instead of never."""
 
 
 @dataclass(frozen=True)

@@ -138,22 +138,63 @@ def in_forbidden(forbidden: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return hit
 
 
+def _candidate_pairs(old: np.ndarray, new: np.ndarray, stopped: np.ndarray, min_dist: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(i, j)`` (two (P,) int64 arrays) that can come closer than ``min_dist`` in
+    :func:`_robot_conflicts`: a superset of them, found in O(N log N + P).
+
+    A robot's resolved position is its ``old`` or its ``new`` one (an already ``stopped``
+    robot's is always ``old``), so by the triangle inequality a pair can conflict only if
+    ``|old_i - old_j| < min_dist + s_i + s_j`` with ``s`` the length of the step.  Robots are
+    sorted by x, pairs within the largest such reach in x are listed, then the per-pair bound
+    is checked (with a relative margin far above rounding, so nothing that can conflict is
+    left out).
+    """
+    n = old.shape[0]
+    step_len = np.where(stopped, 0.0, np.hypot(new[:, 0] - old[:, 0], new[:, 1] - old[:, 1]))
+    reach = float(min_dist) + 2.0 * float(step_len.max(initial=0.0))
+    if not (np.isfinite(reach) and np.isfinite(old).all()):
+        i, j = np.triu_indices(n, k=1)
+        return i.astype(np.int64), j.astype(np.int64)
+    margin = 1e-9 * (1.0 + reach)
+    order = np.argsort(old[:, 0], kind="stable")
+    xs = old[order, 0]
+    last = np.searchsorted(xs, xs + reach + margin, side="right")
+    count = last - np.arange(n) - 1
+    total = int(count.sum())
+    first = np.repeat(np.arange(n), count)
+    offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    a, b = order[first], order[first + 1 + offset]
+    d = old[a] - old[b]
+    bound = float(min_dist) + step_len[a] + step_len[b]
+    keep = d[:, 0] ** 2 + d[:, 1] ** 2 < bound * bound * (1.0 + 1e-9) + margin
+    a, b = a[keep], b[keep]
+    return np.minimum(a, b), np.maximum(a, b)
+
+
 def _robot_conflicts(old: np.ndarray, new: np.ndarray, stopped: np.ndarray, min_dist: float) -> tuple[np.ndarray, np.ndarray]:
-    """Resolve robot-robot collisions: returns (robot_hit, stopped), both (N,) bool."""
+    """Resolve robot-robot collisions: returns (robot_hit, stopped), both (N,) bool.
+
+    Rounds of the rule of the module docstring (step 5), evaluated on the candidate pairs of
+    :func:`_candidate_pairs` only: the other pairs can never be close, so each round finds
+    exactly the conflicts an all-pairs round would, with the same float arithmetic."""
     n = old.shape[0]
     stopped = stopped.copy()
     hit = np.zeros(n, dtype=bool)
-    upper = np.triu(np.ones((n, n), dtype=bool), k=1)
+    i, j = _candidate_pairs(old, new, stopped, min_dist)
+    if i.size == 0:
+        return hit, stopped
     changed = np.any(new != old, axis=1)
     for _ in range(n + 1):
         p = np.where(stopped[:, None], old, new)
         moving = changed & ~stopped
-        d = p[:, None, :] - p[None, :, :]
-        close = (d[..., 0] ** 2 + d[..., 1] ** 2) < min_dist * min_dist
-        conflict = close & upper & (moving[:, None] | moving[None, :])
+        d = p[i] - p[j]
+        close = (d[:, 0] ** 2 + d[:, 1] ** 2) < min_dist * min_dist
+        conflict = close & (moving[i] | moving[j])
         if not conflict.any():
             break
-        involved = conflict.any(axis=0) | conflict.any(axis=1)
+        involved = np.zeros(n, dtype=bool)
+        involved[i[conflict]] = True
+        involved[j[conflict]] = True
         hit |= involved
         stopped |= involved
     return hit, stopped

@@ -16,11 +16,30 @@ in ascending id, for each its receivers in ascending id (never itself), the link
 1. down (``down`` set or partition): counted ``dropped_fault``, no draw;
 2. ``(xa - xb)**2 + (ya - yb)**2 > range**2`` (float64): counted ``dropped_range``, no draw;
 3. one ``rng.random()``; the message is lost if it is ``< loss`` (so loss 0 never and loss 1
-   always drops; the draw happens whatever the loss, so changing it does not shift the stream);
-4. delivered: if ``sigma > 0``, for each payload in order that is a float ndarray,
+   always drops; the draw happens whatever the loss or the airtime, so changing either does
+   not shift the stream);
+4. the sender's transmitter had no airtime for it (below): counted ``dropped_bandwidth``;
+5. the receiver's channel had no room for it (below): counted ``dropped_channel``;
+6. lost by the draw of step 3: counted ``dropped_loss``;
+7. delivered: if ``sigma > 0``, for each payload in order that is a float ndarray,
    ``noise = rng.normal(0.0, sigma, size=payload.shape)`` and the copy is
    ``(payload.astype(float64) + noise).astype(payload.dtype)``; with ``sigma == 0`` float
    payloads are plain copies and nothing is drawn.  Due at ``tick + 1 + latency``.
+
+Airtime (both limits off by default: then steps 4 and 5 never drop, nothing else changes and
+nothing more is drawn).  Each limit is a token bucket in bytes, ``rate * airtime_burst_s``
+deep, full when the limit is switched on, refilled by ``rate * dt`` per tick elapsed since
+the previous :meth:`RadioModel.schedule` call; what does not fit is dropped, never queued (the
+next tick's message carries fresher maps).  Before the links of a tick are walked:
+
+- ``bandwidth`` (bytes/s per transmitter): a sender whose message (``sizes``, bytes) fits in
+  its bucket transmits it (the bucket pays once, however many robots hear it); otherwise every
+  link of that message is dropped at step 4.  A transmitter pays whether anyone hears it or not;
+- ``channel`` (bytes/s per receiver, shared by all transmitters within its range): for each
+  listening receiver, the C transmitted messages of senders in range whose link is not down,
+  in ascending sender id rotated to start at the ``(tick mod C)``-th (so that no sender always
+  comes last), take their size from its bucket if it fits; the others are dropped at step 5.
+  A message lost at step 3 still occupied the channel.
 """
 
 from __future__ import annotations
@@ -35,7 +54,9 @@ from .config import RadioConfig
 
 __all__ = ["LinkParams", "LinkFaults", "Delivery", "RadioModel", "COUNTERS"]
 
-COUNTERS = ("sent", "delivered", "dropped_loss", "dropped_range", "dropped_fault")
+COUNTERS = ("sent", "delivered", "dropped_loss", "dropped_range", "dropped_fault", "dropped_bandwidth",
+            "dropped_channel")
+"""Every message offered to a link counts once in ``sent`` and once in one of the others."""
 
 Link = tuple[int, int]
 
@@ -54,6 +75,8 @@ class LinkFaults:
     """Faults injected at run time, on top of the :class:`RadioConfig`.
 
     ``loss``/``latency_ticks``/``noise_sigma``: team-wide overrides (None: config value).
+    ``bandwidth``/``channel``: team-wide airtime limits in bytes/s (None: config value; ``inf``:
+    unlimited, whatever the config says).
     ``down``: directed links ``(a, b)`` that carry nothing (add ``(b, a)`` for a full cut).
     ``partition``: groups of robot ids; links between different groups are down.  Robots named
     in no group form one more group together.  ``per_link``: overrides for single directed
@@ -63,6 +86,8 @@ class LinkFaults:
     loss: float | None = None
     latency_ticks: int | None = None
     noise_sigma: float | None = None
+    bandwidth: float | None = None
+    channel: float | None = None
     down: frozenset[Link] = frozenset()
     partition: tuple[frozenset[int], ...] = ()
     per_link: dict[Link, LinkParams] = field(default_factory=dict)
@@ -87,30 +112,37 @@ def _is_float_array(p: Any) -> bool:
 class RadioModel:
     """Radio medium for ``n_robots`` robots (ids ``0 .. n_robots - 1``).
 
-    ``cfg``: default loss / latency / noise; ``comm_range``: link range (px);
-    ``seed_seq``: the run's radio seed sequence (see the module docstring for the streams).
+    ``cfg``: default loss / latency / noise / airtime; ``comm_range``: link range (px);
+    ``seed_seq``: the run's radio seed sequence (see the module docstring for the streams);
+    ``dt``: tick length (s), what the airtime buckets refill per tick is ``rate * dt`` bytes.
     Counters (``counts[name]``, (N, N) int64 indexed ``[sender, receiver]``): every message
-    offered to a link counts once in ``sent`` and once in one of the four outcomes.
+    offered to a link counts once in ``sent`` and once in one of the outcomes of :data:`COUNTERS`.
     """
 
     def __init__(
-        self, n_robots: int, cfg: RadioConfig, comm_range: float, seed_seq: np.random.SeedSequence
+        self, n_robots: int, cfg: RadioConfig, comm_range: float, seed_seq: np.random.SeedSequence, dt: float = 0.1
     ) -> None:
         if n_robots < 0:
             raise ValueError(f"n_robots must be >= 0, got {n_robots}")
         self.n = int(n_robots)
         self.cfg = cfg
         self.comm_range = float(comm_range)
-        key = tuple(seed_seq.spawn_key)
-        self._rngs = [
-            [
-                np.random.default_rng(
-                    np.random.SeedSequence(seed_seq.entropy, spawn_key=key + (a, b), pool_size=seed_seq.pool_size)
-                )
-                for b in range(self.n)
-            ]
-            for a in range(self.n)
-        ]
+        self.dt = float(dt)
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        if not (np.isfinite(cfg.airtime_burst_s) and cfg.airtime_burst_s > 0):
+            raise ValueError(f"airtime_burst_s must be > 0, got {cfg.airtime_burst_s}")
+        # token buckets (bytes) of the airtime limits; None while a limit is off
+        self.bandwidth: float | None = None
+        self.channel: float | None = None
+        self._tx_tokens: np.ndarray | None = None
+        self._rx_tokens: np.ndarray | None = None
+        self._last_tick: int | None = None
+        # Each link's generator is made the first time the link draws: N^2 generators up front
+        # cost a minute at N = 500, and most links of a large team never come within range.
+        # The streams are independent, so when a generator is made does not change its draws.
+        self._seed = (seed_seq.entropy, tuple(seed_seq.spawn_key), seed_seq.pool_size)
+        self._rngs: dict[Link, np.random.Generator] = {}
         self.counts = {name: np.zeros((self.n, self.n), dtype=np.int64) for name in COUNTERS}
         self._queue: dict[int, list[Delivery]] = {}
         self.clear_faults()
@@ -143,8 +175,33 @@ class RadioModel:
             sigma[a, b] = self._pick(p.noise_sigma, sigma[a, b])
         if ((loss < 0) | (loss > 1)).any() or (latency < 0).any() or (sigma < 0).any():
             raise ValueError("need 0 <= loss <= 1, latency_ticks >= 0 and noise_sigma >= 0")
+        bandwidth = self._rate("bandwidth", self._pick(faults.bandwidth, self.cfg.bandwidth))
+        channel = self._rate("channel", self._pick(faults.channel, self.cfg.channel))
         self.faults = faults
         self.loss, self.latency, self.sigma, self.down = loss, latency, sigma, down
+        self._tx_tokens = self._bucket(self._tx_tokens, self.bandwidth, bandwidth)
+        self._rx_tokens = self._bucket(self._rx_tokens, self.channel, channel)
+        self.bandwidth, self.channel = bandwidth, channel
+
+    @staticmethod
+    def _rate(name: str, value: float | None) -> float | None:
+        """An airtime limit (bytes/s) checked; None or ``inf`` mean unlimited (None)."""
+        if value is None:
+            return None
+        v = float(value)
+        if np.isnan(v) or v <= 0:
+            raise ValueError(f"{name} must be > 0 bytes/s (or unlimited), got {value}")
+        return None if np.isinf(v) else v
+
+    def _bucket(self, tokens: np.ndarray | None, old: float | None, new: float | None) -> np.ndarray | None:
+        """The bucket after a limit changes from ``old`` to ``new`` bytes/s: full when it is
+        switched on, what it held (capped to the new depth) when only the rate changes."""
+        if new is None:
+            return None
+        depth = new * self.cfg.airtime_burst_s
+        if tokens is None or old is None:
+            return np.full(self.n, depth, dtype=np.float64)
+        return np.minimum(tokens, depth)
 
     def clear_faults(self) -> None:
         """Back to the plain :class:`RadioConfig` on every link."""
@@ -168,6 +225,7 @@ class RadioModel:
         positions: np.ndarray,
         payloads: Sequence[Sequence[Any]] | Callable[[int], Sequence[Any]],
         receivers: Sequence[int] | np.ndarray | None = None,
+        sizes: Sequence[int] | np.ndarray | None = None,
     ) -> list[Delivery]:
         """Put the messages ``senders`` (S,) broadcast at ``tick`` on the air.
 
@@ -175,7 +233,9 @@ class RadioModel:
         the order of ``senders``) the list of its payload objects, or a callback
         ``payloads(sender_id) -> list`` called at most once per sender and only if at least one
         copy of its message is delivered.  ``receivers``: ids that listen (default: all).
-        Returns the new deliveries in (sender, receiver) order; they are also queued for
+        ``sizes``: (S,) bytes of each sender's message on the air, in the order of ``senders``
+        (needed while an airtime limit is on; both runtimes pass
+        :meth:`agents.types.ShareMessage.payload_bytes`).  Returns the new deliveries in (sender, receiver) order; they are also queued for
         :meth:`pop_due`.
         """
         senders = np.asarray(senders, dtype=np.int64).reshape(-1)
@@ -197,33 +257,97 @@ class RadioModel:
 
         d = positions[:, None, :] - positions[None, :, :]
         in_range = d[..., 0] ** 2 + d[..., 1] ** 2 <= self.comm_range * self.comm_range
+        tx_ok, rx_ok = self._airtime(int(tick), senders, sizes, in_range, listen)
+        # Steps 1-2 of the draw order take no draw, so they are whole-matrix counts; only the
+        # links left (row-major order = senders ascending, then receivers ascending) loop.
+        offered = np.zeros((self.n, self.n), dtype=bool)
+        offered[senders] = listen[None, :]
+        np.fill_diagonal(offered, False)
+        self.counts["sent"] += offered
+        self.counts["dropped_fault"] += offered & self.down
+        self.counts["dropped_range"] += offered & ~self.down & ~in_range
         out: list[Delivery] = []
-        for a in sorted(senders.tolist()):
-            items: Sequence[Any] | None = None
-            for b in range(self.n):
-                if b == a or not listen[b]:
-                    continue
-                self.counts["sent"][a, b] += 1
-                if self.down[a, b]:
-                    self.counts["dropped_fault"][a, b] += 1
-                    continue
-                if not in_range[a, b]:
-                    self.counts["dropped_range"][a, b] += 1
-                    continue
-                rng = self._rngs[a][b]
-                if rng.random() < self.loss[a, b]:
-                    self.counts["dropped_loss"][a, b] += 1
-                    continue
-                if items is None:
-                    items = tuple(fetch(a))
-                sigma = float(self.sigma[a, b])
-                copies = tuple(self._transmit(p, sigma, rng) for p in items)
-                due = int(tick) + 1 + int(self.latency[a, b])
-                delivery = Delivery(receiver=b, sender=a, sent_tick=int(tick), due_tick=due, payloads=copies)
-                self._queue.setdefault(due, []).append(delivery)
-                out.append(delivery)
-                self.counts["delivered"][a, b] += 1
+        fetched: dict[int, tuple[Any, ...]] = {}
+        for a, b in zip(*(idx.tolist() for idx in np.nonzero(offered & ~self.down & in_range))):
+            rng = self._link_rng(a, b)
+            lost = rng.random() < self.loss[a, b]
+            if tx_ok is not None and not tx_ok[a]:
+                self.counts["dropped_bandwidth"][a, b] += 1
+                continue
+            if rx_ok is not None and not rx_ok[a, b]:
+                self.counts["dropped_channel"][a, b] += 1
+                continue
+            if lost:
+                self.counts["dropped_loss"][a, b] += 1
+                continue
+            items = fetched.get(a)
+            if items is None:
+                items = fetched[a] = tuple(fetch(a))
+            sigma = float(self.sigma[a, b])
+            copies = tuple(self._transmit(p, sigma, rng) for p in items)
+            due = int(tick) + 1 + int(self.latency[a, b])
+            delivery = Delivery(receiver=b, sender=a, sent_tick=int(tick), due_tick=due, payloads=copies)
+            self._queue.setdefault(due, []).append(delivery)
+            out.append(delivery)
+            self.counts["delivered"][a, b] += 1
         return out
+
+    def _link_rng(self, a: int, b: int) -> np.random.Generator:
+        """The generator of directed link ``a -> b`` (module docstring: its stream), made on first use."""
+        rng = self._rngs.get((a, b))
+        if rng is None:
+            entropy, key, pool = self._seed
+            rng = self._rngs[(a, b)] = np.random.default_rng(
+                np.random.SeedSequence(entropy, spawn_key=key + (a, b), pool_size=pool))
+        return rng
+
+    @property
+    def airtime_on(self) -> bool:
+        """Whether a bandwidth or channel limit is in force."""
+        return self.bandwidth is not None or self.channel is not None
+
+    def _airtime(self, tick: int, senders: np.ndarray, sizes: Sequence[int] | np.ndarray | None, in_range: np.ndarray,
+                 listen: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The airtime decisions of one tick (module docstring): ``tx_ok`` (N,) bool per sender
+        id (None: no bandwidth limit) and ``rx_ok`` (N, N) bool ``[sender, receiver]`` (None: no
+        channel limit).  Refills and spends the buckets."""
+        elapsed = 0 if self._last_tick is None else max(0, tick - self._last_tick)
+        self._last_tick = tick if self._last_tick is None else max(self._last_tick, tick)
+        if not self.airtime_on:
+            return None, None
+        if sizes is None:
+            raise ValueError("an airtime limit is on: schedule() needs the message sizes")
+        size = np.zeros(self.n, dtype=np.float64)
+        given = np.asarray(sizes, dtype=np.float64).reshape(-1)
+        if given.shape != senders.shape or not (np.isfinite(given) & (given >= 0)).all():
+            raise ValueError(f"sizes must be {len(senders)} byte counts >= 0, got {given.tolist()}")
+        size[senders] = given
+        sending = np.zeros(self.n, dtype=bool)
+        sending[senders] = True
+        tx_ok: np.ndarray | None = None
+        if self.bandwidth is not None and self._tx_tokens is not None:
+            depth = self.bandwidth * self.cfg.airtime_burst_s
+            self._tx_tokens = np.minimum(depth, self._tx_tokens + self.bandwidth * self.dt * elapsed)
+            tx_ok = sending & (size <= self._tx_tokens)
+            self._tx_tokens = self._tx_tokens - np.where(tx_ok, size, 0.0)
+        rx_ok: np.ndarray | None = None
+        if self.channel is not None and self._rx_tokens is not None:
+            depth = self.channel * self.cfg.airtime_burst_s
+            tokens = np.minimum(depth, self._rx_tokens + self.channel * self.dt * elapsed)
+            on_air = sending if tx_ok is None else tx_ok
+            heard = on_air[:, None] & in_range & ~self.down & listen[None, :]
+            np.fill_diagonal(heard, False)
+            rx_ok = np.zeros((self.n, self.n), dtype=bool)
+            # sequential by nature: a message that does not fit leaves room for a smaller one
+            for b in np.flatnonzero(heard.any(axis=0)).tolist():
+                cands = np.flatnonzero(heard[:, b]).tolist()
+                first = tick % len(cands)
+                for a in cands[first:] + cands[:first]:
+                    if size[a] <= tokens[b]:
+                        tokens[b] -= size[a]
+                        rx_ok[a, b] = True
+            self._rx_tokens = tokens
+        return tx_ok, rx_ok
 
     @staticmethod
     def _transmit(p: Any, sigma: float, rng: np.random.Generator) -> Any:

@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "swarm.cmd_collect",
     "swarm.cmd_keys",
     "swarm.cmd_figures",
+    "swarm.cmd_replay",
 ]
 
 

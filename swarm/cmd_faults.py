@@ -4,8 +4,13 @@
     swarm faults set --latency 5 --link 0:1 --run-dir runs/demo # the directed link 0 -> 1
     swarm faults set --partition 0,1,2:3,4 --run-dir runs/demo  # two groups that cannot talk
     swarm faults set --down --link 2:3 --run-dir runs/demo      # link 2 -> 3 carries nothing
+    swarm faults set --bandwidth 20000 --run-dir runs/demo      # airtime: bytes/s per transmitter
+    swarm faults set --channel off --run-dir runs/demo          # bytes/s per receiver ('off': unlimited)
     swarm faults clear [--link A:B] --run-dir runs/demo
     swarm faults show --run-dir runs/demo
+
+For a fault timeline that replays exactly (both runtimes, same tick every time), write a fault
+file and pass ``swarm run --faults FILE.toml`` (:mod:`swarm.faultplan`).
 
 Commands go to ``ctl/faults``; the radio applies them from the next tick and appends each
 application to ``RUN_DIR/faults.jsonl``; ``show`` asks the radio's ``ctl/faults/state``.
@@ -26,7 +31,20 @@ from pathlib import Path
 from .args import nonneg_int, probability
 from .errors import UsageError
 
-__all__ = ["register", "parse_link", "parse_partition", "send_fault", "query_faults"]
+__all__ = ["register", "parse_link", "parse_partition", "parse_rate", "send_fault", "query_faults"]
+
+
+def parse_rate(text: str) -> float:
+    """An airtime limit: bytes/s > 0, or ``off`` (unlimited, returned as inf)."""
+    if text.strip() == "off":
+        return float("inf")
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected bytes/s > 0 or 'off', got {text!r}") from None
+    if not (v > 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number of bytes/s > 0 or 'off', got {text!r}")
+    return v
 
 
 def parse_link(text: str) -> tuple[int, int]:
@@ -89,6 +107,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--loss", type=probability, default=None, help="loss probability per message and link")
     s.add_argument("--noise", type=_sigma, default=None, help="Gaussian sigma on latent payloads")
     s.add_argument("--latency", type=nonneg_int, default=None, help="extra latency (ticks)")
+    s.add_argument("--bandwidth", type=parse_rate, default=None, metavar="B|off",
+                   help="airtime budget of every transmitter (bytes/s; 'off': unlimited)")
+    s.add_argument("--channel", type=parse_rate, default=None, metavar="C|off",
+                   help="capacity around every receiver, shared by its range (bytes/s; 'off': unlimited)")
     s.add_argument("--link", type=parse_link, default=None, metavar="A:B", help="only the directed link A -> B")
     s.add_argument("--partition", type=parse_partition, default=None, metavar="G1:G2",
                    help="groups of robot ids, e.g. 0,1,2:3,4 ('none' removes the partition)")
@@ -191,12 +213,16 @@ def main(args: argparse.Namespace) -> int:
     op = args.faults_command
     cmd = None
     if op == "set":
-        if all(getattr(args, a) is None for a in ("loss", "noise", "latency", "partition", "down")):
-            raise UsageError("faults set changes nothing: give --loss, --noise, --latency, --partition or --down/--up")
+        if all(getattr(args, a) is None for a in ("loss", "noise", "latency", "partition", "down", "bandwidth", "channel")):
+            raise UsageError("faults set changes nothing: give --loss, --noise, --latency, --partition, --down/--up, "
+                             "--bandwidth or --channel")
         if args.partition is not None and args.link is not None:
             raise UsageError("--partition is for the whole team, not one --link")
+        if (args.bandwidth is not None or args.channel is not None) and args.link is not None:
+            raise UsageError("--bandwidth and --channel are limits per robot, not per --link")
         cmd = FaultCommand(op="set", loss=args.loss, noise=args.noise, latency=args.latency, down=args.down,
-                           link=args.link, partition=args.partition, seq=time.time_ns() // 1000)
+                           link=args.link, partition=args.partition, seq=time.time_ns() // 1000,
+                           bandwidth=args.bandwidth, channel=args.channel)
     elif op == "clear":
         cmd = FaultCommand(op="clear", link=args.link, seq=time.time_ns() // 1000)
     try:

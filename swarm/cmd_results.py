@@ -31,6 +31,7 @@ from sim.config import get_preset
 from .args import difficulty_list, int_list, positive_int, seed_range
 from .errors import UsageError
 from .evaluation import NAV_ROWS, aggregate, check_spawns, map_in_workers, mean_curve, nav_args, nav_job, run_all, seeded_scenarios
+from .executors import Executor, uses_executor
 from .scenario import planner_list
 
 __all__ = ["register_results", "main_results", "DEFAULT_COLUMNS"]
@@ -57,9 +58,9 @@ def register_results(esub: argparse._SubParsersAction, common) -> None:
     r.set_defaults(func=main_results)
 
 
-def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int = 1) -> tuple[list[str], dict]:
+def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int | Executor = 1) -> tuple[list[str], dict]:
     """Held-out navigation check of the shipped policy and of its teacher, one job per
-    (row, world) in ``workers`` processes."""
+    (row, world) on ``workers`` (an executor, or that many local processes)."""
     from policies.controllers import LEARNED_SHIELD, load_policy, policy_paths
     from policies.sac.evaluation import merge_navigation_evals
 
@@ -208,7 +209,8 @@ def _by_n_section(tables: dict, agents: list[int]) -> tuple[list[str], dict]:
     return md, summary
 
 
-def main_results(args: argparse.Namespace) -> int:
+@uses_executor
+def main_results(args: argparse.Namespace, executor: Executor) -> int:
     from sim.unfamiliar import UNFAMILIAR_KINDS
 
     from .plots import plot_curves
@@ -239,12 +241,12 @@ def main_results(args: argparse.Namespace) -> int:
     if args.notes and not Path(args.notes).is_file():
         raise UsageError(f"--notes {args.notes}: no such file")
     md += _training_section(args.preset)
-    nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks), int(args.workers))
+    nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks), executor)
     md += nav_md
     tables: dict[str, dict[tuple, dict[str, float]]] = {}
     curves: dict[int, dict[str, list[list[float]]]] = {}
     for planner in args.planners:
-        res = run_all(seeded_scenarios(args, planner, cells), args.workers, art / "grid" / planner, f"grid {planner}")
+        res = run_all(seeded_scenarios(args, planner, cells), executor, art / "grid" / planner, f"grid {planner}")
         tables[planner] = aggregate(res, ("n_agents", "difficulty"))
         for r in res:
             curves.setdefault(r["scenario"]["n_agents"], {}).setdefault(planner, []).append(r["curve"])
@@ -263,7 +265,7 @@ def main_results(args: argparse.Namespace) -> int:
     md.append("")
     utables = {}
     for planner in args.planners:
-        res = run_all(seeded_scenarios(uargs, planner, ucells), args.workers, art / "unfamiliar" / planner, f"unfamiliar {planner}")
+        res = run_all(seeded_scenarios(uargs, planner, ucells), executor, art / "unfamiliar" / planner, f"unfamiliar {planner}")
         utables[planner] = aggregate(res, ("n_agents", "unfamiliar"))
     md += _side_by_side(f"Unfamiliar maps (Sec. 7.2): time (s) to 80 %, {args.unfamiliar_episodes} episode(s) per kind",
                         ("N", "map kind"), [(n, k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS],

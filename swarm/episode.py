@@ -4,7 +4,9 @@ behind, say it in one line.  ``swarm run``, the evaluations and ``swarm collect`
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -21,26 +23,39 @@ def frame_every_for(frame_every: int | None, sc: Scenario) -> int:
     return max(10, sc.preset.episode.max_steps // 300)
 
 
-def run_embedded(sc: Scenario, frame_every: int = 0, watch: int = 0, progress: bool = True):
+def run_embedded(sc: Scenario, frame_every: int = 0, watch: int = 0, progress: bool = True,
+                 on_tick: Callable[[Any], None] | None = None):
     """Run ``sc`` in one process; returns (team, metrics).  Robots that cannot start as
-    ``sc.spawn`` asks are a :class:`swarm.errors.UsageError` before the first tick."""
+    ``sc.spawn`` asks are a :class:`swarm.errors.UsageError` before the first tick.
+    ``on_tick(team)``: called before the first tick and after every tick (a recorder)."""
     from agents.team import EmbeddedTeam
     from sim.spawn import SpawnError
 
+    if sc.faults is not None:  # process events have no meaning here: refused before anything runs
+        sc.faults.check(sc.n_agents, sc.preset.episode.max_steps, "embedded")
     grid = build_grid(sc)
     try:
         team = EmbeddedTeam(grid, sc.preset, sc.n_agents, make_controller(sc), make_codec(sc), seed=sc.seed,
-                            frame_every=frame_every, watch=watch, spawn=sc.spawn)
+                            frame_every=frame_every, watch=watch, spawn=sc.spawn,
+                            fault_schedule=None if sc.faults is None else sc.faults.radio_schedule())
     except SpawnError as exc:
         raise spawn_usage_error(sc, exc) from None
     limit = sc.preset.episode.max_steps
     with tqdm(total=limit, desc=f"{sc.planner} N={sc.n_agents}", unit="tick", disable=not progress, leave=False) as bar:
         def tick(k: int, cov: float) -> None:
+            if on_tick is not None:
+                on_tick(team)
             bar.update(1)
             if k % 25 == 0:
                 bar.set_postfix_str(f"explored {cov:.1%}")
 
+        if on_tick is not None:
+            on_tick(team)
         metrics = team.run(progress=tick)
+    if sc.faults is not None:
+        from .faultplan import embedded_timeline
+
+        metrics["faults_timeline"] = embedded_timeline(sc.faults, team)
     return team, metrics
 
 

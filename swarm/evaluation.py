@@ -6,8 +6,10 @@ depend only on it, so every planner meets the same worlds (:func:`seeded_scenari
 episode's start positions are drawn once in the parent before any episode runs
 (:func:`check_spawns`), so an impossible ``--spawn`` (or too many robots for the centre
 clearing) is one line, not a traceback from a worker an hour in.
-Episodes run in spawned one-thread worker processes (:func:`map_in_workers`); results are
-simulated times, never wall clock.  ``swarm eval grid / noise / unfamiliar``
+Episodes run on an executor (:mod:`swarm.executors`: spawned one-thread local worker
+processes by default, or Ray tasks) and come back in scenario order whichever finishes first
+(:func:`run_all`, :func:`map_in_workers`), so a sweep's numbers do not depend on where it ran;
+results are simulated times, never wall clock.  ``swarm eval grid / noise / unfamiliar``
 (:mod:`swarm.cmd_eval`), ``swarm eval results`` (:mod:`swarm.cmd_results`) and ``swarm eval
 navigation`` (:mod:`swarm.cmd_eval_nav`) all run through here, so their numbers agree.
 """
@@ -16,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
-import sys
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from contextlib import closing, contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from sim.config import get_preset
 
+from .executors import Executor, LocalExecutor
 from .scenario import Scenario, build_grid, check_spawn, spawn_from_arg
 
 __all__ = ["run_episode", "map_in_workers", "run_all", "episode_time", "aggregate", "mean_curve", "seeded_scenarios",
@@ -47,56 +48,53 @@ def run_episode(sc_dict: dict) -> dict:
     return metrics
 
 
-def _one_thread() -> None:
-    """Worker initializer: one torch thread per worker, so ``workers`` processes share the
-    cores instead of oversubscribing them (the learned planner runs torch every tick); and on
-    Linux the worker is killed when the parent dies (a SIGTERM to ``swarm eval`` would leave
-    spawned workers running otherwise)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-            import signal
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-    try:
-        import torch
-    except ImportError:  # the classical planners do not need it
-        return
-    torch.set_num_threads(1)
+@contextmanager
+def _opened(workers: int | Executor) -> Iterator[Executor]:
+    """``workers`` itself (its owner closes it), or a local executor of that many processes for this call only."""
+    if isinstance(workers, Executor):
+        yield workers
+    else:
+        with LocalExecutor(workers) as executor:
+            yield executor
 
 
-def map_in_workers(fn: Callable[[Any], Any], items: list, workers: int) -> Iterator[Any]:
-    """``fn`` (picklable) over ``items``, in order, in ``workers`` one-thread processes (1: in
-    this one); yields each result as it comes.  Unstarted work is cancelled on an error."""
-    if workers <= 1:
-        yield from map(fn, items)
-        return
-    # spawn, not fork: a parent that already ran torch (OpenMP threads) deadlocks forked workers
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread)
-    try:
-        yield from pool.map(fn, items)
-    finally:
-        pool.shutdown(cancel_futures=True)
+def map_in_workers(fn: Callable[[Any], Any], items: list, workers: int | Executor) -> Iterator[Any]:
+    """``fn`` (picklable) over ``items``, in order, on ``workers`` (an executor, or that many
+    local one-thread processes; 1: in this one); yields each result once it and all before it
+    are done.  Unstarted work is cancelled on an error."""
+    done: dict[int, Any] = {}
+    nxt = 0
+    with _opened(workers) as executor, closing(executor.imap(fn, items)) as finished:  # an early stop cancels the rest now
+        for i, r in finished:
+            done[i] = r
+            while nxt in done:
+                yield done.pop(nxt)
+                nxt += 1
 
 
-def run_all(scenarios: list[Scenario], workers: int, out: Path, desc: str,
+def run_all(scenarios: list[Scenario], workers: int | Executor, out: Path, desc: str,
             episode: Callable[[dict], dict] | None = None) -> list[dict]:
     """Run every scenario with ``episode`` (default :func:`run_episode`; a picklable function of
-    the scenario dict), in ``workers`` processes; logs each result to ``out/episodes.jsonl``."""
+    the scenario dict) on ``workers`` (an executor, or that many local processes); logs each
+    result to ``out/episodes.jsonl`` in scenario order, whatever order they finish in, and
+    returns them in that order.  The progress bar counts episodes as they finish."""
     episode = episode or run_episode
     out.mkdir(parents=True, exist_ok=True)
-    results: list[dict] = []
-    with open(out / "episodes.jsonl", "w") as log, tqdm(total=len(scenarios), desc=desc, unit="episode") as bar:
-        for r in map_in_workers(episode, [s.to_dict() for s in scenarios], workers):
-            results.append(r)
-            log.write(json.dumps({k: v for k, v in r.items() if k != "curve"}, default=float) + "\n")
-            log.flush()
+    done: dict[int, dict] = {}
+    logged = 0
+    with (_opened(workers) as executor, open(out / "episodes.jsonl", "w") as log,
+          tqdm(total=len(scenarios), desc=desc, unit="episode") as bar,
+          closing(executor.imap(episode, [s.to_dict() for s in scenarios])) as finished):
+        for i, r in finished:
+            done[i] = r
             bar.update(1)
             t = r.get("t80_s")
             bar.set_postfix_str(f"last T80 {t:.0f}s" if t is not None else "last: limit")
-    return results
+            while logged in done:
+                log.write(json.dumps({k: v for k, v in done[logged].items() if k != "curve"}, default=float) + "\n")
+                logged += 1
+            log.flush()
+    return [done[i] for i in range(len(scenarios))]
 
 
 def episode_time(m: dict) -> float:
@@ -137,11 +135,13 @@ def mean_curve(curves: list[list[float]]) -> np.ndarray:
 
 def seeded_scenarios(args: argparse.Namespace, planner: str, cells: Sequence[Callable[..., Scenario]]) -> list[Scenario]:
     """``args.episodes`` scenarios per cell (seeds ``args.seed + e``) of ``planner`` on
-    ``args.preset`` (``args.max_steps``, ``args.codec``, ``args.spawn``); each cell rewrites the
-    base scenario."""
+    ``args.preset`` (``args.max_steps``, ``args.codec``, ``args.spawn``, ``args.robot_sensing``);
+    each cell rewrites the base scenario."""
     preset = get_preset(args.preset)
     if args.max_steps is not None:
         preset = preset.with_overrides(episode={"max_steps": args.max_steps})
+    if not getattr(args, "robot_sensing", True):
+        preset = preset.with_overrides(world={"robot_sensing": False})
     spawn = spawn_from_arg(getattr(args, "spawn", "centre"))
     out = []
     for extra in cells:

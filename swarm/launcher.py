@@ -22,6 +22,13 @@ started again with ``--resume`` (maps from its last checkpoint), at most N times
 each restart is logged and listed in ``DIR/restarts.json``.  Without it a crashed robot stays
 lost and the run goes on.
 
+``--faults FILE`` (:mod:`swarm.faultplan`): the radio applies the radio events on their ticks;
+the process events (``kill``, ``pause``, ``restart_after``, ``resume_after``) are applied here
+(:class:`PlanProcesses`) as soon as the sim's progress reports their tick: SIGKILL or SIGSTOP of
+the process group, a restart with the same command (agents and the sim with ``--resume``), SIGCONT.
+A planned exit is neither reported as a crash nor restarted by ``--restart-agents``.  Every event
+as it landed goes into ``DIR/faults_timeline.jsonl`` and ``metrics["faults_timeline"]``.
+
 Ctrl-C or the end: SIGTERM to every process group (each node writes what it has), SIGKILL
 after ``--grace`` seconds, and every exit code into ``DIR/processes.json``.  The outputs are
 those of the embedded run, built from the nodes' files by :func:`swarm.collect.collect_results`
@@ -109,7 +116,7 @@ def distributed_options(**kw) -> argparse.Namespace:
     """The options of :func:`add_distributed_args` with their defaults (for tests, benches)."""
     base = dict(clock="lockstep", deadline=None, hold=None, run_id=None, record=False, grace=5.0, run_timeout=None,
                 startup_timeout=120.0, zenoh_mode=None, connect=None, listen=None, zenoh_config=None, watch=0,
-                progress=False, secure=False, restart_agents=0)
+                progress=False, secure=False, restart_agents=0, mcap=None, mcap_map_every=10)
     unknown = set(kw) - set(base)
     if unknown:
         raise TypeError(f"unknown options {sorted(unknown)}")
@@ -120,7 +127,7 @@ def distributed_options(**kw) -> argparse.Namespace:
 def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: str | None, connect=(), *, mode: str | None = None,
                   radio_hub: str | None = None, clock: str = "lockstep", deadline: float | None = None,
                   startup_timeout: float | None = 120.0, record: bool = False, frame_every: int = 0, watch: int = 0,
-                  supervised: bool = True, python: str | None = None,
+                  supervised: bool = True, python: str | None = None, map_every: int = 0,
                   zenoh_config: str | None = None, secure: bool = False) -> dict[str, list[str]]:
     """The command of every process of a run: ``{"sim": [...], "radio": [...], "agent-0": [...], ...}``.
 
@@ -128,7 +135,9 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: str | None, co
     radio connects to the sim, every agent to both (explicit links, no gossip).  ``connect``:
     more endpoints every process connects to (a router, an outside watcher).  In client mode
     (``hub`` None) every process connects to ``connect`` only.  ``secure``: every node gets
-    ``--secure`` (its credential from ``RUN_DIR/keys``, see :mod:`swarm.acl`).
+    ``--secure`` (its credential from ``RUN_DIR/keys``, see :mod:`swarm.acl`).  ``map_every``
+    > 0 (an MCAP recording): every agent snapshots its maps that often
+    (:func:`swarm.mcap_merge.snapshot_every`).
     """
     py = python or sys.executable
     base = [py, "-m", "swarm.cli"]
@@ -155,7 +164,11 @@ def node_commands(run_dir: Path, run_id: str, n_agents: int, hub: str | None, co
         cmd = base + ["agent", "--id", str(r)] + common + to_hubs + extra
         if record:
             cmd.append("--record")
-        if frame_every and r == watch:
+        if map_every:  # an MCAP recording: every robot's maps (swarm.mcap_merge)
+            from .mcap_merge import snapshot_every
+
+            cmd += ["--snapshot-every", str(snapshot_every(map_every, frame_every, r == watch))]
+        elif frame_every and r == watch:
             cmd += ["--snapshot-every", str(frame_every)]
         cmds[f"agent-{r}"] = cmd
     return cmds
@@ -304,6 +317,27 @@ def _ensure_keys(out: Path, n: int) -> Path:
     return keys
 
 
+def raise_open_files_limit(n_agents: int) -> int:
+    """Raise this process's soft limit on open files toward the hard one (children inherit it);
+    returns the soft limit in force.  The sim holds a zenoh link (a socket, a few descriptors)
+    per agent, and 1024, a common default, is near what 100 agents and the logs need."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on POSIX
+        return -1
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = max(4096, 64 * (n_agents + 2))
+    if hard != resource.RLIM_INFINITY:
+        want = min(want, hard)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
+            soft = want
+        except (ValueError, OSError):
+            pass
+    return int(soft)
+
+
 def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_every: int = 0):
     """Run ``sc`` over processes; returns (grid, metrics, coverage curve, frames) like the
     embedded run (see the module docstring)."""
@@ -317,6 +351,7 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     from .scenario import check_spawn
 
     check_spawn(sc)  # the sim's start positions: impossible ones end here, before any file or process
+    raise_open_files_limit(sc.n_agents)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = sc.n_agents
@@ -351,7 +386,7 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     # clean outputs of an earlier run in the same directory
     for stale in list((out / "nodes").glob("*")) if (out / "nodes").is_dir() else []:
         stale.unlink()
-    for name in ("faults.jsonl", "endpoints.json", "hold.json", "restarts.json"):
+    for name in ("faults.jsonl", "endpoints.json", "hold.json", "restarts.json", "faults_timeline.jsonl"):
         (out / name).unlink(missing_ok=True)
     (out / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2) + "\n")
     keys_dir = _ensure_keys(out, n)
@@ -359,7 +394,10 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     if secure:
         _ensure_credentials(keys_dir, n, mode)
     clock = opt("clock", "lockstep")
+    if sc.faults is not None:
+        sc.faults.check(n, sc.preset.episode.max_steps, "distributed")
     group = ProcessGroup(out)
+    planned = PlanProcesses(group, out, sc.faults)
     t0 = time.monotonic()
     try:
         # the hubs first (the sim and the radio, at once): once they listen, the agents connect
@@ -374,6 +412,7 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
             cmds = node_commands(out, run_id, n, hub, connect, mode=mode, radio_hub=radio_hub, clock=clock,
                                  deadline=deadline, startup_timeout=startup_timeout, record=bool(opt("record")),
                                  frame_every=frame_every, watch=watch, zenoh_config=opt("zenoh_config"),
+                                 map_every=int(opt("mcap_map_every", 10)) if opt("mcap") else 0,
                                  secure=secure)
             for role in ("sim", "radio"):
                 group.start(role, cmds[role])
@@ -413,10 +452,12 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
             write_json(out / "hold.json", {"robot": hold, "command": held, "shell": text,
                                            "resume_command": held + ["--resume"]})  # after a crash of it
             print(f"holding robot {hold}: the world waits for it. Start it with:\n  {text}", flush=True)
-        status = _supervise(group, sc, out, watch_eps, mode, opt, t0)
+        status = _supervise(group, sc, out, watch_eps, mode, opt, t0, planned)
     except BaseException:
+        planned.resume_all()
         group.stop(grace=float(opt("grace", 5.0)))
         raise
+    planned.resume_all()  # a stopped process does not act on SIGTERM
     group.stop(grace=float(opt("grace", 5.0)))
     group.write_index()  # now with every exit code: run_facts reads them back
     if status != "ok":
@@ -426,6 +467,18 @@ def run_distributed(sc: Scenario, out: Path, args: argparse.Namespace, frame_eve
     except CollectError as exc:
         raise DistributedRunError(str(exc)) from None
     result[1]["distributed"].update(run_facts(out))
+    if sc.faults is not None:
+        from .faultplan import write_timeline
+        from .nodes.common import read_json
+
+        radio = read_json(out / "nodes" / "radio.json") or {}
+        timeline = sorted(list(radio.get("plan_applied", [])) + planned.records, key=lambda r: (r["tick"], r["kind"]))
+        result[1]["faults_timeline"] = timeline
+        write_timeline(out / "faults_timeline.jsonl", timeline)
+    if opt("mcap"):
+        from .mcap_merge import write_distributed_mcap
+
+        write_distributed_mcap(out, sc, Path(opt("mcap")), int(opt("mcap_map_every", 10)))
     return result
 
 
@@ -470,11 +523,100 @@ class AgentRestarter:
         return True
 
 
-def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mode, opt, t0: float) -> str:
+class PlanProcesses:
+    """The process events of a fault plan (``plan``: :class:`swarm.faultplan.FaultPlan` or None),
+    applied by the supervisor: :meth:`poll` with the tick the sim reported does what is due.
+
+    ``kill``: SIGKILL of the process group (then, after ``restart_after`` ticks, the same command
+    again, agents and the sim with ``--resume``; the sim's is 0: at once); ``pause``: SIGSTOP,
+    SIGCONT after ``resume_after`` ticks.  ``planned``: the names down by the plan (not crashes);
+    ``records``: what landed, as ``faults_timeline`` records (``kind = "process"``)."""
+
+    def __init__(self, group: ProcessGroup, out: Path, plan) -> None:
+        self.group, self.out = group, Path(out)
+        self.todo: list[tuple[int, int, str, str, Any]] = []  # (tick, order, action, process name, event)
+        for ev in (plan.process_events if plan is not None else ()):
+            if ev.kill is not None:
+                self.todo.append((ev.tick, ev.index, "kill", ev.kill, ev))
+                if ev.restart_after is not None:
+                    self.todo.append((ev.tick + ev.restart_after, ev.index, "restart", ev.kill, ev))
+            else:
+                self.todo.append((ev.tick, ev.index, "pause", ev.pause, ev))
+                if ev.resume_after is not None:
+                    self.todo.append((ev.tick + ev.resume_after, ev.index, "resume", ev.pause, ev))
+        self.todo.sort(key=lambda t: (t[0], t[1], t[2] in ("restart", "resume")))
+        self.planned: set[str] = set()
+        self.paused: set[str] = set()
+        self.records: list[dict] = []
+
+    def poll(self, tick: int) -> list[str]:
+        """Apply every action due at ``tick`` (the sim's progress); returns one line per action."""
+        lines = []
+        while self.todo and self.todo[0][0] <= tick:
+            due, _, action, name, ev = self.todo.pop(0)
+            lines.append(self._do(action, name, ev, due, tick))
+        return lines
+
+    def _do(self, action: str, name: str, ev, due: int, tick: int) -> str:
+        proc = self.group.procs.get(name)
+        record: dict[str, Any] = {"tick": int(due), "kind": "process", "events": [ev.index], "applied": [ev.to_json()],
+                                  "action": action, "process": name, "at_tick": int(tick), "wall": time.time()}
+        if proc is None:
+            record["error"] = f"no process {name} in this run"
+        elif action in ("kill", "pause"):
+            if proc.poll() is not None:
+                record["error"] = f"{name} had exited already (code {proc.returncode})"
+            else:
+                record["pid"] = proc.pid
+                _signal_group(proc, signal.SIGKILL if action == "kill" else signal.SIGSTOP)
+                if action == "kill":
+                    self.planned.add(name)
+                    try:
+                        proc.wait(timeout=10.0)
+                    except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL is not ignored
+                        record["error"] = f"{name} did not exit after SIGKILL"
+                else:
+                    self.paused.add(name)
+        elif action == "resume":
+            _signal_group(proc, signal.SIGCONT)
+            self.paused.discard(name)
+            record["pid"] = proc.pid
+        else:  # restart
+            cmd = list(self.group.cmds[name])
+            if name != "radio" and "--resume" not in cmd:  # a radio finds its saved state by itself
+                cmd.append("--resume")
+            new = self.group.start(name, cmd, append_log=True)
+            self.planned.discard(name)
+            self.group.reported.discard(name)
+            record.update(old_pid=proc.pid, pid=new.pid)
+        self.records.append(record)
+        with open(self.out / "faults_timeline.jsonl", "a") as fh:  # live; rewritten sorted at the end
+            fh.write(json.dumps(record) + "\n")
+        what = f"fault plan: {action} {name} (event {ev.index}, tick {due}) at tick {tick}"
+        if "error" in record:
+            what += f": {record['error']}"
+            log.warning("%s", what)
+        else:
+            log.info("%s", what)
+        return what
+
+    def sim_gone_for_good(self) -> bool:
+        """The plan killed the sim and will not start it again."""
+        return "sim" in self.planned and not any(a == "restart" and n == "sim" for _, _, a, n, _ in self.todo)
+
+    def resume_all(self) -> None:
+        for name in sorted(self.paused):
+            _signal_group(self.group.procs[name], signal.SIGCONT)
+        self.paused.clear()
+
+
+def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mode, opt, t0: float,
+               planned: PlanProcesses | None = None) -> str:
     """Wait for the sim to finish; progress bar; report processes that die.  Returns "ok" or why not."""
     timeout = opt("run_timeout")
     show = bool(opt("progress", True))
     restarter = AgentRestarter(group, out, int(opt("restart_agents", 0) or 0))
+    plan = planned if planned is not None else PlanProcesses(group, out, None)
 
     async def main() -> str:
         from tqdm import tqdm
@@ -512,6 +654,10 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                             if p.tick % 25 == 0 or p.done:
                                 lost = f", lost {list(p.lost)}" if p.lost else ""
                                 bar.set_postfix_str(f"explored {p.coverage:.1%}{lost}")
+                    if done_ticks > 0:  # the run has started: what the plan says is due
+                        for line in plan.poll(done_ticks):
+                            if show:
+                                bar.write(line)
                     rc = group.returncodes()
                     if done_ticks == 0 and rc["sim"] is None:
                         early = [nm for nm, code in rc.items() if code not in (None, 0) and nm != "sim"]
@@ -521,7 +667,7 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                                     f"(logs in {group.logs})")
                     for name, code in rc.items():
                         if (code is not None and name != "sim" and name not in group.reported and rc["sim"] is None
-                                and not (finished and code == 0)):
+                                and not (finished and code == 0) and name not in plan.planned):
                             if restarter.maybe_restart(name, code, done_ticks):
                                 if show:
                                     bar.write(f"{name} exited with code {code}: restarted with --resume")
@@ -531,6 +677,9 @@ def _supervise(group: ProcessGroup, sc: Scenario, out: Path, eps: list[str], mod
                                         group.logs / f"{name}.log")
                             if show:
                                 bar.write(f"{name} exited with code {code}; the run goes on")
+                    if rc["sim"] is not None and plan.sim_gone_for_good():
+                        return (f"the fault plan killed the sim at tick {done_ticks} and does not restart it "
+                                f"(restart_after = 0 would): the run ends without results (logs in {group.logs})")
                     if rc["sim"] is not None:
                         return "ok" if rc["sim"] == 0 else (
                             f"the sim exited with code {rc['sim']}: {group.tail('sim')} (logs in {group.logs})")

@@ -13,9 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from sim.config import Preset, get_preset
+from sim.sensing import check_rate
 from sim.spawn import SpawnConfig, SpawnError
 
 from .errors import UsageError
+from .faultplan import FaultPlan, load_fault_plan
 
 __all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS",
            "planner_list", "small_scenario", "check_spawn", "spawn_from_arg", "spawn_usage_error"]
@@ -43,7 +45,8 @@ class Scenario:
 
     ``spawn``: where the robots start (:class:`sim.spawn.SpawnConfig`); given positions are
     stored in the scenario itself, so every process and container of a run reads the same ones
-    from ``scenario.json`` without the file they came from.
+    from ``scenario.json`` without the file they came from.  ``faults``: the fault timeline
+    (:mod:`swarm.faultplan`), stored in the scenario too, so the radio node reads the same one.
     """
 
     preset: Preset
@@ -55,6 +58,7 @@ class Scenario:
     map_path: str | None = None
     unfamiliar: str | None = None
     spawn: SpawnConfig = SpawnConfig()
+    faults: FaultPlan | None = None
 
     def to_dict(self) -> dict:
         p = self.preset
@@ -62,8 +66,11 @@ class Scenario:
             "preset": p.name, "difficulty": self.difficulty, "seed": self.seed, "n_agents": self.n_agents,
             "planner": self.planner, "codec": self.codec, "map_path": self.map_path, "unfamiliar": self.unfamiliar,
             "spawn": self.spawn.to_json(),
-            "radio": {"loss": p.radio.loss, "latency_ticks": p.radio.latency_ticks, "noise_sigma": p.radio.noise_sigma},
+            "radio": {"loss": p.radio.loss, "latency_ticks": p.radio.latency_ticks, "noise_sigma": p.radio.noise_sigma,
+                      "bandwidth": p.radio.bandwidth, "channel": p.radio.channel},
+            "faults": None if self.faults is None else self.faults.to_json(),
             "trust": p.mind.trust, "soft_fusion": p.mind.soft_fusion, "line_of_sight": p.world.line_of_sight,
+            "robot_sensing": p.world.robot_sensing, "sensor_fp": p.world.sensor_fp, "sensor_fn": p.world.sensor_fn,
                 "max_steps": p.episode.max_steps,
         }
 
@@ -80,6 +87,16 @@ class Scenario:
             raise ValueError(f"unknown codec {self.codec!r} (known: {', '.join(CODECS)})")
         if not isinstance(self.spawn, SpawnConfig):
             raise ValueError(f"spawn must be a SpawnConfig, got {type(self.spawn).__name__}")
+        for name in ("bandwidth", "channel"):
+            v = getattr(self.preset.radio, name)
+            if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"radio {name} must be a finite number of bytes/s > 0 (or None: unlimited), got {v!r}")
+        if self.faults is not None:
+            if not isinstance(self.faults, FaultPlan):
+                raise ValueError(f"faults must be a FaultPlan, got {type(self.faults).__name__}")
+            self.faults.check(self.n_agents, self.preset.episode.max_steps)
+        check_rate("sensor_fp", self.preset.world.sensor_fp)
+        check_rate("sensor_fn", self.preset.world.sensor_fn)
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
@@ -106,13 +123,17 @@ class Scenario:
         """The inverse of :meth:`to_dict`; files written before robots could start elsewhere
         have no ``spawn`` and start in the centre clearing."""
         preset = get_preset(d["preset"]).with_overrides(
-            radio={"loss": d["radio"]["loss"], "latency_ticks": d["radio"]["latency_ticks"], "noise_sigma": d["radio"]["noise_sigma"]},
+            radio={"loss": d["radio"]["loss"], "latency_ticks": d["radio"]["latency_ticks"], "noise_sigma": d["radio"]["noise_sigma"],
+                   "bandwidth": d["radio"].get("bandwidth"), "channel": d["radio"].get("channel")},
             mind={"trust": d["trust"], "soft_fusion": bool(d.get("soft_fusion", True))},
-            world={"line_of_sight": d["line_of_sight"]},
+            # Files written before robots sensed each other ran the paper's radio-only model.
+            world={"line_of_sight": d["line_of_sight"], "robot_sensing": bool(d.get("robot_sensing", False)),
+                   "sensor_fp": float(d.get("sensor_fp", 0.0)), "sensor_fn": float(d.get("sensor_fn", 0.0))},
             episode={"max_steps": d["max_steps"]},
         )
+        faults = None if d.get("faults") is None else FaultPlan.from_json(d["faults"])
         return cls(preset, d["difficulty"], d["seed"], d["n_agents"], d["planner"], d["codec"], d["map_path"], d["unfamiliar"],
-                   SpawnConfig.from_json(d.get("spawn", "centre")))
+                   SpawnConfig.from_json(d.get("spawn", "centre")), faults)
 
 
 def small_scenario(n: int = 3, steps: int = 300, planner: str = "utility", seed: int = 1, difficulty: float = 0.3,
@@ -130,9 +151,17 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """Build a scenario from the options of :func:`swarm.args.add_scenario_args` and run flags."""
     preset = get_preset(args.preset)
     overrides: dict[str, dict] = {
-        "radio": {"loss": args.loss, "latency_ticks": args.latency, "noise_sigma": float(args.noise)},
-        "world": {"line_of_sight": bool(args.line_of_sight)},
+        "radio": {"loss": args.loss, "latency_ticks": args.latency, "noise_sigma": float(args.noise),
+                  "bandwidth": getattr(args, "bandwidth", None), "channel": getattr(args, "channel", None)},
+        "world": {"line_of_sight": bool(args.line_of_sight), "robot_sensing": bool(getattr(args, "robot_sensing", True))},
     }
+    for flag, name in (("--sensor-fp", "sensor_fp"), ("--sensor-fn", "sensor_fn")):
+        rate = getattr(args, name, None)
+        if rate is not None:
+            try:
+                overrides["world"][name] = check_rate(flag, rate)
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
     if not np.isfinite(args.noise) or args.noise < 0:
         raise UsageError(f"--noise must be a finite sigma >= 0, got {args.noise}")
     if args.trust is not None:
@@ -142,10 +171,16 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     if args.map and args.unfamiliar:
         raise UsageError("--map and --unfamiliar are exclusive: choose one map source")
     spawn = spawn_from_arg(getattr(args, "spawn", "centre"))
+    preset = preset.with_overrides(**overrides)
+    n = getattr(args, "agents", 1)
+    faults = None
+    if getattr(args, "faults", None):
+        faults = load_fault_plan(args.faults, n, preset.episode.max_steps, getattr(args, "runtime", None))
     return Scenario(
-        preset=preset.with_overrides(**overrides), difficulty=args.difficulty, seed=args.seed,
-        n_agents=getattr(args, "agents", 1), planner=getattr(args, "planner", "utility"),
+        preset=preset, difficulty=args.difficulty, seed=args.seed,
+        n_agents=n, planner=getattr(args, "planner", "utility"),
         codec=getattr(args, "codec", "lossless"), map_path=args.map, unfamiliar=args.unfamiliar, spawn=spawn,
+        faults=faults,
     )
 
 

@@ -9,7 +9,8 @@ if needed alternatives around it, against:
   ``paper_rule``, so do those positions extrapolated one more tick at their velocity).  The robot
   senses 30 px around it and brakes within 10 px, so once a command was admissible one
   stays admissible (braking);
-- **robots (soft + hard)**: a command that, held for ``horizon`` ticks against the others
+- **robots (soft + hard)**: the others a robot knows of (:func:`known_others`: sensed now by
+  its range sensor, else heard on the radio and extrapolated); a command that, held for ``horizon`` ticks against the others
   going on at constant velocity, brings the robot closer than ``comfort`` px to one of them
   is penalised (more for the robot that gives way: the higher id); one whose tick + brake
   comes within ``2 * collision_radius + robot_margin`` of another robot's brake trajectory
@@ -83,7 +84,33 @@ class Others:
 def known_others(view: MindView, peer_window: int, dt: float) -> Others:
     """Other robots each row knows of: radio memory heard within ``peer_window`` ticks
     (column r = robot r) then this tick's real neighbours not in that memory,
-    extrapolated to now at their reported velocity (``dt`` s per tick)."""
+    extrapolated to now at their reported velocity (``dt`` s per tick), then the robots
+    the range sensor sees now (``view.sensed``), whose true current state replaces any
+    radio report of the same robot."""
+    others = _radio_others(view, peer_window, dt)
+    sensed = view.sensed
+    if sensed is None:
+        return others
+    n, team = view.n, view.peers.last_tick.shape[1]
+    s_ids = sensed.ids
+    s_valid = (s_ids >= 0) & (s_ids != view.ids[:, None])
+    rows, cols = np.nonzero(s_valid & (s_ids < team))
+    seen = np.zeros((n, team), dtype=bool)
+    seen[rows, s_ids[rows, cols]] = True
+    nb_ids = view.neighbours.ids
+    nb_seen = np.zeros(nb_ids.shape, dtype=bool)
+    r2, c2 = np.nonzero((nb_ids >= 0) & (nb_ids < team))
+    nb_seen[r2, c2] = seen[r2, nb_ids[r2, c2]]
+    drop = np.concatenate([seen, nb_seen], axis=1)
+    valid = np.concatenate([others.valid & ~drop, s_valid], axis=1)
+    pos = np.concatenate([np.where(drop[..., None], _FAR, others.pos), np.where(s_valid[..., None], sensed.position, _FAR)], axis=1)
+    vel = np.concatenate([np.where(drop[..., None], 0.0, others.vel), np.where(s_valid[..., None], sensed.velocity, 0.0)], axis=1)
+    gives_way = np.concatenate([others.gives_way & ~drop, (s_ids < view.ids[:, None]) & s_valid], axis=1)
+    return Others(pos, vel, valid, gives_way)
+
+
+def _radio_others(view: MindView, peer_window: int, dt: float) -> Others:
+    """The radio's part of :func:`known_others`: memory, then this tick's neighbours."""
     n = view.n
     peers, nb = view.peers, view.neighbours
     age = view.tick - peers.last_tick  # (n, R)

@@ -11,8 +11,9 @@ so a robot run alone and the same robot in a batch behave identically):
 2. **tracking**: desired velocity toward a lookahead point on the path, at a speed that lets
    the robot slow down (at ``brake_share * amax``) for the corners ahead and stop at the end;
 3. **safety and robots** (:mod:`agents.planning.avoidance`): the command must keep one tick
-   plus a full brake out of forbidden cells (the world's own rule); other robots (this
-   tick's neighbours and recent radio memory, extrapolated to now) are steered around, the
+   plus a full brake out of forbidden cells (the world's own rule); other robots (those the
+   range sensor sees now, this tick's neighbours and recent radio memory, extrapolated to
+   now: :func:`agents.planning.avoidance.known_others`) are steered around, the
    higher id giving way, so two robots in a corridor do not push against each other forever;
 4. ``accel = (v_des - v) / dt`` (the world clips it to ``amax``, keeping its direction).
 

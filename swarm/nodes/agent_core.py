@@ -50,6 +50,8 @@ class AgentCore:
         self.minds = Minds(ids, sc.n_agents, self.shape, sc.preset.mind, self.codec, comm_range=None)
         self.controller.reset(ids, int(sc.seed))
         self.window = 2 * int(np.ceil(sc.preset.world.sensing_radius)) + 1
+        self.robot_sensing = bool(sc.preset.world.robot_sensing)
+        """Whether this run's sensor frames carry the sensed robots (a frame that disagrees is rejected)."""
         self.nonfinite = 0
 
     def step(self, frame: SensorFrame, deliveries: list[ShareMessage]) -> StepOutput:
@@ -81,7 +83,7 @@ class AgentCore:
 
     def decode_inputs(self, sensor: bytes, bundles: list[bytes], rejects: RejectCounter | None = None):
         """Decode one tick's raw inputs as the node does (WireError on a bad one)."""
-        frame = decode_sensor(sensor, expect_id=self.robot, window=self.window)
+        frame = decode_sensor(sensor, expect_id=self.robot, window=self.window, expect_robots=self.robot_sensing)
         msgs: list[ShareMessage] = []
         for raw in bundles:
             msgs.extend(decode_bundle(raw, expect_id=self.robot).messages)

@@ -171,7 +171,8 @@ class _Agent:
         key = item.key
         if key == self.sensor_key:
             try:
-                frame = decode_sensor(item.payload, expect_id=self.robot, window=self.core.window)
+                frame = decode_sensor(item.payload, expect_id=self.robot, window=self.core.window,
+                                      expect_robots=self.core.robot_sensing)
             except WireError as exc:
                 self.rejects.reject(exc)
                 return

@@ -6,6 +6,7 @@ positions).  No I/O but reading the saved fault state."""
 from __future__ import annotations
 
 import json
+import math
 import struct
 from dataclasses import replace
 from pathlib import Path
@@ -36,7 +37,8 @@ def faults_after(current: LinkFaults, cmd: FaultCommand, n: int) -> LinkFaults:
 
     ``set`` without a link changes the team-wide values (``down`` without a link: every link);
     with ``link=(a, b)`` it changes the directed link a -> b only; ``partition`` replaces the
-    partition (``[]`` removes it).  ``clear`` without a link restores the configured radio;
+    partition (``[]`` removes it).  ``bandwidth``/``channel`` (bytes/s, ``inf``: unlimited) are
+    per robot, never per link.  ``clear`` without a link restores the configured radio;
     with a link it drops that link's overrides and its ``down`` flag.
     """
     if cmd.op == "clear":
@@ -49,6 +51,11 @@ def faults_after(current: LinkFaults, cmd: FaultCommand, n: int) -> LinkFaults:
     if cmd.op != "set":
         raise ValueError(f"unknown faults op {cmd.op!r}")
     f = current
+    if cmd.bandwidth is not None or cmd.channel is not None:
+        if cmd.link is not None:
+            raise ValueError("bandwidth and channel are limits per robot, not per link")
+        f = replace(f, bandwidth=f.bandwidth if cmd.bandwidth is None else cmd.bandwidth,
+                    channel=f.channel if cmd.channel is None else cmd.channel)
     if cmd.link is None:
         f = replace(f, loss=f.loss if cmd.loss is None else cmd.loss,
                     noise_sigma=f.noise_sigma if cmd.noise is None else cmd.noise,
@@ -76,11 +83,21 @@ def faults_state(f: LinkFaults) -> dict:
     """JSON-able view of the active faults (what ``swarm faults show`` prints)."""
     return {
         "loss": f.loss, "noise": f.noise_sigma, "latency": f.latency_ticks,
+        "bandwidth": _rate_state(f.bandwidth), "channel": _rate_state(f.channel),
         "down": sorted([a, b] for a, b in f.down),
         "partition": [sorted(g) for g in f.partition],
         "per_link": {f"{a}:{b}": {"loss": p.loss, "noise": p.noise_sigma, "latency": p.latency_ticks}
                      for (a, b), p in sorted(f.per_link.items())},
     }
+
+
+def _rate_state(v: float | None) -> float | str | None:
+    """An airtime limit as JSON: None (the configured one), ``"off"`` (unlimited) or bytes/s."""
+    return "off" if v is not None and math.isinf(v) else v
+
+
+def _rate_from_state(v) -> float | None:
+    return math.inf if v == "off" else (None if v is None else float(v))
 
 
 def faults_from_state(d: dict) -> LinkFaults:
@@ -91,6 +108,7 @@ def faults_from_state(d: dict) -> LinkFaults:
             a, b = (int(v) for v in str(key).split(":"))
             per[(a, b)] = LinkParams(loss=p.get("loss"), latency_ticks=p.get("latency"), noise_sigma=p.get("noise"))
         return LinkFaults(loss=d.get("loss"), latency_ticks=d.get("latency"), noise_sigma=d.get("noise"),
+                          bandwidth=_rate_from_state(d.get("bandwidth")), channel=_rate_from_state(d.get("channel")),
                           down=frozenset((int(a), int(b)) for a, b in d.get("down", [])),
                           partition=tuple(frozenset(int(r) for r in g) for g in d.get("partition", [])),
                           per_link=per)
@@ -136,14 +154,37 @@ def load_radio_state(run_dir: Path, run_id: str) -> dict | None:
 
 
 class RadioCore:
-    """The medium of one run: pure (no I/O), deterministic given the order of calls."""
+    """The medium of one run: pure (no I/O), deterministic given the order of calls.
+
+    ``plan``: the scenario's fault timeline; :meth:`apply_plan` sets its radio events of a tick
+    just before that tick's messages are scheduled, as :class:`agents.team.EmbeddedTeam` does;
+    ``plan_tick``: the last tick whose events were applied (-1: none yet)."""
 
     def __init__(self, sc: Scenario) -> None:
         cfg = sc.preset
         self.n = int(sc.n_agents)
-        self.model = RadioModel(self.n, cfg.radio, cfg.radio_range, run_seeds(sc.seed)["radio"])
+        self.model = RadioModel(self.n, cfg.radio, cfg.radio_range, run_seeds(sc.seed)["radio"], dt=cfg.world.dt)
         self.faults = LinkFaults()
+        self.plan = sc.faults
+        self.plan_tick = -1
         self._encoded: dict[int, bytes] = {}
+
+    def apply_plan(self, tick: int) -> list[dict]:
+        """Set the plan's radio events with ``plan_tick < tick' <= tick`` (in order, the radio set
+        once); returns their :func:`swarm.faultplan.timeline_record` s (one per event tick)."""
+        if self.plan is None or tick <= self.plan_tick:
+            return []
+        from ..faultplan import apply_events, timeline_record
+
+        records = []
+        for t, events in self.plan.radio_between(self.plan_tick, tick):
+            counts = self.model.totals()
+            new = apply_events(self.faults, events)
+            self.model.set_faults(new)
+            self.faults = new
+            records.append(timeline_record(t, events, new, counts))
+        self.plan_tick = int(tick)
+        return records
 
     def apply(self, cmd: FaultCommand) -> LinkFaults:
         """Apply a fault command (ValueError when it names robots outside the team)."""
@@ -161,7 +202,8 @@ class RadioCore:
             return 0
         msgs = [shares[s][1] for s in senders]
         out = self.model.schedule(tick, senders, positions, [[m.obstacles, m.explored, m] for m in msgs],
-                                  receivers=None if receivers is None else np.flatnonzero(receivers))
+                                  receivers=None if receivers is None else np.flatnonzero(receivers),
+                                  sizes=[m.payload_bytes() for m in msgs])
         for d in out:
             raw, msg = shares[d.sender]
             self._encoded[id(d)] = raw if self._untouched(d, msg) else encode_share(

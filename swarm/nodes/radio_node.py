@@ -17,8 +17,13 @@ it schedules what has arrived and publishes the bundles of k.
 Faults (``ctl/faults``, :class:`swarm.wire.control.FaultCommand`) received while the world is at tick j
 apply from the messages sent at tick j + 1 (before tick 0: from tick 0).  Each application is
 appended to ``RUN_DIR/faults.jsonl`` (tick, command, resulting faults, counters before); the
-current faults are served on the queryable ``ctl/faults/state`` (JSON).
-Results: ``nodes/radio.json`` and ``nodes/radio.npz`` (bytes per tick, per-link counters).
+current faults are served on the queryable ``ctl/faults/state`` (JSON).  The scenario's fault
+timeline (``swarm run --faults FILE``, :mod:`swarm.faultplan`) lands exactly on its ticks: the
+radio events of tick k are set just before the messages sent at tick k are scheduled (after the
+commands above), as in the embedded runtime; each landing is in ``nodes/radio.json``
+(``plan_applied``) and in the persisted state, so a restarted radio neither repeats nor skips one.
+Results: ``nodes/radio.json`` and ``nodes/radio.npz`` (bytes per tick, per-link counters, the
+counter totals after each tick: :func:`swarm.mcap_merge.radio_tick_arrays`).
 
 Restarts (``docs/distributed.md`` "Radio and sim restarts"): the faults in force and the
 pending commands are persisted in ``RUN_DIR/nodes/radio-faults.json`` (atomically, whenever they
@@ -44,6 +49,7 @@ import numpy as np
 from agents.types import ShareMessage
 
 from ..keys import CTL_FAULTS, CTL_FAULTS_STATE, CTL_READY, CTL_RUN, CTL_WORLD
+from ..mcap_merge import radio_tick_arrays
 from ..transport import AliveEvent, Received
 from ..wire.control import FaultCommand, RunCommand, decode_control
 from ..wire.rejects import RejectCounter, WireError
@@ -100,7 +106,9 @@ class _Radio:
         self.pos_hist: dict[int, np.ndarray] = {}
         self.pending: list[tuple[int, FaultCommand, float]] = []
         self.applied: list[dict] = []
+        self.plan_applied: list[dict] = []
         self.bytes_per_tick: dict[int, int] = {}
+        self.totals_per_tick: dict[int, dict[str, int]] = {}  # after scheduling each tick (MCAP recordings)
         self.missing = np.zeros(n, dtype=np.int64)
         self.stale = np.zeros(n, dtype=np.int64)
         self.duplicate = np.zeros(n, dtype=np.int64)
@@ -131,6 +139,8 @@ class _Radio:
         if previous:
             self.core.faults = faults_from_state(previous.get("faults", {}))
             self.core.model.set_faults(self.core.faults)
+            self.core.plan_tick = int(previous.get("plan_tick", -1))
+            self.plan_applied = list(previous.get("plan_applied", []))
             self.pending = [(int(p["received_at_tick"]), command_from_dict(p["command"]), float(p.get("wall", 0.0)))
                             for p in previous.get("pending", [])]
             self.applied_before = int(previous.get("applied", 0))
@@ -153,6 +163,7 @@ class _Radio:
             "faults": faults_state(self.core.faults), "applied": self.applied_before + len(self.applied),
             "last_seq": self.applied[-1]["seq"] if self.applied else (self.previous or {}).get("last_seq"),
             "pending": [{"received_at_tick": t, "command": command_dict(c), "wall": w} for t, c, w in self.pending],
+            "plan_tick": self.core.plan_tick, "plan_applied": self.plan_applied,
             "tick": self.latest_world, "wall": time.time()})
 
     def mark_progress(self, tick: int) -> None:
@@ -379,8 +390,16 @@ class _Radio:
 
     def schedule(self, tick: int, pos: np.ndarray, live: np.ndarray) -> None:
         self.apply_pending(tick)
+        landed = self.core.apply_plan(tick)
+        if landed:
+            for record in landed:
+                self.log.info("fault plan at tick %d: %s", record["tick"], record["applied"])
+            self.plan_applied.extend(landed)
+            self.persist()
+            self._refresh_state()
         got = self.shares.pop(tick, {})
         self.bytes_per_tick[tick] = self.core.schedule(tick, pos, got, receivers=live)
+        self.totals_per_tick[tick] = self.core.model.totals()
         if self.first_tick is None:
             self.first_tick = tick
         self.mark_progress(tick)
@@ -495,7 +514,7 @@ class _Radio:
             "totals": self.core.model.totals(), "bytes_sent": int(sum(self.bytes_per_tick.values())),
             "missing_shares_per_robot": self.missing.tolist(), "stale_shares_per_robot": self.stale.tolist(),
             "duplicate_shares_per_robot": self.duplicate.tolist(), "rejects": self.rejects.snapshot(),
-            "faults": faults_state(self.core.faults), "faults_applied": self.applied,
+            "faults": faults_state(self.core.faults), "faults_applied": self.applied, "plan_applied": self.plan_applied,
             "faults_pending": [command_dict(c) for _, c, _ in self.pending],
             "bytes_out": self.shell.bytes_out, "msgs_out": self.shell.msgs_out,
             "cpu_s": round(sum(os.times()[:2]), 3), "cpu_startup_s": self.cpu0, "thread_cpu_s": thread_cpu(),
@@ -511,6 +530,7 @@ def write_results(run_dir: Path, radio: _Radio, summary: dict) -> None:
     arrays = {"tick": np.asarray(ticks, np.int64),
               "bytes": np.asarray([radio.bytes_per_tick[t] for t in ticks], np.int64)}
     arrays.update({f"count_{k}": v for k, v in radio.core.model.counts.items()})
+    arrays.update(radio_tick_arrays(radio.totals_per_tick))
     tmp = out / "radio.tmp.npz"
     np.savez(tmp, **arrays)  # type: ignore[arg-type]  # numpy's stubs type **kwds against its keyword-only parameters
     tmp.replace(out / "radio.npz")

@@ -8,7 +8,8 @@ of what every robot sensed, kept per robot as packed self exploration maps exact
 The node (:func:`run_sim`), per tick k (``docs/distributed.md``):
 
 1. senses for every robot, publishes ``ctl/world`` (true positions of k, live robots), then per
-   live robot its ``robot/<id>/sensor`` frame (exact float64 state) and ``mavlink/down``
+   live robot its ``robot/<id>/sensor`` frame (exact float64 state, its window, and the robots
+   its range sensor sees unless robot sensing is off) and ``mavlink/down``
    (LOCAL_POSITION_NED every tick, HEARTBEAT every 10 ticks, signed with the robot's key);
 2. lockstep: waits for every live robot's signed setpoint of tick k until the deadline; a
    missing one is a failsafe (zero acceleration), counted per robot.  Real time: waits until
@@ -27,8 +28,9 @@ ticks (default 10, 0: never) the sim writes ``nodes/sim.ckpt`` atomically (tick,
 counters, self exploration maps, coverage, its own counters and events, a fingerprint of the
 run) after appending the per-tick record since the previous checkpoint to ``nodes/sim.journal``
 (so a checkpoint costs what the state costs, not what the history costs).  The world draws no
-random numbers after the spawn (kinematics and sensing are deterministic), so no generator state
-is needed: a world restored from a checkpoint and given the same setpoints continues bit for bit
+random numbers after the spawn but the imperfect sensors' misreads, which are keyed by robot and
+tick rather than drawn from a running generator (:func:`sim.sensing.cell_uniforms`), so no
+generator state is needed: a world restored from a checkpoint and given the same setpoints continues bit for bit
 (``tests/swarm/faults/test_restart_services.py``).  ``swarm sim ... --resume`` restores it and goes
 on from its tick (a clear one-line error, exit code 2, for a missing, damaged or foreign file).
 While the radio is gone the sim goes on (it never waits for the radio), counting
@@ -262,8 +264,10 @@ class _Sim:
         pos, vel = w.state.pos, w.state.vel
         live = np.flatnonzero(self.live)
         # what the agents wait for first (their frames), then the radio's world, then MAVLink
+        robots = w.robots
         for r in live:
-            put(self.sensor_key[r], encode_sensor(k, int(r), pos[r], vel[r], origin[r], sensed[r], obstacles[r]))
+            seen = None if robots is None else (robots[0][r], robots[1][r], robots[2][r])
+            put(self.sensor_key[r], encode_sensor(k, int(r), pos[r], vel[r], origin[r], sensed[r], obstacles[r], seen))
         self.world_msg = encode_world(k, pos, self.live)
         put(self.k.ctl(CTL_WORLD), self.world_msg)
         beat = k % HEARTBEAT_EVERY == 0

@@ -56,6 +56,11 @@ class SimWorld:
         self.grid = np.asarray(build_grid(sc) if grid is None else grid, dtype=bool)
         self.forbidden = kinematics.forbidden_grid(self.grid, cfg.world.collision_radius)
         streams = run_seeds(sc.seed)
+        self._sensor_seed = streams["sensor"]
+        self.robots: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        """Per robot, the others its sensor saw at the last :meth:`sense`:
+        :func:`sim.sensing.sense_robots`'s ``(ids, position, velocity)``; None when robot
+        sensing is off."""
         pos = start_positions(sc.spawn, self.n, self.grid, cfg.world, np.random.default_rng(streams["spawn"]),
                               forbidden=self.forbidden)
         self.state = kinematics.RobotState.at_rest(pos)
@@ -77,10 +82,14 @@ class SimWorld:
         ``rec_from``), so a long run's memory stays flat."""
 
     def sense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Sensor windows of every robot at the current tick; updates the self exploration
-        maps and the coverage (what ``Minds.sense`` + ``EmbeddedTeam`` compute)."""
-        cfg = self.sc.preset.world
-        origin, sensed, obstacles = sensing.sense(self.grid, self.state.pos, cfg.sensing_radius, cfg.line_of_sight)
+        """Sensor windows of every robot at the current tick (obstacles as reported: misread
+        when the sensor is imperfect, from the run's ``sensor`` stream as the embedded team
+        draws them); updates the self exploration maps and the coverage (what ``Minds.sense``
+        + ``EmbeddedTeam`` compute).  The other robots each one senses are in :attr:`robots`."""
+        seen = sensing.observe(self.grid, self.state.pos, self.state.vel, self.sc.preset.world, self.tick,
+                               self._sensor_seed)
+        origin, sensed, obstacles = seen.origin, seen.sensed, seen.obstacles
+        self.robots = seen.robots
         h, w = self.grid.shape
         p = sensed.shape[-1]
         for i in range(self.n):

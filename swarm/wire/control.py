@@ -9,6 +9,7 @@ every field on arrival.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +33,8 @@ from .rejects import WireError
 __all__ = ["FaultCommand", "RunCommand", "encode_control", "decode_control"]
 
 _MAX_SEQ = 2**63 - 1
+_MAX_RATE = 1e12
+"""Largest airtime limit (bytes/s) a command may carry; ``"off"`` (unlimited) on the wire is inf here."""
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,9 @@ class FaultCommand:
     (sigma >= 0), ``latency`` (ticks >= 0), ``down`` (link down / up), scoped to ``link``
     ``(a, b)`` when given (else every link); ``partition``: groups of robot ids that can only
     talk within their group.  ``op="clear"``: back to the configured radio (only ``link``'s
-    overrides when given).  ``seq``: issuer's sequence number (dedup / ordering).
+    overrides when given).  ``bandwidth``/``channel``: airtime limits in bytes/s per robot
+    (``inf``: unlimited; ``"off"`` on the wire), never scoped to a link.
+    ``seq``: issuer's sequence number (dedup / ordering).
     """
 
     op: str
@@ -53,6 +58,8 @@ class FaultCommand:
     link: tuple[int, int] | None = None
     partition: tuple[tuple[int, ...], ...] | None = None
     seq: int = 0
+    bandwidth: float | None = None
+    channel: float | None = None
 
 
 @dataclass(frozen=True)
@@ -81,6 +88,10 @@ def encode_control(cmd: FaultCommand | RunCommand) -> bytes:
                 obj[name] = float(value)
         if cmd.latency is not None:
             obj["latency"] = int(cmd.latency)
+        for name in ("bandwidth", "channel"):
+            rate = getattr(cmd, name)
+            if rate is not None:
+                obj[name] = "off" if math.isinf(rate) else float(rate)
         if cmd.down is not None:
             obj["down"] = bool(cmd.down)
         if cmd.link is not None:
@@ -112,7 +123,7 @@ def decode_control(data: Any, limits: Limits = DEFAULT_LIMITS) -> FaultCommand |
             tick=tick_field(obj) if "tick" in obj else None,
             seq=int_field(obj, "seq", 0, _MAX_SEQ) if seq_present else 0,
         )
-    check_fields(obj, ("op",), ("loss", "noise", "latency", "down", "link", "partition", "seq"))
+    check_fields(obj, ("op",), ("loss", "noise", "latency", "down", "link", "partition", "seq", "bandwidth", "channel"))
     op = obj["op"]
     seq = int_field(obj, "seq", 0, _MAX_SEQ) if seq_present else 0
     link = None
@@ -131,6 +142,18 @@ def decode_control(data: Any, limits: Limits = DEFAULT_LIMITS) -> FaultCommand |
     loss = float_field(obj, "loss", 0.0, 1.0) if "loss" in obj else None
     noise = float_field(obj, "noise", 0.0, limits.max_noise) if "noise" in obj else None
     latency = int_field(obj, "latency", 0, limits.max_latency) if "latency" in obj else None
+    rates: dict[str, float | None] = {"bandwidth": None, "channel": None}
+    for name in rates:
+        if name not in obj:
+            continue
+        if obj[name] == "off":
+            rates[name] = math.inf
+            continue
+        rates[name] = float_field(obj, name, 0.0, _MAX_RATE)
+        if rates[name] == 0.0:
+            raise WireError("bad_value", f"{name}=0: a limit is > 0 bytes/s, or \"off\"")
+        if link is not None:
+            raise WireError("bad_value", f"{name} is a limit per robot, not per link")
     down = None
     if "down" in obj:
         if type(obj["down"]) is not bool:
@@ -154,7 +177,8 @@ def decode_control(data: Any, limits: Limits = DEFAULT_LIMITS) -> FaultCommand |
         if link is not None:
             raise WireError("bad_value", "a partition cannot be scoped to one link")
         partition = parsed
-    if loss is None and noise is None and latency is None and down is None and partition is None:
+    if (loss is None and noise is None and latency is None and down is None and partition is None
+            and rates["bandwidth"] is None and rates["channel"] is None):
         raise WireError("missing_field", "faults set changes nothing")
     return FaultCommand(op="set", loss=loss, noise=noise, latency=latency, down=down, link=link,
-                        partition=partition, seq=seq)
+                        partition=partition, seq=seq, bandwidth=rates["bandwidth"], channel=rates["channel"])

@@ -7,6 +7,16 @@
 
 ``sensed``/``obst`` are the (P, P) windows flattened row-major and bit-packed with
 ``np.packbits(..., bitorder="little")``; padding bits are zero; ``obst`` is a subset of ``sensed``.
+
+With robot sensing on (the default; absent with ``--no-robot-sensing``, the paper's model),
+the other robots the range sensor sees, k of them (0 <= k <= 255)::
+
+    rid: bin(k) uint8 ids (strictly ascending, never the receiver's own),
+    rpos: bin(16 k) <f8 (x, y) per robot, rvel: bin(16 k) <f8
+
+The three come together or not at all; positions and velocities are finite and within
+``Limits.max_abs_coord``.  A receiver that knows whether its run senses robots says so with
+``expect_robots``: a frame that disagrees is rejected.
 """
 
 from __future__ import annotations
@@ -17,10 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from agents.types import SensorPatches
+from agents.types import SensedRobots, SensorPatches
 
+from ..keys import MAX_ROBOT_ID
 from .fields import (
     DEFAULT_LIMITS,
+    F8,
     SCHEMA_VERSION,
     Limits,
     bin_field,
@@ -60,8 +72,14 @@ def _bits_len(p: int) -> int:
     return (p * p + 7) // 8
 
 
-def encode_sensor(tick: int, robot: int, pos: Any, vel: Any, origin: Any, sensed: np.ndarray, obstacles: np.ndarray) -> bytes:
-    """One robot's sensor message; ``origin`` = ``(row0, col0)``, ``sensed``/``obstacles``: (P, P) bool."""
+_ROBOT_FIELDS = ("rid", "rpos", "rvel")
+
+
+def encode_sensor(tick: int, robot: int, pos: Any, vel: Any, origin: Any, sensed: np.ndarray, obstacles: np.ndarray,
+                  robots: tuple[Any, Any, Any] | None = None) -> bytes:
+    """One robot's sensor message; ``origin`` = ``(row0, col0)``, ``sensed``/``obstacles``: (P, P) bool.
+    ``robots``: ``(ids (K,), position (K, 2), velocity (K, 2))`` of the robots it senses, ids
+    ascending, -1 entries (padding) left out; None: robot sensing off."""
     sensed = np.asarray(sensed, dtype=bool)
     obstacles = np.asarray(obstacles, dtype=bool)
     if sensed.ndim != 2 or sensed.shape[0] != sensed.shape[1] or obstacles.shape != sensed.shape:
@@ -69,7 +87,18 @@ def encode_sensor(tick: int, robot: int, pos: Any, vel: Any, origin: Any, sensed
     org = np.asarray(origin, dtype=np.int64)
     if org.shape != (2,):
         raise ValueError(f"origin must have shape (2,), got {org.shape}")
+    extra: dict[str, bytes] = {}
+    if robots is not None:
+        ids = np.asarray(robots[0], dtype=np.int64).reshape(-1)
+        keep = ids >= 0
+        rpos = np.asarray(robots[1], dtype=np.float64).reshape(-1, 2)[keep]
+        rvel = np.asarray(robots[2], dtype=np.float64).reshape(-1, 2)[keep]
+        ids = ids[keep]
+        if (ids > MAX_ROBOT_ID).any() or (np.diff(ids) <= 0).any() or rpos.shape != rvel.shape or len(rpos) != len(ids):
+            raise ValueError(f"sensed robots must be ascending ids 0..{MAX_ROBOT_ID} with one position and velocity each")
+        extra = {"rid": ids.astype(np.uint8).tobytes(), "rpos": rpos.astype(F8).tobytes(), "rvel": rvel.astype(F8).tobytes()}
     return pack({
+        **extra,
         "v": SCHEMA_VERSION,
         "t": "sensor",
         "tick": int(tick),
@@ -91,11 +120,38 @@ def _unbits(raw: bytes, p: int, name: str) -> np.ndarray:
     return np.unpackbits(packed, count=p * p, bitorder="little").view(bool).reshape(p, p)
 
 
+def _robots(obj: dict, robot: int, limits: Limits) -> SensedRobots:
+    """The sensed robots of a frame that carries them (module docstring), as a batch of one."""
+    present = [name for name in _ROBOT_FIELDS if name in obj]
+    if len(present) != len(_ROBOT_FIELDS):
+        missing = next(name for name in _ROBOT_FIELDS if name not in obj)
+        raise WireError("missing_field", f"{missing} (sensed robots need {', '.join(_ROBOT_FIELDS)})")
+    raw_ids = bin_field(obj, "rid", limit=limits.max_bundle)
+    k = len(raw_ids)
+    ids = np.frombuffer(raw_ids, dtype=np.uint8).astype(np.int64)
+    if (ids > MAX_ROBOT_ID).any():
+        raise WireError("bad_value", f"rid holds a robot id beyond {MAX_ROBOT_ID}")
+    if (np.diff(ids) <= 0).any():
+        raise WireError("bad_value", "rid is not strictly ascending")
+    if (ids == robot).any():
+        raise WireError("bad_value", f"robot {robot} senses itself")
+    out = []
+    for name in ("rpos", "rvel"):
+        a = np.frombuffer(bin_field(obj, name, 16 * k), dtype=F8).reshape(k, 2)
+        if not np.isfinite(a).all():
+            raise WireError("not_finite", f"{name} holds a non-finite value")
+        if (np.abs(a) > limits.max_abs_coord).any():
+            raise WireError("bad_value", f"{name} beyond {limits.max_abs_coord}")
+        out.append(a.astype(np.float64)[None])
+    return SensedRobots(ids[None], out[0], out[1])
+
+
 def decode_sensor(data: Any, expect_id: int | None = None, window: int | None = None,
-                  limits: Limits = DEFAULT_LIMITS) -> SensorFrame:
-    """Validate and decode a sensor message.  ``window``: the P this run uses (checked when given)."""
+                  limits: Limits = DEFAULT_LIMITS, expect_robots: bool | None = None) -> SensorFrame:
+    """Validate and decode a sensor message.  ``window``: the P this run uses (checked when given).
+    ``expect_robots``: whether this run's frames carry the sensed robots (None: either)."""
     obj = check_header(unpack(data, limits), "sensor")
-    check_fields(obj, ("tick", "id", "pos", "vel", "origin", "p", "sensed", "obst"))
+    check_fields(obj, ("tick", "id", "pos", "vel", "origin", "p", "sensed", "obst"), _ROBOT_FIELDS)
     tick = tick_field(obj)
     robot = robot_field(obj, "id")
     check_expected("robot id", robot, expect_id)
@@ -119,5 +175,12 @@ def decode_sensor(data: Any, expect_id: int | None = None, window: int | None = 
     origin = np.array((r0, c0), dtype=np.int64)
     pos = vec2_field(obj, "pos", limits)
     vel = vec2_field(obj, "vel", limits)
-    patch = SensorPatches(origin=origin.reshape(1, 2), sensed=sensed[None].copy(), obstacles=obst[None].copy())
+    carries = any(name in obj for name in _ROBOT_FIELDS)
+    if expect_robots is True and not carries:
+        raise WireError("missing_field", "rid (this run senses robots)")
+    if expect_robots is False and carries:
+        raise WireError("bad_field", "sensed robots in a run without robot sensing")
+    robots = _robots(obj, robot, limits) if carries else None
+    patch = SensorPatches(origin=origin.reshape(1, 2), sensed=sensed[None].copy(), obstacles=obst[None].copy(),
+                          robots=robots)
     return SensorFrame(tick=tick, robot=robot, pos=pos, vel=vel, patch=patch)

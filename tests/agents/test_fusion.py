@@ -240,6 +240,30 @@ def test_packed_blocks_and_in_place(monkeypatch):
         assert np.array_equal(fo_p, P(ref[0])) and np.array_equal(fe_p, P(ref[1]))
 
 
+@pytest.mark.parametrize("m", [3, 4])
+def test_packed_groups_by_real_count_in_place(monkeypatch, m):
+    """Robots are fused with the program for their number of real neighbours: runs of lonely
+    and of fully connected robots next to scattered partial ones (real slots anywhere), in
+    place, with blocks of every size."""
+    rng = np.random.default_rng(11 + m)
+    n = 23
+    case = _random_case(rng, n, m, 7, 130)
+    so, se, fo, fe, no, ne, real = case
+    real[:] = rng.random((n, m)) < 0.5
+    real[0:3] = False
+    real[3:7] = True
+    real[12:14] = False
+    real[20] = True
+    ref = fuse_reference(*case, 0.5)
+    for block in (1, 3, 8, 27, 100, 1 << 14):
+        monkeypatch.setattr(fusion, "_BLOCK_WORDS", block)
+        fo_p, fe_p = P(fo), P(fe)
+        fuse_packed(P(so), P(se), fo_p, fe_p, P(no), P(ne), real, 0.5, out=(fo_p, fe_p))
+        assert np.array_equal(fo_p, P(ref[0])) and np.array_equal(fe_p, P(ref[1]))
+        fresh = fuse_packed(P(so), P(se), P(fo), P(fe), P(no), P(ne), real, 0.5)
+        assert np.array_equal(fresh[0], P(ref[0])) and np.array_equal(fresh[1], P(ref[1]))
+
+
 def test_packed_leaves_inputs_alone():
     rng = np.random.default_rng(8)
     packed = [P(a) for a in _random_case(rng, 3, 3, 4, 90)[:6]]

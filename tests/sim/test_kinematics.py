@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from sim import kinematics
 from sim.config import WorldConfig
 from sim.kinematics import RobotState, clip_norm, forbidden_grid, in_forbidden, largest_component, spawn, step
 
@@ -175,3 +176,41 @@ def test_largest_component_is_4_connected_and_refuses_an_empty_mask():
     assert comp.sum() == 9 and comp[2:5, 3:6].all()
     with pytest.raises(ValueError, match="no cell where a robot fits"):
         largest_component(np.zeros((4, 4), dtype=bool))
+
+
+def _all_pairs_conflicts(old, new, stopped, min_dist):
+    """The rule of step 5 over every pair, every round (what the candidate pairs must match)."""
+    n = old.shape[0]
+    stopped = stopped.copy()
+    hit = np.zeros(n, dtype=bool)
+    upper = np.triu(np.ones((n, n), dtype=bool), k=1)
+    changed = np.any(new != old, axis=1)
+    for _ in range(n + 1):
+        p = np.where(stopped[:, None], old, new)
+        moving = changed & ~stopped
+        d = p[:, None, :] - p[None, :, :]
+        close = (d[..., 0] ** 2 + d[..., 1] ** 2) < min_dist * min_dist
+        conflict = close & upper & (moving[:, None] | moving[None, :])
+        if not conflict.any():
+            break
+        involved = conflict.any(axis=0) | conflict.any(axis=1)
+        hit |= involved
+        stopped |= involved
+    return hit, stopped
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_robot_conflicts_on_candidate_pairs_match_all_pairs(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 120))
+    spread = float(rng.choice([5.0, 20.0, 60.0, 300.0]))  # from one dense cluster to sparse
+    old = rng.random((n, 2)) * spread
+    if seed % 5 == 0:
+        old = np.round(old)  # many exact ties in x and in distance
+    step = rng.normal(0.0, float(rng.choice([0.3, 1.0, 3.0])), (n, 2)) * (rng.random((n, 1)) < 0.8)
+    new = old + step
+    min_dist = float(rng.choice([1.0, 2.0, 7.0]))
+    stopped = rng.random(n) < 0.1
+    hit, stop = kinematics._robot_conflicts(old, new, stopped, min_dist)
+    ref_hit, ref_stop = _all_pairs_conflicts(old, new, stopped, min_dist)
+    assert np.array_equal(hit, ref_hit) and np.array_equal(stop, ref_stop)

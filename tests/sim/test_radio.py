@@ -174,7 +174,7 @@ def test_same_seed_same_noise_and_streams_match_spawn():
     ss = np.random.SeedSequence(11)
     expect = np.random.default_rng(ss.spawn(1)[0].spawn(2)[1]).random()
     radio = model(RadioConfig(), seed=11)
-    assert radio._rngs[0][1].random() == expect
+    assert radio._link_rng(0, 1).random() == expect
 
 
 def test_validation():
@@ -186,3 +186,96 @@ def test_validation():
     with pytest.raises(ValueError):
         radio.schedule(0, [0, 1], LINE, [payload(0)])
     assert isinstance(model().schedule(0, [0], LINE, [payload(0)])[0], Delivery)
+
+
+# -- airtime ------------------------------------------------------------------------------------
+
+CLOSE = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [5.0, 5.0]])  # everyone hears everyone (range 25)
+
+
+def test_airtime_off_draws_nothing_more_and_changes_nothing():
+    """Limits so large that everything fits must give the very deliveries (and noise) of no
+    limit: the airtime path adds no draw; and with limits off, sizes are not needed."""
+    def run(cfg, sizes):
+        r = model(cfg, seed=4)
+        out = []
+        for k in range(60):
+            ds = r.schedule(k, [0, 1, 2, 3], CLOSE, lambda s: payload(s), sizes=sizes)
+            out.append([(d.sender, d.receiver, d.due_tick, d.payloads[0].tobytes()) for d in ds])
+        return out, r.totals()
+
+    base = RadioConfig(loss=0.3, noise_sigma=0.2, latency_ticks=1)
+    ref, ref_totals = run(base, None)
+    huge, huge_totals = run(RadioConfig(loss=0.3, noise_sigma=0.2, latency_ticks=1, bandwidth=1e12, channel=1e12),
+                            [100, 100, 100, 100])
+    assert huge == ref and huge_totals == ref_totals
+    assert ref_totals["dropped_bandwidth"] == ref_totals["dropped_channel"] == 0
+    assert ref_totals["sent"] == sum(ref_totals[k] for k in COUNTERS[1:])
+
+
+def test_bandwidth_is_a_token_bucket_per_transmitter():
+    # 1000 B/s, dt 0.1 s: 100 B per tick, bucket 1000 B deep (1 s), full at the start
+    r = RadioModel(4, RadioConfig(bandwidth=1000.0), 25.0, np.random.SeedSequence(0), dt=0.1)
+    sent_by_0 = []
+    for k in range(30):
+        out = r.schedule(k, [0, 1], CLOSE, lambda s: payload(s), sizes=[400, 50])
+        sent_by_0.append(any(d.sender == 0 for d in out))
+        assert sum(d.sender == 1 for d in out) == 3  # 50 B/tick fits a 100 B/tick budget: always
+    # robot 0: 1000 -> 600 -> (+100) 300 -> (+100) 0, then +100 per tick: one 400 B message every 4 ticks
+    assert [k for k, sent in enumerate(sent_by_0) if sent] == [0, 1, 2, 6, 10, 14, 18, 22, 26]
+    c = r.counts
+    assert c["dropped_bandwidth"][0].sum() == 3 * (30 - sum(sent_by_0))  # each of its links counts
+    assert c["dropped_bandwidth"][1].sum() == 0
+    t = r.totals()
+    assert t["sent"] == sum(t[k] for k in COUNTERS[1:])
+
+
+def test_message_larger_than_the_bucket_never_fits():
+    r = RadioModel(4, RadioConfig(bandwidth=1000.0, airtime_burst_s=0.5), 25.0, np.random.SeedSequence(0))
+    for k in range(20):
+        assert r.schedule(k, [2], CLOSE, [payload(2)], sizes=[501]) == []
+    assert r.totals()["dropped_bandwidth"] == 20 * 3
+
+
+def test_channel_is_shared_by_the_transmitters_in_range_of_a_receiver():
+    # receiver capacity 1000 B/s = 100 B per tick, 100 B deep (burst 0.1 s): one 60 B message per tick
+    r = RadioModel(4, RadioConfig(channel=1000.0, airtime_burst_s=0.1), 25.0, np.random.SeedSequence(0), dt=0.1)
+    pos = np.array([[0.0, 0.0], [10.0, 0.0], [-10.0, 0.0], [200.0, 0.0]])  # 3 hears nobody, nobody hears 3
+    heard = {a: 0 for a in range(3)}
+    for k in range(30):
+        out = r.schedule(k, [0, 1, 2, 3], pos, lambda s: payload(s), sizes=[60, 60, 60, 60])
+        at0 = [d.sender for d in out if d.receiver == 0]
+        assert len(at0) == 1  # 100 B per tick: one of the two 60 B messages
+        for d in out:
+            heard[d.sender] += d.receiver == 0
+    assert heard[1] == heard[2] == 15  # the rotation shares the channel fairly
+    assert r.totals()["dropped_channel"] == 30 * 3  # one drop at each of robots 0, 1 and 2 per tick
+    # robot 3 sends too but is out of range: it takes nobody's channel (range is counted first)
+    assert r.counts["dropped_channel"][3].sum() == 0 and r.counts["dropped_range"][3].sum() == 30 * 3
+
+
+def test_airtime_needs_sizes_and_checks_limits():
+    r = RadioModel(2, RadioConfig(bandwidth=1000.0), 25.0, np.random.SeedSequence(0))
+    with pytest.raises(ValueError, match="sizes"):
+        r.schedule(0, [0], LINE[:2], [payload(0)])
+    with pytest.raises(ValueError, match="sizes"):
+        r.schedule(0, [0], LINE[:2], [payload(0)], sizes=[1, 2])
+    with pytest.raises(ValueError, match="bandwidth"):
+        r.set_faults(LinkFaults(bandwidth=0.0))
+    with pytest.raises(ValueError, match="channel"):
+        model(RadioConfig(channel=-5.0))
+
+
+def test_airtime_set_by_faults_switches_on_full_and_off():
+    r = model(n=4)
+    assert not r.airtime_on
+    r.set_faults(LinkFaults(bandwidth=1000.0))  # full: 1000 -> 550 -> (+100) 200 -> (+100) 300 < 450
+    got = [len(r.schedule(k, [0], CLOSE, [payload(0)], sizes=[450])) for k in range(3)]
+    assert got == [3, 3, 0]
+    r.set_faults(LinkFaults(bandwidth=float("inf")))  # unlimited, whatever the config says
+    assert not r.airtime_on and len(r.schedule(3, [0], CLOSE, [payload(0)])) == 3
+    cfg_on = model(RadioConfig(bandwidth=10.0), n=4)
+    cfg_on.set_faults(LinkFaults(bandwidth=float("inf")))
+    assert not cfg_on.airtime_on
+    cfg_on.clear_faults()
+    assert cfg_on.bandwidth == 10.0

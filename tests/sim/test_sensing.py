@@ -163,3 +163,116 @@ def test_paper_radius_los_runs():
 def test_rejects_non_finite_positions():
     with pytest.raises(ValueError):
         sense(np.zeros((4, 4), dtype=bool), np.array([[np.nan, 1.0]]), 1.0)
+
+
+# ---------------------------------------------------------------- other robots, imperfect sensors
+
+from dataclasses import replace as _replace  # noqa: E402
+
+from sim.config import WorldConfig  # noqa: E402
+from sim.sensing import cell_uniforms, check_rate, corrupt, observe, sense_robots  # noqa: E402
+
+
+def test_sensed_robots_are_the_ground_truth_within_rs():
+    # robot 0 at the origin of a cluster: 1 at exactly Rs (seen), 2 just beyond, 3 close, 4 far
+    pos = np.array([[50.0, 50.0], [80.0, 50.0], [50.0, 80.0001], [55.5, 47.25], [200.0, 10.0]])
+    vel = np.array([[1.0, 0.0], [0.0, -2.0], [3.0, 3.0], [-1.5, 0.25], [0.0, 0.0]])
+    ids, rpos, rvel = sense_robots(pos, vel, 30.0)
+    d = np.hypot(*(pos[:, None, :] - pos[None, :, :]).transpose(2, 0, 1))
+    for i in range(len(pos)):
+        want = [j for j in range(len(pos)) if j != i and d[i, j] <= 30.0]
+        k = len(want)
+        assert ids[i, :k].tolist() == want and (ids[i, k:] == -1).all()
+        assert np.array_equal(rpos[i, :k], pos[want]) and np.array_equal(rvel[i, :k], vel[want])
+        assert (rpos[i, k:] == 0).all() and (rvel[i, k:] == 0).all()
+    assert ids[0].tolist()[:2] == [1, 3] and 2 not in ids[0]
+    assert ids.shape[1] == 2  # the widest row: robots 0 and 3 see two each
+
+
+def test_robots_behind_a_wall_are_seen_only_without_line_of_sight():
+    grid = np.zeros((64, 64), bool)
+    grid[10:50, 30] = True  # a wall between x = 20 and x = 40
+    pos = np.array([[20.5, 30.5], [40.5, 30.5], [20.5, 45.5]])
+    vel = np.zeros_like(pos)
+    ids, _, _ = sense_robots(pos, vel, 30.0)
+    assert ids[0].tolist() == [1, 2]
+    ids, _, _ = sense_robots(pos, vel, 30.0, grid, line_of_sight=True)
+    assert ids[0].tolist() == [2] and ids[1].tolist() == [-1]  # 0 <-> 1 blocked; 0 and 2 share the west side
+    assert ids[2].tolist() == [0]
+
+
+def test_sensed_robots_with_line_of_sight_agree_with_the_cells_visible():
+    rng = np.random.default_rng(4)
+    grid = rng.random((80, 80)) < 0.15
+    pos = rng.uniform(5, 75, (12, 2))
+    ids, _, _ = sense_robots(pos, np.zeros_like(pos), 30.0, grid, line_of_sight=True)
+    for i in range(len(pos)):
+        for j in range(len(pos)):
+            if i == j or np.hypot(*(pos[i] - pos[j])) > 30.0:
+                continue
+            ci, cj = np.floor(pos[i][::-1]).astype(int), np.floor(pos[j][::-1]).astype(int)
+            visible = not _blocked_reference(grid, tuple(ci), tuple(cj))
+            assert (j in ids[i]) == visible, (i, j)
+
+
+def test_rates_must_lie_in_zero_one():
+    assert check_rate("x", 0.0) == 0.0 and check_rate("x", 0.5) == 0.5
+    for bad in (1.0, -0.01, float("nan"), 2):
+        with pytest.raises(ValueError, match="x must be a rate in"):
+            check_rate("x", bad)
+
+
+def _noise_world(fp, fn, **kw):
+    return _replace(WorldConfig(), sensor_fp=fp, sensor_fn=fn, **kw)
+
+
+def test_exact_sensors_draw_nothing_and_equal_sense():
+    rng = np.random.default_rng(1)
+    grid = rng.random((120, 120)) < 0.3
+    pos = rng.uniform(0, 120, (6, 2))
+    vel = rng.normal(0, 2, (6, 2))
+    origin, sensed, obst = sense(grid, pos, 30.0)
+    # no noise stream given: exact sensors need none, so nothing can have been drawn
+    got = observe(grid, pos, vel, _noise_world(0.0, 0.0, robot_sensing=False), tick=7, noise=None)
+    assert np.array_equal(got.origin, origin) and np.array_equal(got.sensed, sensed) and np.array_equal(got.obstacles, obst)
+    assert got.robots is None
+    with pytest.raises(ValueError, match="noise stream"):
+        observe(grid, pos, vel, _noise_world(0.1, 0.0), tick=7, noise=None)
+
+
+def test_misreads_are_seeded_per_robot_and_tick():
+    seq = np.random.SeedSequence(11).spawn(4)[3]
+    a = cell_uniforms(seq, np.array([0, 1, 2]), 5, 9)
+    assert np.array_equal(a, cell_uniforms(seq, np.array([0, 1, 2]), 5, 9))   # same seed, same draws
+    assert np.array_equal(a[2], cell_uniforms(seq, np.array([2]), 5, 9)[0])   # a robot alone draws the same
+    assert not np.array_equal(a, cell_uniforms(seq, np.array([0, 1, 2]), 6, 9))  # another tick, other draws
+    assert not np.array_equal(a[0], a[1])
+
+
+def test_measured_flip_rates_are_near_the_configured_ones():
+    rng = np.random.default_rng(2)
+    grid = rng.random((400, 400)) < 0.4
+    pos = np.stack(np.meshgrid(np.arange(30.5, 380, 45.0), np.arange(30.5, 380, 45.0)), -1).reshape(-1, 2)  # 64 robots
+    seq = np.random.SeedSequence(3)
+    fp, fn = 0.05, 0.2
+    truth = sense(grid, pos, 30.0)
+    flips = np.zeros(2)
+    totals = np.zeros(2)
+    for tick in range(3):
+        got = observe(grid, pos, np.zeros_like(pos), _noise_world(fp, fn, robot_sensing=False), tick, seq)
+        assert not (got.obstacles & ~truth[1]).any()  # only sensed cells are ever reported
+        free, obst = truth[1] & ~truth[2], truth[2]
+        flips += [(got.obstacles & free).sum(), (~got.obstacles & obst).sum()]
+        totals += [free.sum(), obst.sum()]
+    rate = flips / totals  # about 5e5 free and 3e5 obstacle samples: 4 sigma is < 0.0015
+    assert abs(rate[0] - fp) < 0.002 and abs(rate[1] - fn) < 0.004
+    again = observe(grid, pos, np.zeros_like(pos), _noise_world(fp, fn, robot_sensing=False), 2, seq)
+    assert np.array_equal(again.obstacles, got.obstacles)
+
+
+def test_corrupt_flips_only_sensed_cells():
+    obst = np.array([[[True, False, True, False]]])
+    sensed = np.array([[[True, True, False, False]]])
+    u = np.zeros((1, 1, 4))  # every draw below any positive rate
+    assert corrupt(obst & sensed, sensed, u, 0.5, 0.5).tolist() == [[[False, True, False, False]]]
+    assert corrupt(obst & sensed, sensed, u, 0.0, 0.0).tolist() == [[[True, False, False, False]]]

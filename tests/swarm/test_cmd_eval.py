@@ -81,3 +81,16 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     while any(_alive(p) for p in pids) and time.time() < deadline:
         time.sleep(0.2)
     assert not any(_alive(p) for p in pids), "workers outlived their parent"
+
+
+def test_no_robot_sensing_reaches_every_episode_of_a_sweep():
+    import argparse
+
+    from swarm.evaluation import seeded_scenarios
+
+    base = dict(preset="small", max_steps=50, codec="lossless", spawn="centre", episodes=2, seed=3)
+    on = seeded_scenarios(argparse.Namespace(**base), "utility", [lambda s: s])
+    off = seeded_scenarios(argparse.Namespace(**base, robot_sensing=False), "utility", [lambda s: s])
+    assert [s.preset.world.robot_sensing for s in on] == [True, True]
+    assert [s.preset.world.robot_sensing for s in off] == [False, False]
+    assert [s.seed for s in off] == [3, 4]

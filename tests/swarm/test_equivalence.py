@@ -66,3 +66,25 @@ def test_distributed_equals_embedded_with_spawn_anywhere(tmp_path):
     assert curve == ref["curve"]
     for key in SAME_METRICS:
         assert metrics[key] == ref["metrics"][key], key
+
+
+def test_distributed_equals_embedded_with_robot_sensing_and_imperfect_sensors(tmp_path):
+    """The sim node's sensor frames carry the sensed robots and the misread windows: with the
+    radio silent (loss 1.0, robots know each other only by sight) and the sensors imperfect,
+    the runs stay equal bit for bit."""
+    from dataclasses import replace
+
+    base = small_scenario(n=3, steps=200, planner="utility", loss=1.0)
+    sc = replace(base, preset=base.preset.with_overrides(world={"sensor_fp": 0.002, "sensor_fn": 0.05}))
+    assert sc.preset.world.robot_sensing
+    out = tmp_path / "run"
+    grid, metrics, curve, frames = run_distributed(sc, out, distributed_options(run_timeout=120))
+    assert not pids_alive(out), "processes left behind"
+    ref = embedded_reference(sc)
+    run = load_run(out, 3)
+    assert compare_with_reference(ref, run) == []
+    assert curve == ref["curve"]
+    for key in SAME_METRICS:
+        assert metrics[key] == ref["metrics"][key], key
+    assert metrics["radio"]["delivered"] == 0 and metrics["collisions_robot"] == 0
+    assert metrics["accuracy"] < 1.0  # the misreads did reach the maps

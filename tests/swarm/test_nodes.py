@@ -73,6 +73,8 @@ def test_sim_world_is_the_embedded_world(embedded):
     for k, a in enumerate(accels):
         origin, sensed, obst = world.sense()
         assert np.array_equal(origin, inputs[k].patches.origin) and np.array_equal(sensed, inputs[k].patches.sensed)
+        seen = inputs[k].patches.robots
+        assert all(np.array_equal(a, b) for a, b in zip(world.robots, (seen.ids, seen.position, seen.velocity)))
         world.step(a, np.ones(3, bool))
         assert world.coverage == team.recorder.curve[k]
     assert np.array_equal(world.arrays()["pos"], pos)
@@ -91,8 +93,9 @@ def test_sim_world_stops_a_lost_robot():
 
 
 def _frame_and_bundle(ti, r):
+    seen = ti.patches.robots
     sensor = encode_sensor(ti.tick, r, ti.pos[r], ti.vel[r], ti.patches.origin[r], ti.patches.sensed[r],
-                           ti.patches.obstacles[r])
+                           ti.patches.obstacles[r], (seen.ids[r], seen.position[r], seen.velocity[r]))
     return sensor, encode_bundle(r, ti.tick, ti.deliveries[r])
 
 

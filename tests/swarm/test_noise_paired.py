@@ -78,3 +78,24 @@ def test_cli_rejects_bad_beta(tmp_path):
     from swarm import cli
 
     assert cli.main(["eval", "noise", "--paired", "--beta", "0.2,1.5", "--sigma", "0", "--out", str(tmp_path)]) == 2
+
+
+def test_robot_accuracy_is_the_paper_formula_per_robot():
+    from agents import bitmaps
+    from sim.metrics import map_accuracy
+
+    rng = np.random.default_rng(0)
+    truth = rng.random((20, 70)) < 0.3
+    obs, exp = rng.random((3, 20, 70)) < 0.3, rng.random((3, 20, 70)) < 0.5
+    exp[2] = False
+    got = noise_paired.robot_accuracy(bitmaps.pack(truth), bitmaps.pack(obs), bitmaps.pack(exp))
+    want = [map_accuracy(truth, obs[i], exp[i]) for i in range(3)]
+    assert got.tolist() == pytest.approx(want, abs=1e-15) and got[2] == 1.0
+
+
+def test_contact_accuracy_is_reported_per_beta():
+    sc = _scenario("lossless", steps=40)
+    out = noise_paired.run_paired_episode(sc.to_dict(), betas=[0.1, 0.9])
+    assert out["contact_robot_ticks"] > 0  # three robots start side by side and hear each other
+    assert set(out["contact_accuracy"]) == {0.1, 0.9}
+    assert all(0.9 < a <= 1.0 for a in out["contact_accuracy"].values())

@@ -403,3 +403,49 @@ def test_structured_garbage_only_raises_wire_error(seed, patch):
     except (OverflowError, ValueError, TypeError):
         return
     _decode_all(data)
+
+
+# ---- sensed robots in the sensor frame -----------------------------------------------------------
+
+_ROBOTS = (np.array([0, 4, 9]), np.array([[1.5, 2.0], [100.0, 60.25], [3.0, 4.0]]),
+           np.array([[0.1, -0.2], [0.0, 0.0], [9.5, -9.5]]))
+
+
+def test_sensor_frame_carries_the_sensed_robots_exactly():
+    f = decode_sensor(encode_sensor(**_sensor_args(), robots=_ROBOTS), expect_id=3, window=61, expect_robots=True)
+    r = f.patch.robots
+    assert r is not None and r.ids.tolist() == [[0, 4, 9]]
+    assert np.array_equal(r.position[0], _ROBOTS[1]) and np.array_equal(r.velocity[0], _ROBOTS[2])
+    # padding slots of a batch row are left out; nobody in range is an empty, present list
+    padded = (np.array([5, -1]), np.array([[1.0, 1.0], [0.0, 0.0]]), np.zeros((2, 2)))
+    f = decode_sensor(encode_sensor(**_sensor_args(), robots=padded))
+    assert f.patch.robots is not None and f.patch.robots.ids.tolist() == [[5]]
+    empty = (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)))
+    f = decode_sensor(encode_sensor(**_sensor_args(), robots=empty), expect_robots=True)
+    assert f.patch.robots is not None and f.patch.robots.ids.shape == (1, 0)
+    assert decode_sensor(encode_sensor(**_sensor_args())).patch.robots is None
+
+
+def test_malformed_sensed_robots_are_rejected():
+    raw = _raw(encode_sensor(**_sensor_args(), robots=_ROBOTS))
+    nan = struct.pack("<2d", float("nan"), 0.0)
+    cases = {
+        "missing_field": [{k: v for k, v in raw.items() if k != "rvel"}],
+        "bad_value": [{**raw, "rid": bytes([0, 3, 9])},            # the receiver itself
+                      {**raw, "rid": bytes([4, 0, 9])},            # not ascending
+                      {**raw, "rid": bytes([0, 4, 4])},            # twice
+                      {**raw, "rid": bytes([0, 4, 255])},          # no such robot
+                      {**raw, "rpos": struct.pack("<2d", 1e300, 0.0) + raw["rpos"][16:]}],
+        "bad_shape": [{**raw, "rpos": raw["rpos"][:-16]}, {**raw, "rvel": raw["rvel"] + bytes(16)}],
+        "not_finite": [{**raw, "rvel": nan + raw["rvel"][16:]}],
+        "too_large": [{**raw, "rid": bytes(range(256))}],
+        "bad_field": [{**raw, "rid": [0, 4, 9]}],
+    }
+    for kind, objs in cases.items():
+        for obj in objs:
+            assert _kind(decode_sensor, _repack(obj), expect_id=3) == kind, (kind, obj.get("rid"))
+    # a frame that disagrees with the run's robot sensing
+    assert _kind(decode_sensor, encode_sensor(**_sensor_args()), expect_robots=True) == "missing_field"
+    assert _kind(decode_sensor, encode_sensor(**_sensor_args(), robots=_ROBOTS), expect_robots=False) == "bad_field"
+    with pytest.raises(ValueError):
+        encode_sensor(**_sensor_args(), robots=(np.array([4, 0]), np.zeros((2, 2)), np.zeros((2, 2))))
