@@ -204,7 +204,8 @@ def run_soak(agents: int, ticks: int, out: Path, sample_every: float = 5.0, warm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    warmup = max(1, ticks // 10) if warmup is None else int(warmup)
+    if warmup is None:  # an exploration run may stop within seconds: compare from its first tick
+        warmup = 1 if explore else max(1, ticks // 10)
     p = get_preset(preset).with_overrides(episode={"max_steps": ticks})
     sc = Scenario(preset=p, difficulty=difficulty, seed=seed, n_agents=agents, planner=planner,
                   map_path=None if explore else str(soak_map(out, seed, difficulty)), spawn=spawn_from_arg(spawn))
@@ -287,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=5000)
     p.add_argument("--smoke", action="store_true", help="N = 5, 300 ticks, a sample every 0.5 s")
     p.add_argument("--sample-every", type=float, default=None, metavar="S", help="seconds between samples (default 5)")
-    p.add_argument("--warmup", type=int, default=None, metavar="TICKS", help="ticks of warm-up (default 10 %% of the run)")
+    p.add_argument("--warmup", type=int, default=None, metavar="TICKS",
+                   help="ticks of warm-up (default 10 %% of the run; 1 with --explore)")
     p.add_argument("--max-drift", type=float, default=10.0, metavar="PCT", help="allowed RSS drift per process (%%)")
     p.add_argument("--seed", type=int, default=2)
     p.add_argument("--difficulty", type=float, default=0.3)
@@ -295,7 +297,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="an exploration run to 80 %% on the generated map (see the module doc) instead of the soak")
     p.add_argument("--preset", default="small", choices=("small", "paper"))
     p.add_argument("--planner", default="random", help="controller of every agent (default random: the cheapest)")
-    p.add_argument("--spawn", default="centre", help="centre, anywhere or a file of start positions")
+    p.add_argument("--spawn", default=None,
+                   help="centre, anywhere or a file of start positions (default: centre up to 50 robots, which is "
+                        "what fits in the centre clearing, else anywhere)")
     p.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/soak or runs/soak-smoke)")
     p.add_argument("--json", default=None, metavar="FILE", help="report (default OUT/soak.json)")
     a = p.parse_args(argv)
@@ -307,9 +311,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(a.out or ("runs/soak-smoke" if a.smoke else "runs/soak"))
     print(f"soak: {a.agents} agents, {a.ticks} ticks, a sample every {every:g} s -> {out}", flush=True)
+    spawn = a.spawn or ("centre" if a.agents <= 50 else "anywhere")
     report = run_soak(a.agents, a.ticks, out, sample_every=every, warmup=a.warmup, seed=a.seed,
                       difficulty=a.difficulty, max_drift=a.max_drift, planner=a.planner, explore=a.explore,
-                      preset=a.preset, spawn=a.spawn)
+                      preset=a.preset, spawn=spawn)
     path = Path(a.json) if a.json else out / "soak.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2) + "\n")

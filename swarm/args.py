@@ -7,7 +7,8 @@ import argparse
 from sim.config import PRESETS
 
 __all__ = ["preset_name", "difficulty", "positive_int", "nonneg_int", "int_list", "float_list", "probability", "seed_range",
-           "add_scenario_args", "add_spawn_arg", "SPAWN_HELP", "argv_word"]
+           "add_scenario_args", "add_spawn_arg", "SPAWN_HELP", "argv_word", "bytes_rate", "bytes_rate_or_off",
+           "sensor_rate"]
 
 SPAWN_HELP = ("where the robots start: centre (the map's central clearing, as in the paper's tables; about 50 fit), "
               "anywhere (seeded, across the largest free region of the map) or FILE of x,y px per robot "
@@ -38,6 +39,38 @@ def _number(text: str, cast, lo: float, hi: float, what: str):
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
     if not lo <= v <= hi:
         raise argparse.ArgumentTypeError(f"expected {what}, got {v}")
+    return v
+
+
+def bytes_rate(text: str) -> float:
+    """An airtime limit in bytes/s: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected bytes/s > 0, got {text!r}") from None
+    if not (v > 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number of bytes/s > 0, got {text!r}")
+    return v
+
+
+def bytes_rate_or_off(text: str) -> float:
+    """An airtime limit in bytes/s, or ``off`` (unlimited, returned as inf)."""
+    if text.strip() == "off":
+        return float("inf")
+    try:
+        return bytes_rate(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a finite number of bytes/s > 0 or 'off', got {text!r}") from None
+
+
+def sensor_rate(text: str) -> float:
+    """A sensor error rate in [0, 1)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a rate in [0, 1), got {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a rate in [0, 1), got {v}")
     return v
 
 

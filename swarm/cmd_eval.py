@@ -34,12 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .args import add_spawn_arg, difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name
+from .args import add_spawn_arg, difficulty_list, float_list, int_list, nonneg_int, positive_int, preset_name, sensor_rate
 from .cmd_eval_ae import register_autoencoder_eval
 from .cmd_eval_faults import register_faults_eval
 from .cmd_eval_nav import register_navigation_eval
 from .cmd_results import register_results
-from .cmd_run import sensor_rate
 from .errors import UsageError
 from .evaluation import aggregate, check_spawns, mean_curve, run_all, seeded_scenarios
 from .executors import Executor, add_executor_args, uses_executor

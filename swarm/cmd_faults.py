@@ -28,23 +28,10 @@ import json
 import time
 from pathlib import Path
 
-from .args import nonneg_int, probability
+from .args import bytes_rate_or_off, nonneg_int, probability
 from .errors import UsageError
 
-__all__ = ["register", "parse_link", "parse_partition", "parse_rate", "send_fault", "query_faults"]
-
-
-def parse_rate(text: str) -> float:
-    """An airtime limit: bytes/s > 0, or ``off`` (unlimited, returned as inf)."""
-    if text.strip() == "off":
-        return float("inf")
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected bytes/s > 0 or 'off', got {text!r}") from None
-    if not (v > 0 and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number of bytes/s > 0 or 'off', got {text!r}")
-    return v
+__all__ = ["register", "parse_link", "parse_partition", "send_fault", "query_faults"]
 
 
 def parse_link(text: str) -> tuple[int, int]:
@@ -107,9 +94,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--loss", type=probability, default=None, help="loss probability per message and link")
     s.add_argument("--noise", type=_sigma, default=None, help="Gaussian sigma on latent payloads")
     s.add_argument("--latency", type=nonneg_int, default=None, help="extra latency (ticks)")
-    s.add_argument("--bandwidth", type=parse_rate, default=None, metavar="B|off",
+    s.add_argument("--bandwidth", type=bytes_rate_or_off, default=None, metavar="B|off",
                    help="airtime budget of every transmitter (bytes/s; 'off': unlimited)")
-    s.add_argument("--channel", type=parse_rate, default=None, metavar="C|off",
+    s.add_argument("--channel", type=bytes_rate_or_off, default=None, metavar="C|off",
                    help="capacity around every receiver, shared by its range (bytes/s; 'off': unlimited)")
     s.add_argument("--link", type=parse_link, default=None, metavar="A:B", help="only the directed link A -> B")
     s.add_argument("--partition", type=parse_partition, default=None, metavar="G1:G2",

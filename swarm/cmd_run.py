@@ -12,7 +12,7 @@ import argparse
 import time
 from pathlib import Path
 
-from .args import add_scenario_args, nonneg_int, positive_int
+from .args import add_scenario_args, bytes_rate, nonneg_int, positive_int, sensor_rate
 from .episode import frame_every_for, run_embedded, summary_line, write_outputs
 from .errors import UsageError
 from .mcap_record import MAP_EVERY
@@ -44,9 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="re-run the scenario a run wrote (RUN_DIR/scenario.json): it replaces the scenario options "
                         "(preset, map, seed, radio, planner, agents, codec, max steps, spawn), which must not be given too")
     add_scenario_args(p)
-    p.add_argument("--bandwidth", type=_rate, default=None, metavar="B",
+    p.add_argument("--bandwidth", type=bytes_rate, default=None, metavar="B",
                    help="radio airtime budget of each transmitter (bytes/s; default: unlimited, the paper's radio)")
-    p.add_argument("--channel", type=_rate, default=None, metavar="C",
+    p.add_argument("--channel", type=bytes_rate, default=None, metavar="C",
                    help="radio capacity around each receiver, shared by every robot within its range "
                         "(bytes/s; default: unlimited)")
     p.add_argument("--faults", default=None, metavar="FILE.toml",
@@ -66,27 +66,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     else:
         add_distributed_args(p)
     p.set_defaults(func=main, scenario_defaults={d: p.get_default(d) for d in SCENARIO_OPTIONS})
-
-
-def _rate(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected bytes/s > 0, got {text!r}") from None
-    if not (v > 0 and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number of bytes/s > 0, got {text!r}")
-    return v
-
-
-def sensor_rate(text: str) -> float:
-    """An argparse type: a sensor error rate in [0, 1)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a rate in [0, 1), got {text!r}") from None
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a rate in [0, 1), got {v}")
-    return v
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:

@@ -208,7 +208,7 @@ def test_airtime_off_is_the_paper_radio_exactly():
 # -- interactive airtime (swarm faults set --bandwidth/--channel) -----------------------------------
 
 def test_airtime_fault_commands_travel_and_apply():
-    from swarm.cmd_faults import parse_rate
+    from swarm.args import bytes_rate_or_off as parse_rate
     from swarm.nodes.radio_core import faults_after, faults_from_state, faults_state
     from swarm.wire.control import FaultCommand, decode_control, encode_control
     from swarm.wire.rejects import WireError

@@ -67,7 +67,10 @@ def test_scenario_file_gives_identical_metrics_in_both_runtimes(tmp_path):
 def test_process_events_kill_restart_pause_resume_agents(tmp_path):
     plan = parse_fault_plan({"event": [
         {"tick": 20, "kill": "agent:2", "restart_after": 15},
-        {"tick": 60, "pause": "agent:1", "resume_after": 5},
+        # Pausing robot 1 right after the restart holds the lockstep world (each tick waits the
+        # 2 s deadline for it), so the restarted robot 2 has time to rejoin however fast the
+        # cheap planner would otherwise run the remaining ticks.
+        {"tick": 36, "pause": "agent:1", "resume_after": 8},
         {"tick": 80, "loss": 0.5},
     ]}, "procs.toml")
     sc = replace(small_scenario(n=3, steps=130, planner="random"), faults=plan)
@@ -76,8 +79,8 @@ def test_process_events_kill_restart_pause_resume_agents(tmp_path):
     assert not pids_alive(out), "processes left behind"
     timeline = metrics["faults_timeline"]
     procs = [(r["action"], r["process"], r["tick"]) for r in timeline if r["kind"] == "process"]
-    assert procs == [("kill", "agent-2", 20), ("restart", "agent-2", 35), ("pause", "agent-1", 60),
-                     ("resume", "agent-1", 65)]
+    assert procs == [("kill", "agent-2", 20), ("restart", "agent-2", 35), ("pause", "agent-1", 36),
+                     ("resume", "agent-1", 44)]
     assert not any("error" in r for r in timeline), timeline
     assert all(r["at_tick"] >= r["tick"] for r in timeline if r["kind"] == "process")
     kill, restart = (r for r in timeline if r.get("process") == "agent-2")
@@ -89,3 +92,24 @@ def test_process_events_kill_restart_pause_resume_agents(tmp_path):
     assert metrics["steps"] == 130
     codes = metrics["distributed"]["processes"]
     assert codes["sim"] == 0 and codes["agent-1"] == 0 and codes["agent-2"] == 0, codes
+
+
+def test_process_events_kill_and_restart_the_radio_and_the_sim(tmp_path):
+    plan = parse_fault_plan({"event": [
+        {"tick": 30, "kill": "radio", "restart_after": 10},
+        {"tick": 80, "kill": "sim", "restart_after": 0},
+    ]}, "services.toml")
+    sc = replace(small_scenario(n=3, steps=150, planner="random"), faults=plan)
+    out = tmp_path / "run"
+    _, metrics, _, _ = run_distributed(sc, out, distributed_options(run_timeout=200, deadline=5.0))
+    assert not pids_alive(out), "processes left behind"
+    timeline = [r for r in metrics["faults_timeline"] if r["kind"] == "process"]
+    assert [(r["action"], r["process"], r["tick"]) for r in timeline] == [
+        ("kill", "radio", 30), ("restart", "radio", 40), ("kill", "sim", 80), ("restart", "sim", 80)]
+    assert all(r["at_tick"] >= r["tick"] and "error" not in r for r in timeline), timeline
+    for kill, restart in (timeline[:2], timeline[2:]):
+        assert restart["old_pid"] == kill["pid"] and restart["pid"] != kill["pid"]
+    assert metrics["steps"] == 150  # the restarted sim continued the run to its end
+    run = load_run(out, 3)
+    assert run["sim_json"]["status"] == "ok"
+    assert all(run["agents_json"][r]["status"] == "stopped" for r in range(3)), run["agents_json"]
