@@ -179,18 +179,8 @@ def test_agents_in_their_own_network_namespaces(lab, tmp_path, secure):
             procs[role] = _start(cmds[role], out / "logs" / f"{role}.log")
         assert _wait(lambda: all((out / "nodes" / f"{r}.ready").is_file() for r in ("sim", "radio")), 60), \
             (out / "logs" / "sim.log").read_text()[-2000:]
-        for k, ns in enumerate(lab.namespaces):
-            procs[f"agent-{k}"] = _start(cmds[f"agent-{k}"], out / "logs" / f"agent-{k}.log", netns=ns)
-        # really elsewhere: another network namespace than ours
-        own = os.readlink("/proc/self/ns/net")
-        for k in range(N_AGENTS):
-            p = procs[f"agent-{k}"]
-            assert _wait(lambda p=p: p.poll() is not None or _netns_of(p.pid) not in (None, own), 10), f"agent-{k}"
-            assert _netns_of(p.pid) != own, f"agent-{k} runs in the root namespace"
-        try:
-            assert procs["sim"].wait(timeout=180) == 0, (out / "logs" / "sim.log").read_text()[-3000:]
-        except subprocess.TimeoutExpired:
-            pytest.fail("the sim did not finish: " + (out / "logs" / "sim.log").read_text()[-3000:])
+        _start_agents_in_namespaces(procs, cmds, lab, out, settle=10)
+        _wait_for_sim(procs, out, 180)
         assert _wait(lambda: all(p.poll() is not None for p in procs.values()), 30), "a node did not stop"
         codes = {name: p.returncode for name, p in procs.items()}
     finally:
@@ -204,6 +194,26 @@ def test_agents_in_their_own_network_namespaces(lab, tmp_path, secure):
     assert compare_with_reference(embedded_reference(sc), run) == []
     if secure:
         assert (keys / acl.SERVICE_SECRET_FILE).is_file() and (keys / acl.DICTIONARY_FILE).is_file()
+
+
+def _start_agents_in_namespaces(procs: dict[str, subprocess.Popen], cmds: dict[str, list[str]], lab: NetnsLab,
+                                out: Path, settle: float) -> None:
+    """Start agent K in namespace K and check it really runs elsewhere than the root namespace."""
+    for k, ns in enumerate(lab.namespaces):
+        procs[f"agent-{k}"] = _start(cmds[f"agent-{k}"], out / "logs" / f"agent-{k}.log", netns=ns)
+    own = os.readlink("/proc/self/ns/net")
+    for k in range(len(lab.namespaces)):
+        p = procs[f"agent-{k}"]
+        assert _wait(lambda p=p: p.poll() is not None or _netns_of(p.pid) not in (None, own), settle), f"agent-{k}"
+        assert _netns_of(p.pid) != own, f"agent-{k} runs in the root namespace"
+
+
+def _wait_for_sim(procs: dict[str, subprocess.Popen], out: Path, timeout: float) -> None:
+    """The sim ends with exit code 0 within ``timeout`` seconds (its log's tail otherwise)."""
+    try:
+        assert procs["sim"].wait(timeout=timeout) == 0, (out / "logs" / "sim.log").read_text()[-3000:]
+    except subprocess.TimeoutExpired:
+        pytest.fail("the sim did not finish: " + (out / "logs" / "sim.log").read_text()[-3000:])
 
 
 def _netns_of(pid: int) -> str | None:
@@ -237,17 +247,8 @@ def test_twenty_agents_as_clients_of_one_router_across_namespaces(lab20, tmp_pat
         assert _wait(ready.is_file, 30), (out / "logs" / "router.log").read_text()[-2000:]
         for role in ("sim", "radio"):
             procs[role] = _start(cmds[role], out / "logs" / f"{role}.log")
-        for k, ns in enumerate(lab20.namespaces):
-            procs[f"agent-{k}"] = _start(cmds[f"agent-{k}"], out / "logs" / f"agent-{k}.log", netns=ns)
-        own = os.readlink("/proc/self/ns/net")
-        for k in range(n):
-            p = procs[f"agent-{k}"]
-            assert _wait(lambda p=p: p.poll() is not None or _netns_of(p.pid) not in (None, own), 20), f"agent-{k}"
-            assert _netns_of(p.pid) != own, f"agent-{k} runs in the root namespace"
-        try:
-            assert procs["sim"].wait(timeout=480) == 0, (out / "logs" / "sim.log").read_text()[-3000:]
-        except subprocess.TimeoutExpired:
-            pytest.fail("the sim did not finish: " + (out / "logs" / "sim.log").read_text()[-3000:])
+        _start_agents_in_namespaces(procs, cmds, lab20, out, settle=20)
+        _wait_for_sim(procs, out, 480)
         nodes = [name for name in procs if name != "router"]
         assert _wait(lambda: all(procs[x].poll() is not None for x in nodes), 60), "a node did not stop"
         codes = {name: procs[name].returncode for name in nodes}
