@@ -85,18 +85,8 @@ class Minds:
         """Write each robot's sensed window into its self maps (O_s, E_s) and keep the robots
         its sensor sees (``patches.robots``) for this tick's :meth:`view`."""
         self.sensed = patches.robots
-        h, w = self.shape
-        p = patches.sensed.shape[-1]
-        for i in range(self.n):
-            r0, c0 = (int(v) for v in patches.origin[i])
-            ra, rb = max(r0, 0), min(r0 + p, h)
-            ca, cb = max(c0, 0), min(c0 + p, w)
-            if ra >= rb or ca >= cb:
-                continue
-            seen = patches.sensed[i, ra - r0 : rb - r0, ca - c0 : cb - c0]
-            obst = patches.obstacles[i, ra - r0 : rb - r0, ca - c0 : cb - c0]
-            bitmaps.assign_region(self.self_obs[i], ra, ca, obst, seen)
-            bitmaps.or_region(self.self_exp[i], ra, ca, seen)
+        bitmaps.write_patches(self.self_obs, self.self_exp, self.shape[1], patches.origin, patches.sensed,
+                              patches.obstacles)
 
     # ------------------------------------------------------------------ radio in
     def _reject(self, kind: str, detail: str) -> None:
