@@ -66,21 +66,22 @@ def test_scenario_file_gives_identical_metrics_in_both_runtimes(tmp_path):
 
 def test_process_events_kill_restart_pause_resume_agents(tmp_path):
     plan = parse_fault_plan({"event": [
-        {"tick": 20, "kill": "agent:2", "restart_after": 15},
-        # Pausing robot 1 right after the restart holds the lockstep world (each tick waits the
-        # 2 s deadline for it), so the restarted robot 2 has time to rejoin however fast the
-        # cheap planner would otherwise run the remaining ticks.
-        {"tick": 36, "pause": "agent:1", "resume_after": 8},
+        {"tick": 20, "kill": "agent:2", "restart_after": 2},
+        # Robot 1 paused over the restart holds the lockstep world (each tick waits the 0.7 s
+        # deadline for it) until tick 33, so the restarted robot 2 has several seconds to rejoin
+        # however fast the cheap planner would otherwise run the remaining ticks; at most
+        # 13 x 0.7 s, inside zenoh's 10 s lease, so the paused robot is not taken for lost.
+        {"tick": 20, "pause": "agent:1", "resume_after": 13},
         {"tick": 80, "loss": 0.5},
     ]}, "procs.toml")
     sc = replace(small_scenario(n=3, steps=130, planner="random"), faults=plan)
     out = tmp_path / "run"
-    _, metrics, _, _ = run_distributed(sc, out, distributed_options(run_timeout=200, deadline=2.0))
+    _, metrics, _, _ = run_distributed(sc, out, distributed_options(run_timeout=200, deadline=0.7))
     assert not pids_alive(out), "processes left behind"
     timeline = metrics["faults_timeline"]
     procs = [(r["action"], r["process"], r["tick"]) for r in timeline if r["kind"] == "process"]
-    assert procs == [("kill", "agent-2", 20), ("restart", "agent-2", 35), ("pause", "agent-1", 36),
-                     ("resume", "agent-1", 44)]
+    assert procs == [("kill", "agent-2", 20), ("pause", "agent-1", 20), ("restart", "agent-2", 22),
+                     ("resume", "agent-1", 33)]
     assert not any("error" in r for r in timeline), timeline
     assert all(r["at_tick"] >= r["tick"] for r in timeline if r["kind"] == "process")
     kill, restart = (r for r in timeline if r.get("process") == "agent-2")
