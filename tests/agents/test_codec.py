@@ -46,13 +46,20 @@ def test_lossless_rejects_padding_bits():
         LosslessCodec().decode([zlib.compress(words.tobytes())], (16, 16))
 
 
-def test_decode_cache_decodes_each_payload_once():
-    calls = []
+def _counting_codec(calls: list[int]) -> type[LosslessCodec]:
+    """A lossless codec class that appends the batch size of every real decode to ``calls``."""
 
     class Counting(LosslessCodec):
         def decode(self, payloads, shape):
             calls.append(len(payloads))
             return super().decode(payloads, shape)
+
+    return Counting
+
+
+def test_decode_cache_decodes_each_payload_once():
+    calls: list[int] = []
+    Counting = _counting_codec(calls)
 
     shape = (16, 16)
     maps = np.random.default_rng(1).random((2,) + shape) < 0.5
@@ -109,12 +116,8 @@ def test_lossless_decode_reports_the_first_bad_payload_in_order():
 
 
 def test_decode_cache_keeps_the_previous_tick_only():
-    calls = []
-
-    class Counting(LosslessCodec):
-        def decode(self, payloads, shape):
-            calls.append(len(payloads))
-            return super().decode(payloads, shape)
+    calls: list[int] = []
+    Counting = _counting_codec(calls)
 
     shape = (16, 16)
     maps = np.random.default_rng(4).random((3,) + shape) < 0.5
