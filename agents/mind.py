@@ -16,6 +16,7 @@ Per tick, in this order (docs/design.md "One clock"):
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from collections.abc import Sequence
 
@@ -105,7 +106,14 @@ class Minds:
             self._reject("wrong_codec", f"codec {msg.codec!r}, expected {self.codec.name!r}")
             return False
         for name in ("position", "velocity", "target"):
-            v = np.asarray(getattr(msg, name))
+            v = getattr(msg, name)
+            if type(v) is np.ndarray and v.shape == (2,) and v.dtype == np.float64:
+                # what the wire decoders give: two float checks, no numpy call per message
+                if math.isfinite(v[0]) and math.isfinite(v[1]):
+                    continue
+                self._reject("bad_state", f"{name} of robot {msg.sender} is not 2 finite numbers")
+                return False
+            v = np.asarray(v)
             if v.shape != (2,) or not np.all(np.isfinite(v)):
                 self._reject("bad_state", f"{name} of robot {msg.sender} is not 2 finite numbers")
                 return False
@@ -147,35 +155,49 @@ class Minds:
         """
         n, m_max = self.n, self.cfg.max_neighbours
         self._cache.clear()
-        usable = [sorted((m for m in deliveries[i] if self._usable(i, m)), key=lambda m: m.sender) for i in range(n)]
-        # One message per sender: a duplicate (radio retransmission) keeps the newest tick.
-        usable = [list({m.sender: m for m in sorted(row, key=lambda m: m.tick)}.values()) for row in usable]
-        usable = [sorted(row, key=lambda m: m.sender) for row in usable]
+        # One message per sender: a duplicate (radio retransmission) keeps the newest tick (the
+        # last delivered among equal ticks); one stable sort by (sender, tick) orders them so.
+        usable = []
+        for i in range(n):
+            latest = {m.sender: m for m in sorted((m for m in deliveries[i] if self._usable(i, m)),
+                                                  key=lambda m: (m.sender, m.tick))}
+            usable.append(list(latest.values()))
         # Choose, decode the chosen; a neighbour whose maps do not decode is dropped and the
         # choice is made again without it (decoding only the chosen keeps latents cheap).
         while True:
             nbrs = self._choose(pos, usable)
-            chosen = [(i, j, next(m for m in usable[i] if m.sender == nbrs.ids[i, j]))
-                      for i in range(n) for j in range(m_max) if nbrs.ids[i, j] >= 0]
+            chosen = []
+            for i in np.flatnonzero((nbrs.ids >= 0).any(axis=1)).tolist():
+                by_sender = {m.sender: m for m in usable[i]}
+                chosen += [(i, j, by_sender[int(s)]) for j, s in enumerate(nbrs.ids[i].tolist()) if s >= 0]
             obs, exp, ok = self._decode([c[2] for c in chosen]) if chosen else (np.empty(0), np.empty(0), np.ones(0, bool))
             if ok.all():
                 break
             bad = {id(c[2]) for c, good in zip(chosen, ok) if not good}
             usable = [[m for m in row if id(m) not in bad] for row in usable]
+        peers = self.peers
         for i, row in enumerate(usable):
-            for msg in row:
-                s = msg.sender
-                if msg.tick >= self.peers.last_tick[i, s]:
-                    self.peers.last_tick[i, s] = msg.tick
-                    self.peers.position[i, s] = msg.position
-                    self.peers.velocity[i, s] = msg.velocity
-                    self.peers.target[i, s] = msg.target
+            if not row:
+                continue
+            senders = np.fromiter((m.sender for m in row), np.int64, len(row))
+            ticks = np.fromiter((m.tick for m in row), np.int64, len(row))
+            newer = ticks >= peers.last_tick[i, senders]
+            if not newer.all():
+                senders, ticks = senders[newer], ticks[newer]
+                row = [m for m, keep in zip(row, newer.tolist()) if keep]
+            state = np.array([(m.position, m.velocity, m.target) for m in row], dtype=np.float64).reshape(-1, 3, 2)
+            peers.last_tick[i, senders] = ticks
+            peers.position[i, senders] = state[:, 0]
+            peers.velocity[i, senders] = state[:, 1]
+            peers.target[i, senders] = state[:, 2]
         (h, w), wq = self.shape, self.self_obs.shape[-1]
         soft = self.soft and bool(chosen)  # nobody heard: the packed program, no float maps
         nbr_exp = np.zeros((n, m_max, h, wq), dtype=np.uint64)
         nbr_obs = np.zeros((n, m_max, h, w), np.float32) if soft else np.zeros_like(nbr_exp)
-        for (i, j, _), o, e in zip(chosen, obs, exp):
-            nbr_obs[i, j], nbr_exp[i, j] = o, e
+        if chosen:
+            ii = np.fromiter((c[0] for c in chosen), np.int64, len(chosen))
+            jj = np.fromiter((c[1] for c in chosen), np.int64, len(chosen))
+            nbr_obs[ii, jj], nbr_exp[ii, jj] = obs, exp
         fuse = fuse_soft if soft else fuse_packed
         self.fused_obs, self.fused_exp = fuse(
             self.self_obs, self.self_exp, self.fused_obs, self.fused_exp, nbr_obs, nbr_exp, nbrs.real, self.cfg.trust
@@ -189,15 +211,13 @@ class Minds:
         if k == 0:
             return virtual_neighbours(pos, self.cfg.max_neighbours, self.shape)
         cand_ids = np.full((n, k), -1, dtype=np.int64)
-        cand_pos = np.zeros((n, k, 2))
-        cand_vel = np.zeros((n, k, 2))
-        cand_tgt = np.zeros((n, k, 2))
-        for i, row in enumerate(usable):
-            for j, msg in enumerate(row):
-                cand_ids[i, j] = msg.sender
-                cand_pos[i, j] = msg.position
-                cand_vel[i, j] = msg.velocity
-                cand_tgt[i, j] = msg.target
+        cand = np.zeros((n, k, 3, 2))  # position, velocity, target
+        flat = [m for row in usable for m in row]
+        ii = np.repeat(np.arange(n), [len(row) for row in usable])
+        jj = np.fromiter((j for row in usable for j in range(len(row))), np.int64, len(flat))
+        cand_ids[ii, jj] = np.fromiter((m.sender for m in flat), np.int64, len(flat))
+        cand[ii, jj] = np.array([(m.position, m.velocity, m.target) for m in flat], dtype=np.float64).reshape(-1, 3, 2)
+        cand_pos, cand_vel, cand_tgt = cand[:, :, 0], cand[:, :, 1], cand[:, :, 2]
         return choose_neighbours(
             np.asarray(pos, dtype=np.float64), self.ids, cand_ids, cand_pos, cand_vel, cand_tgt,
             self.cfg.max_neighbours, self.shape, self.comm_range,

@@ -141,20 +141,20 @@ def choose_neighbours(
         valid &= dist <= comm_range
     # primary key: valid first; then distance; then id (lexsort's last key is the primary)
     order = np.lexsort((cand_ids, np.where(valid, dist, np.inf), ~valid), axis=-1)[:, :m_out]
-
-    def gather(a: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(a, order[..., None] if a.ndim == 3 else order, axis=1)
-
-    real = gather(valid)
-    pad = m_out - order.shape[1]  # fewer slots than M: the rest are virtual
-    corner = opposite_corner(own_pos, shape)[:, None, :]
-    ids = np.pad(np.where(real, gather(cand_ids), -1), ((0, 0), (0, pad)), constant_values=-1)
-    real3 = np.pad(real, ((0, 0), (0, pad)))[..., None]
-    pad3 = ((0, 0), (0, pad), (0, 0))
-    position = np.where(real3, np.pad(gather(cand_pos), pad3), corner)
-    velocity = np.where(real3, np.pad(gather(cand_vel), pad3), 0.0)
-    target = np.where(real3, np.pad(gather(cand_target), pad3), corner)
-    return NeighbourSet(ids=ids.astype(np.int64), position=position, velocity=velocity, target=target)
+    kept = order.shape[1]  # fewer slots than M: the rest are virtual
+    rows = np.arange(n)[:, None]
+    real = valid[rows, order]
+    corner = opposite_corner(own_pos, shape)
+    ids = np.full((n, m_out), -1, dtype=np.int64)
+    ids[:, :kept] = np.where(real, cand_ids[rows, order], -1)
+    position = np.repeat(corner[:, None, :], m_out, axis=1)
+    velocity = np.zeros((n, m_out, 2))
+    target = position.copy()
+    real3 = real[..., None]
+    position[:, :kept] = np.where(real3, cand_pos[rows, order], position[:, :kept])
+    velocity[:, :kept] = np.where(real3, cand_vel[rows, order], 0.0)
+    target[:, :kept] = np.where(real3, cand_target[rows, order], target[:, :kept])
+    return NeighbourSet(ids=ids, position=position, velocity=velocity, target=target)
 
 
 def with_sensed(neighbours: NeighbourSet, sensed: SensedRobots | None, own_pos: np.ndarray, own_ids: np.ndarray,

@@ -204,7 +204,11 @@ class EmbeddedTeam:
         inbox: list[list[ShareMessage]] = [[] for _ in self.ids]
         for receiver, deliveries in due.items():
             for d in deliveries:
-                inbox[receiver].append(replace(d.payloads[2], obstacles=d.payloads[0], explored=d.payloads[1]))
+                msg = d.payloads[2]
+                if d.payloads[0] is msg.obstacles and d.payloads[1] is msg.explored:
+                    inbox[receiver].append(msg)  # payloads as sent (bytes always are): no copy per delivery
+                else:
+                    inbox[receiver].append(replace(msg, obstacles=d.payloads[0], explored=d.payloads[1]))
         return inbox
 
     def frame(self, watch: int | None = None, explored: np.ndarray | None = None) -> Frame:

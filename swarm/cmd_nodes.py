@@ -64,6 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="restart: continue from this robot's checkpoint of this run (a fresh mind if it has none "
                         "yet; one of another run or robot is refused) and rejoin at the current tick")
+    p.add_argument("--watch-downlink", action="store_true",
+                   help="also subscribe to this robot's MAVLink downlink and count what it validates (the robot's "
+                        "state comes in its sensor frame; the downlink is for ground stations)")
     _add_sim_grace(p)
     p.set_defaults(func=_main_agent)
 
@@ -86,15 +89,19 @@ def _add_sim_grace(p: argparse.ArgumentParser) -> None:
 
 
 def _run(coro, name: str = "node") -> int:
-    """Run a node; with ``SWARM_PROFILE=DIR`` in the environment, under cProfile (DIR/<name>.prof)."""
+    """Run a node; with ``SWARM_PROFILE=DIR`` in the environment, under cProfile (DIR/<name>.prof).
+
+    The profile counts the main thread's CPU time, not wall time: two dozen nodes share a few
+    cores, so wall time would charge each function for the time other processes ran."""
     import os
 
     prof_dir = os.environ.get("SWARM_PROFILE", "")
     profiler = None
     if prof_dir:
         import cProfile
+        import time
 
-        profiler = cProfile.Profile()
+        profiler = cProfile.Profile(time.thread_time)
         profiler.enable()
     try:
         return int(asyncio.run(coro) or 0)
@@ -134,7 +141,8 @@ def _main_agent(args: argparse.Namespace) -> int:
     log = setup_logging(f"agent{args.robot}", args.verbose)
     return _run(run_agent(opts, args.robot, Path(args.keys) if args.keys else None, record=args.record,
                           snapshot_every=args.snapshot_every, log=log, checkpoint_every=args.checkpoint_every,
-                          resume=args.resume, sim_grace=args.sim_grace), f"agent-{args.robot}")
+                          resume=args.resume, sim_grace=args.sim_grace, watch_downlink=args.watch_downlink),
+                f"agent-{args.robot}")
 
 
 ROUTER_DEFAULT_LISTEN = "tcp/0.0.0.0:7447"

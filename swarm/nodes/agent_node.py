@@ -10,7 +10,9 @@ would reject it).
 
 The node (:func:`run_agent`): lockstep, it acts on its newest sensor frame of tick k once the
 radio bundle of k is in (every bundle of a tick <= k not yet used is delivered with it);
-real time, it acts on the newest frame at once with the bundles that have arrived.  It
+real time, it acts on the newest frame at once with the bundles that have arrived.  Its
+MAVLink downlink is left to ground stations unless ``--watch-downlink`` (the sensor frame
+carries the robot's exact state and tick).  It
 publishes its share message on ``radio/tx/K`` and a signed SET_POSITION_TARGET_LOCAL_NED (and a
 HEARTBEAT every 10 ticks) on ``robot/K/mavlink/up``.  Every input is validated by the
 wire / MAVLink decoders: a malformed one is dropped, counted per kind, logged once.
@@ -391,10 +393,13 @@ def resume_core(core: AgentCore, run_dir: Path, run_id: str, log) -> tuple[Check
 
 async def run_agent(opts: NodeOptions, robot: int, keys_dir: Path | None = None, record: bool = False,
                     snapshot_every: int = 0, log=None, checkpoint_every: int = CHECKPOINT_EVERY,
-                    resume: bool = False, sim_grace: float = DEFAULT_SIM_GRACE_S) -> int:
+                    resume: bool = False, sim_grace: float = DEFAULT_SIM_GRACE_S, watch_downlink: bool = False) -> int:
     """The agent process (see the module docstring).  ``checkpoint_every``: ticks between
     checkpoints (0: none); ``resume``: continue from this robot's checkpoint of this run
-    (:func:`resume_core`).  Returns the exit code (2: bad robot, key or checkpoint)."""
+    (:func:`resume_core`); ``watch_downlink``: also subscribe to the robot's MAVLink downlink
+    and count its frames (off by default: the sensor frame carries the exact state, and a
+    subscription the mind does not need costs a delivery and a signed-frame parse per tick).
+    Returns the exit code (2: bad robot, key or checkpoint)."""
     import logging
 
     log = log or logging.getLogger(f"swarm.agent{robot}")
@@ -429,7 +434,7 @@ async def run_agent(opts: NodeOptions, robot: int, keys_dir: Path | None = None,
             agent.save_checkpoint(ckpt.tick)  # the same state, counting this restart
         k = shell.keys
         inbox = shell.inbox
-        for key_expr in (agent.sensor_key, agent.rx_key, agent.down_key, k.ctl(CTL_RUN)):
+        for key_expr in (agent.sensor_key, agent.rx_key, k.ctl(CTL_RUN)) + ((agent.down_key,) if watch_downlink else ()):
             inbox.add(key_expr)
         inbox.add_alive(agent.sim_alive_key)
         inbox.add_alive(agent.radio_alive_key)

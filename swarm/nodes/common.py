@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -329,6 +330,9 @@ class NodeShell:
             # the launcher says who it is (it may be gone already, before this process got here)
             parent = int(os.environ.get("SWARM_SUPERVISOR_PID") or os.getppid())
             self._watch = loop.create_task(self._watch_parent(parent))
+        # what start-up made (modules, the scenario, the mind) lives as long as the node: frozen,
+        # the cyclic collector stops re-scanning it at every full collection during the run
+        gc.freeze()
         return self
 
     def _on_signal(self, sig: int) -> None:

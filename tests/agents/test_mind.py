@@ -89,6 +89,9 @@ def test_bad_messages_are_dropped_counted_and_never_reach_the_maps():
         replace(good, sender=0),
         replace(good, sender=1, obstacles=b"garbage"),
         replace(good, sender=1, position=np.array([np.nan, 1.0])),
+        replace(good, sender=1, velocity=np.array([1.0, -np.inf])),
+        replace(good, sender=1, target=[1.0, float("nan")]),  # not an array: the general check
+        replace(good, sender=1, target=np.array([1.0, 2.0, 3.0])),
         replace(good, sender=1, codec="latent"),
     ]
     nb = me.integrate(1, pos, [bad])
@@ -116,3 +119,39 @@ def test_bad_ids_rejected():
         Minds([3], 3, SHAPE, MindConfig(), LosslessCodec())
     with pytest.raises(ValueError, match="at least one"):
         Minds([], 3, SHAPE, MindConfig(), LosslessCodec())
+
+
+def test_duplicates_keep_the_newest_and_peer_memory_never_goes_back():
+    from dataclasses import replace
+
+    team = 5
+    others = _minds(team, team)
+    spots = [(12.0, 30.0), (20.0, 30.0), (30.0, 30.0), (40.0, 30.0), (50.0, 30.0)]
+    others.sense(_patches(spots))
+    msgs = {s: _message(others, s, 6, spots[s], target=(s, 2.0 * s)) for s in range(1, team)}
+    newer = replace(msgs[2], tick=7, position=np.array([19.0, 30.5]))
+    twin = replace(msgs[3], target=np.array([9.0, 9.0]))      # same sender and tick: the later delivery wins
+    stale = replace(msgs[4], tick=2, position=np.array([1.0, 1.0]))
+    rows = [[msgs[3], newer, msgs[2], twin, msgs[1]], [stale]]
+    me = _minds(2, team)
+    pos = np.array([[18.0, 30.0], [48.0, 30.0]])
+    me.sense(_patches(pos))
+    me.peers.last_tick[1, 4] = 5                              # row 1 heard robot 4 at tick 5 already
+    me.peers.position[1, 4] = (47.0, 29.0)
+    nb = me.integrate(8, pos, rows)
+    assert nb.ids[0].tolist() == [2, 1, 3]                    # nearest first, from the kept copies
+    assert nb.position[0, 0].tolist() == [19.0, 30.5]
+    assert me.peers.last_tick[0].tolist() == [-1, 6, 7, 6, -1]
+    assert me.peers.target[0, 3].tolist() == [9.0, 9.0]
+    assert me.peers.last_tick[1, 4] == 5 and me.peers.position[1, 4].tolist() == [47.0, 29.0]
+    # each row alone gives the same choice and memory as the batch
+    for i in range(2):
+        alone = _minds(1, team)
+        alone.ids[0] = i
+        alone.sense(_patches(pos[i:i + 1]))
+        if i == 1:
+            alone.peers.last_tick[0, 4], alone.peers.position[0, 4] = 5, (47.0, 29.0)
+        got = alone.integrate(8, pos[i:i + 1], [rows[i]])
+        assert np.array_equal(got.ids[0], nb.ids[i]) and np.array_equal(got.position[0], nb.position[i])
+        assert np.array_equal(alone.peers.last_tick[0], me.peers.last_tick[i])
+        assert np.array_equal(alone.fused_exp[0], me.fused_exp[i]) and np.array_equal(alone.fused_obs[0], me.fused_obs[i])
