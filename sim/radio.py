@@ -23,8 +23,13 @@ in ascending id, for each its receivers in ascending id (never itself), the link
 6. lost by the draw of step 3: counted ``dropped_loss``;
 7. delivered: if ``sigma > 0``, for each payload in order that is a float ndarray,
    ``noise = rng.normal(0.0, sigma, size=payload.shape)`` and the copy is
-   ``(payload.astype(float64) + noise).astype(payload.dtype)``; with ``sigma == 0`` float
-   payloads are plain copies and nothing is drawn.  Due at ``tick + 1 + latency``.
+   ``(payload.astype(float64) + noise).astype(payload.dtype)``; with ``sigma == 0`` nothing is
+   drawn and a float payload is copied once per message, read-only, the same copy for every
+   receiver of that message.  Due at ``tick + 1 + latency``.
+
+A link's draws are what counts: a draw whose value decides nothing (loss 0 or 1, or dropped
+at step 4 or 5) may be taken from its stream later, just before the link's next draw that
+matters, which leaves every value the link ever uses where the order above puts it.
 
 Airtime (both limits off by default: then steps 4 and 5 never drop, nothing else changes and
 nothing more is drawn).  Each limit is a token bucket in bytes, ``rate * airtime_burst_s``
@@ -46,7 +51,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -96,7 +101,8 @@ class LinkFaults:
 @dataclass(frozen=True)
 class Delivery:
     """One message copy on its way: from ``sender`` to ``receiver``, sent at ``sent_tick``,
-    handed over at ``due_tick``; ``payloads`` in the sender's order (float ndarrays noisy)."""
+    handed over at ``due_tick``; ``payloads`` in the sender's order (float ndarrays noisy, or
+    without noise the read-only copy every receiver of the message shares)."""
 
     receiver: int
     sender: int
@@ -107,6 +113,28 @@ class Delivery:
 
 def _is_float_array(p: Any) -> bool:
     return isinstance(p, np.ndarray) and p.dtype.kind == "f"
+
+
+_new_object = object.__new__
+
+
+def _delivery(receiver: int, sender: int, sent_tick: int, due_tick: int, payloads: tuple[Any, ...]) -> Delivery:
+    """``Delivery(...)`` without the frozen dataclass's per-field ``object.__setattr__`` (a
+    third of the cost of a delivery at N = 20); the instance is the same."""
+    d = _new_object(Delivery)
+    d.__dict__.update(receiver=receiver, sender=sender, sent_tick=sent_tick, due_tick=due_tick, payloads=payloads)
+    return d
+
+
+def _shared_copy(p: Any) -> Any:
+    """What every noiseless link delivers of payload ``p``: a float ndarray as one read-only
+    copy (the sender may reuse its buffer; receivers share the copy, so none may write it),
+    anything else as is."""
+    if not _is_float_array(p):
+        return p
+    c = p.copy()
+    c.flags.writeable = False
+    return c
 
 
 class RadioModel:
@@ -143,8 +171,12 @@ class RadioModel:
         # The streams are independent, so when a generator is made does not change its draws.
         self._seed = (seed_seq.entropy, tuple(seed_seq.spawn_key), seed_seq.pool_size)
         self._rngs: dict[Link, np.random.Generator] = {}
+        # (N, N) int64: step-3 draws a link took whose value decided nothing, not yet taken
+        # from its generator (see schedule)
+        self._skipped = np.zeros((self.n, self.n), dtype=np.int64)
         self.counts = {name: np.zeros((self.n, self.n), dtype=np.int64) for name in COUNTERS}
-        self._queue: dict[int, list[Delivery]] = {}
+        self._queue: dict[int, list[Delivery]] = {}  # due tick -> its deliveries, in the order they were scheduled
+        self._mixed: set[int] = set()  # due ticks whose deliveries more than one schedule() call queued
         self.clear_faults()
 
     # -- faults --------------------------------------------------------------------------
@@ -179,6 +211,12 @@ class RadioModel:
         channel = self._rate("channel", self._pick(faults.channel, self.cfg.channel))
         self.faults = faults
         self.loss, self.latency, self.sigma, self.down = loss, latency, sigma, down
+        # (N, N) bool: links whose step-3 draw decides (0 < loss < 1), links that always lose
+        # (``random() < 1`` always holds); every other link never loses by the draw
+        self._coin = (loss > 0) & (loss < 1)
+        self._sure_loss = loss >= 1
+        self._any_coin, self._any_sure_loss, self._any_down = bool(self._coin.any()), bool(self._sure_loss.any()), \
+            bool(down.any())
         self._tx_tokens = self._bucket(self._tx_tokens, self.bandwidth, bandwidth)
         self._rx_tokens = self._bucket(self._rx_tokens, self.channel, channel)
         self.bandwidth, self.channel = bandwidth, channel
@@ -239,66 +277,127 @@ class RadioModel:
         :meth:`pop_due`.
         """
         senders = np.asarray(senders, dtype=np.int64).reshape(-1)
+        ids = senders.tolist()
         positions = np.asarray(positions, dtype=np.float64).reshape(self.n, 2)
         listen = np.zeros(self.n, dtype=bool)
-        listen[np.arange(self.n) if receivers is None else np.asarray(receivers, dtype=np.int64)] = True
-        if ((senders < 0) | (senders >= self.n)).any():
-            raise ValueError(f"sender ids {senders.tolist()} outside 0..{self.n - 1}")
-        if len(np.unique(senders)) != len(senders):
+        if receivers is None:
+            listen[:] = True
+        else:
+            listen[np.asarray(receivers, dtype=np.int64)] = True
+        if ids and (min(ids) < 0 or max(ids) >= self.n):
+            raise ValueError(f"sender ids {ids} outside 0..{self.n - 1}")
+        if len(set(ids)) != len(ids):
             raise ValueError("a robot sends at most one message per tick")
         fetch: Callable[[int], Sequence[Any]]
         if callable(payloads):
             fetch = payloads
         else:
-            by_sender = dict(zip(senders.tolist(), payloads))
+            by_sender = dict(zip(ids, payloads))
             if len(by_sender) != len(senders):
                 raise ValueError(f"{len(senders)} senders but {len(payloads)} payload lists")
             fetch = by_sender.__getitem__
 
-        d = positions[:, None, :] - positions[None, :, :]
-        in_range = d[..., 0] ** 2 + d[..., 1] ** 2 <= self.comm_range * self.comm_range
+        x, y = positions[:, 0], positions[:, 1]
+        in_range = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2 <= self.comm_range * self.comm_range
         tx_ok, rx_ok = self._airtime(int(tick), senders, sizes, in_range, listen)
-        # Steps 1-2 of the draw order take no draw, so they are whole-matrix counts; only the
-        # links left (row-major order = senders ascending, then receivers ascending) loop.
+        # The outcome of every link is a whole-matrix decision; only the links whose step-3 draw
+        # decides between loss and delivery (0 < loss < 1) draw now, one by one.  Every other
+        # link that reaches step 3 draws too, but its value decides nothing, so the draw is only
+        # counted (``_skipped``) and the generator advanced past it when the link next needs a
+        # value: the streams are per link, so the order across links does not matter.
         offered = np.zeros((self.n, self.n), dtype=bool)
         offered[senders] = listen[None, :]
         np.fill_diagonal(offered, False)
-        self.counts["sent"] += offered
-        self.counts["dropped_fault"] += offered & self.down
-        self.counts["dropped_range"] += offered & ~self.down & ~in_range
+        counts = self.counts
+        counts["sent"] += offered
+        if self._any_down:
+            counts["dropped_fault"] += offered & self.down
+            offered &= ~self.down
+        counts["dropped_range"] += offered & ~in_range
+        drawn = offered & in_range  # (N, N): the links that reach step 3
+        ok = drawn
+        if tx_ok is not None:
+            ok = ok & tx_ok[:, None]
+            counts["dropped_bandwidth"] += drawn & ~ok
+        if rx_ok is not None:
+            heard = ok & rx_ok
+            counts["dropped_channel"] += ok & ~heard
+            ok = heard
+        if self._any_coin:
+            coin = ok & self._coin
+            self._skipped += drawn & ~coin
+        else:
+            coin = None
+            self._skipped += drawn
+        delivered = ok
+        if self._any_sure_loss or coin is not None:
+            lost = ok & self._sure_loss
+            if coin is not None and coin.any():
+                ra, rb = np.nonzero(coin)
+                draws = np.array([self._link_rng(a, b).random() for a, b in zip(ra.tolist(), rb.tolist())])
+                lost[ra, rb] = draws < self.loss[ra, rb]
+            counts["dropped_loss"] += lost
+            delivered = ok & ~lost
+        counts["delivered"] += delivered
         out: list[Delivery] = []
-        fetched: dict[int, tuple[Any, ...]] = {}
-        for a, b in zip(*(idx.tolist() for idx in np.nonzero(offered & ~self.down & in_range))):
-            rng = self._link_rng(a, b)
-            lost = rng.random() < self.loss[a, b]
-            if tx_ok is not None and not tx_ok[a]:
-                self.counts["dropped_bandwidth"][a, b] += 1
-                continue
-            if rx_ok is not None and not rx_ok[a, b]:
-                self.counts["dropped_channel"][a, b] += 1
-                continue
-            if lost:
-                self.counts["dropped_loss"][a, b] += 1
-                continue
-            items = fetched.get(a)
-            if items is None:
-                items = fetched[a] = tuple(fetch(a))
-            sigma = float(self.sigma[a, b])
-            copies = tuple(self._transmit(p, sigma, rng) for p in items)
-            due = int(tick) + 1 + int(self.latency[a, b])
-            delivery = Delivery(receiver=b, sender=a, sent_tick=int(tick), due_tick=due, payloads=copies)
-            self._queue.setdefault(due, []).append(delivery)
-            out.append(delivery)
-            self.counts["delivered"][a, b] += 1
+        per_sender = np.count_nonzero(delivered, axis=1)
+        hit = np.flatnonzero(per_sender)
+        if not hit.size:
+            return out
+        rows, cols = np.nonzero(delivered)
+        t = int(tick)
+        receivers_of = cols.tolist()
+        dues = (self.latency[rows, cols] + (t + 1)).tolist()
+        sigmas = self.sigma[rows, cols].tolist()
+        fresh: set[int] = set()  # due ticks whose queue this call opened
+        lo = 0
+        # rows of ``delivered`` in order: sender ascending, then receiver ascending
+        for a, hi in zip(hit.tolist(), np.cumsum(per_sender[hit]).tolist()):
+            items = tuple(fetch(a))
+            floats = any(_is_float_array(p) for p in items)
+            clean = tuple(_shared_copy(p) for p in items) if floats else items
+            bs, due_a = receivers_of[lo:hi], dues[lo:hi]
+            if floats and any(sg > 0.0 for sg in sigmas[lo:hi]):
+                made = [_delivery(b, a, t, due, self._noisy(a, b, sg, items) if sg > 0.0 else clean)
+                        for b, due, sg in zip(bs, due_a, sigmas[lo:hi])]
+            else:
+                made = [_delivery(b, a, t, due, clean) for b, due in zip(bs, due_a)]
+            if min(due_a) == max(due_a):
+                self._due_queue(due_a[0], fresh).extend(made)
+            else:
+                for dlv in made:
+                    self._due_queue(dlv.due_tick, fresh).append(dlv)
+            out.extend(made)
+            lo = hi
         return out
 
+    def _due_queue(self, due: int, fresh: set[int]) -> list[Delivery]:
+        """The queue of deliveries due at ``due``, opened if need be; ``fresh``: the due ticks
+        whose queue the current :meth:`schedule` call opened (a queue that another call opened
+        is marked ``_mixed``: its order is no longer (sender, receiver))."""
+        bucket = self._queue.get(due)
+        if bucket is None:
+            bucket = self._queue[due] = []
+            fresh.add(due)
+        elif due not in fresh:
+            self._mixed.add(due)
+        return bucket
+
     def _link_rng(self, a: int, b: int) -> np.random.Generator:
-        """The generator of directed link ``a -> b`` (module docstring: its stream), made on first use."""
+        """The generator of directed link ``a -> b`` (module docstring: its stream), made on first
+        use, advanced past the draws counted in ``_skipped``."""
         rng = self._rngs.get((a, b))
         if rng is None:
             entropy, key, pool = self._seed
-            rng = self._rngs[(a, b)] = np.random.default_rng(
-                np.random.SeedSequence(entropy, spawn_key=key + (a, b), pool_size=pool))
+            # what default_rng(seed sequence) makes, spelt out: the advance below needs PCG64
+            rng = self._rngs[(a, b)] = np.random.Generator(np.random.PCG64(
+                np.random.SeedSequence(entropy, spawn_key=key + (a, b), pool_size=pool)))
+        skipped = self._skipped.item(a, b)
+        if skipped:
+            # each step-3 draw (random()) takes one 64-bit PCG64 step, and no draw of a link
+            # leaves a buffered 32-bit half behind, so advancing equals drawing and discarding
+            cast(np.random.PCG64, rng.bit_generator).advance(skipped)
+            self._skipped[a, b] = 0
         return rng
 
     @property
@@ -349,23 +448,29 @@ class RadioModel:
             self._rx_tokens = tokens
         return tx_ok, rx_ok
 
-    @staticmethod
-    def _transmit(p: Any, sigma: float, rng: np.random.Generator) -> Any:
-        if not _is_float_array(p):
-            return p
-        if sigma > 0.0:
-            noise = rng.normal(0.0, sigma, size=p.shape)
-            return (p.astype(np.float64) + noise).astype(p.dtype)
-        return p.copy()
+    def _noisy(self, a: int, b: int, sigma: float, items: tuple[Any, ...]) -> tuple[Any, ...]:
+        """The payloads ``items`` through link ``a -> b`` with noise ``sigma > 0`` (module
+        docstring, step 7): float ndarrays noised in order from the link's stream, the rest as is."""
+        rng = self._link_rng(a, b)
+        return tuple((p.astype(np.float64) + rng.normal(0.0, sigma, size=p.shape)).astype(p.dtype)
+                     if _is_float_array(p) else p for p in items)
 
     def pop_due(self, tick: int) -> dict[int, list[Delivery]]:
         """Remove and return every queued delivery with ``due_tick <= tick``, grouped per
         receiver (ascending), each list ordered by (due_tick, sender, sent_tick)."""
         due = sorted(t for t in self._queue if t <= tick)
         grouped: dict[int, list[Delivery]] = {}
+        mixed = False
         for t in due:
+            if t in self._mixed:
+                self._mixed.discard(t)
+                mixed = True
             for dlv in self._queue.pop(t):
                 grouped.setdefault(dlv.receiver, []).append(dlv)
+        if not mixed:
+            # each queue came from one schedule() call, in sender order, and they are taken
+            # in due order: every list is in order already
+            return {r: grouped[r] for r in sorted(grouped)}
         return {
             r: sorted(grouped[r], key=lambda x: (x.due_tick, x.sender, x.sent_tick)) for r in sorted(grouped)
         }

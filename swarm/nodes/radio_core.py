@@ -10,6 +10,7 @@ import math
 import struct
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from sim.radio import Delivery, LinkFaults, LinkParams, RadioModel
 
 from ..scenario import Scenario
 from ..wire.control import FaultCommand
-from ..wire.share import encode_bundle, encode_share
+from ..wire.share import encode_framed_bundle, encode_share, frame_bin
 
 __all__ = ["RadioCore", "faults_after", "faults_state", "faults_from_state", "load_radio_state", "FAULTS_FILE",
            "PROGRESS_FILE", "PROGRESS_RECORD", "command_dict", "command_from_dict"]
@@ -167,7 +168,8 @@ class RadioCore:
         self.faults = LinkFaults()
         self.plan = sc.faults
         self.plan_tick = -1
-        self._encoded: dict[int, bytes] = {}
+        # id(Delivery) -> (its message's bytes, the same framed as a msgpack bin), until it is due
+        self._encoded: dict[int, tuple[bytes, bytes]] = {}
 
     def apply_plan(self, tick: int) -> list[dict]:
         """Set the plan's radio events with ``plan_tick < tick' <= tick`` (in order, the radio set
@@ -201,14 +203,25 @@ class RadioCore:
         if not senders:
             return 0
         msgs = [shares[s][1] for s in senders]
+        sizes = [m.payload_bytes() for m in msgs]
         out = self.model.schedule(tick, senders, positions, [[m.obstacles, m.explored, m] for m in msgs],
-                                  receivers=None if receivers is None else np.flatnonzero(receivers),
-                                  sizes=[m.payload_bytes() for m in msgs])
+                                  receivers=None if receivers is None else np.flatnonzero(receivers), sizes=sizes)
+        # the receivers of a noiseless message share one payload tuple (and come one after the
+        # other): check and frame it once
+        pairs: list[tuple[bytes, bytes]] = []
+        last: Any = None
+        last_sender = -1
+        pair = (b"", b"")
         for d in out:
-            raw, msg = shares[d.sender]
-            self._encoded[id(d)] = raw if self._untouched(d, msg) else encode_share(
-                replace(msg, obstacles=d.payloads[0], explored=d.payloads[1]))
-        return int(sum(m.payload_bytes() for m in msgs))
+            if d.payloads is not last or d.sender != last_sender:
+                last, last_sender = d.payloads, d.sender
+                raw, msg = shares[d.sender]
+                if not self._untouched(d, msg):
+                    raw = encode_share(replace(msg, obstacles=last[0], explored=last[1]))
+                pair = (raw, frame_bin(raw))
+            pairs.append(pair)
+        self._encoded.update(zip(map(id, out), pairs))
+        return int(sum(sizes))
 
     @staticmethod
     def _untouched(d: Delivery, msg: ShareMessage) -> bool:
@@ -222,8 +235,13 @@ class RadioCore:
 
     def deliveries(self, tick: int) -> dict[int, list[bytes]]:
         """The encoded share messages due at ``tick`` per receiver (pop_due order)."""
+        return {r: [raw for raw, _ in pairs] for r, pairs in self._due(tick).items()}
+
+    def _due(self, tick: int) -> dict[int, list[tuple[bytes, bytes]]]:
+        """:meth:`deliveries`, each message as (its bytes, the same framed as a msgpack bin)."""
         due = self.model.pop_due(tick)
-        return {r: [self._encoded.pop(id(d)) for d in ds] for r, ds in due.items()}
+        encoded = self._encoded
+        return {r: [encoded.pop(id(d)) for d in ds] for r, ds in due.items()}
 
     def drop_queued(self) -> int:
         """Forget every queued delivery (a rewind of the clock); returns how many there were."""
@@ -233,8 +251,9 @@ class RadioCore:
 
     def bundles(self, tick: int, receivers: np.ndarray) -> dict[int, bytes]:
         """One bundle per receiver in ``receivers`` (N,) bool, empty ones included."""
-        due = self.deliveries(tick)
-        return {int(r): encode_bundle(int(r), tick, due.get(int(r), [])) for r in np.flatnonzero(receivers)}
+        due = self._due(tick)
+        return {r: encode_framed_bundle(r, tick, [framed for _, framed in due.get(r, ())])
+                for r in np.flatnonzero(receivers).tolist()}
 
 
 def command_dict(cmd: FaultCommand) -> dict:

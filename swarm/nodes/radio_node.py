@@ -133,6 +133,7 @@ class _Radio:
         self.world_repeats = 0
         self.sim_lost_at: float | None = None
         self.sim_restarts = 0
+        self._expected_cache: tuple | None = None  # (world, alive bytes, robots expected): see _expected
         self.rewind_pending = False
         self.rewound_early = False
         self.rewinds: list[dict] = []
@@ -404,6 +405,15 @@ class _Radio:
             self.first_tick = tick
         self.mark_progress(tick)
 
+    def _expected(self, w) -> frozenset[int]:
+        """The robots whose share message of world ``w``'s tick the radio waits for (live and
+        alive); cached, as each arrival of a share asks again."""
+        alive = self.alive.tobytes()
+        cached = self._expected_cache
+        if cached is None or cached[0] is not w or cached[1] != alive:
+            cached = self._expected_cache = (w, alive, frozenset(np.flatnonzero(w.live & self.alive).tolist()))
+        return cached[2]
+
     def advance_lockstep(self) -> float | None:
         """Do what can be done now; returns seconds until the current deadline (None: none)."""
         while self.next_sched is not None:
@@ -418,10 +428,9 @@ class _Radio:
             if k not in self.worlds:
                 return None
             w, arrived = self.worlds[k]
-            expected = w.live & self.alive
             got = self.shares.get(k, {})
-            missing = [r for r in np.flatnonzero(expected) if int(r) not in got]
-            if missing:
+            expected = self._expected(w)
+            if not got.keys() >= expected:
                 first = self.restarts and self.first_tick is None  # shares sent before it could hear them
                 limit = self.opts.deadline
                 if first:
@@ -429,7 +438,7 @@ class _Radio:
                 left = None if limit is None else arrived + limit - time.monotonic()
                 if left is None or left > 0:
                     return left
-                for r in missing:
+                for r in sorted(expected - got.keys()):
                     if first:
                         self.lost_in_flight["first_tick_missing"] += 1
                         continue
@@ -496,10 +505,7 @@ class _Radio:
             item = await self.shell.next(max(left, 0.0))
             if item is not None:
                 self.handle(item)
-                while True:  # everything already queued, before advancing again
-                    item = await self.shell.next(0)
-                    if item is None:
-                        break
+                for item in self.shell.inbox.drain_nowait():  # everything already queued, before advancing again
                     self.handle(item)
         if self.terminated:
             return "terminated"

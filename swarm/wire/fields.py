@@ -30,6 +30,7 @@ __all__ = [
     "Limits",
     "DEFAULT_LIMITS",
     "pack",
+    "pack_bin",
     "unpack",
     "check_header",
     "check_fields",
@@ -73,6 +74,11 @@ DEFAULT_LIMITS = Limits()
 
 def pack(obj: dict) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
+
+
+def pack_bin(data: bytes) -> bytes:
+    """``data`` as one msgpack bin: what :func:`pack` writes for a bytes value."""
+    return msgpack.packb(bytes(data), use_bin_type=True)
 
 
 def unpack(data: Any, limits: Limits) -> Any:
@@ -129,7 +135,20 @@ def check_header(obj: Any, tag: str | tuple[str, ...]) -> dict:
     return obj
 
 
+_FIELD_SETS: dict[tuple, tuple[frozenset[str], frozenset[str]]] = {}
+"""(required, optional) -> (required set, allowed set) of the messages decoded so far (a few kinds)."""
+
+
 def check_fields(obj: dict, required: Sequence[str], optional: Sequence[str] = ()) -> None:
+    """Every name in ``required`` is in ``obj`` and every key of ``obj`` is ``v``, ``t`` or in
+    ``required``/``optional``; WireError (the first missing one, else the first unknown one)."""
+    key = (tuple(required), tuple(optional))
+    sets = _FIELD_SETS.get(key)
+    if sets is None:
+        sets = _FIELD_SETS[key] = (frozenset(required), frozenset(required) | frozenset(optional) | {"v", "t"})
+    keys = obj.keys()
+    if keys >= sets[0] and keys <= sets[1]:
+        return
     for name in required:
         if name not in obj:
             raise WireError("missing_field", name)
@@ -205,6 +224,13 @@ def vec2_bytes(a: Any, name: str) -> bytes:
 
 
 def vec2_field(obj: dict, name: str, limits: Limits) -> np.ndarray:
+    """(2,) float64 from 16 bytes of little-endian float64, finite and within ``max_abs_coord``."""
+    value = obj[name]
+    m = limits.max_abs_coord
+    if type(value) is bytes and len(value) == 16 and m < math.inf:
+        x, y = _F8x2.unpack(value)
+        if -m <= x <= m and -m <= y <= m:  # false for NaN, and for infinities as m is finite
+            return np.array((x, y), dtype=np.float64)
     x, y = _F8x2.unpack(bin_field(obj, name, 16))
     if not (math.isfinite(x) and math.isfinite(y)):
         raise WireError("not_finite", f"{name}=({x}, {y})")

@@ -18,22 +18,27 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from agents.types import Payload, ShareMessage
 
+from ..keys import MAX_ROBOT_ID
 from .fields import (
     DEFAULT_LIMITS,
+    MAX_TICK,
     SCHEMA_VERSION,
     Limits,
     check_expected,
     check_fields,
     check_header,
     pack,
+    pack_bin,
     robot_field,
     str_field,
     tick_field,
@@ -43,7 +48,8 @@ from .fields import (
 )
 from .rejects import WireError
 
-__all__ = ["PAYLOAD_DTYPES", "RadioBundle", "encode_share", "decode_share", "encode_bundle", "decode_bundle"]
+__all__ = ["PAYLOAD_DTYPES", "RadioBundle", "encode_share", "decode_share", "encode_bundle", "decode_bundle", "frame_bin",
+           "encode_framed_bundle"]
 
 PAYLOAD_DTYPES: dict[str, np.dtype] = {"float32": np.dtype("<f4"), "float16": np.dtype("<f2"), "int8": np.dtype("i1")}
 
@@ -133,7 +139,56 @@ def encode_share(msg: ShareMessage) -> bytes:
     return pack(_share_dict(msg))
 
 
+_SHARE_KEYS = frozenset(("v", "t", "id", "tick", "pos", "vel", "target", "codec", "obst", "expl"))
+_F8x2 = struct.Struct("<2d")
+_CODECS_SEEN: set[str] = set()
+"""Codec names that matched :data:`_CODEC_NAME` (the few a run uses; capped, hostile input may send many)."""
+_CODECS_SEEN_MAX = 64
+
+
 def _share_from(obj: Any, expect_id: int | None, limits: Limits) -> ShareMessage:
+    """The share message in the msgpack map ``obj``; WireError (the first problem, in the
+    order of :func:`_share_checked`) when it is not one.
+
+    One pass of plain comparisons accepts a well-formed message; anything it does not accept
+    goes through :func:`_share_checked`, so what is accepted, and the kind of every reject, is
+    the field-by-field validation's.  The comparisons only ever accept what that validation
+    accepts: ``-m <= x <= m`` is false for NaN, and for infinities while ``m`` is finite."""
+    if type(obj) is dict and obj.keys() == _SHARE_KEYS and obj["t"] == "share":
+        v, sender, tick = obj["v"], obj["id"], obj["tick"]
+        pos, vel, target = obj["pos"], obj["vel"], obj["target"]
+        m = limits.max_abs_coord
+        if (type(v) is int and v == SCHEMA_VERSION and type(sender) is int and 0 <= sender <= MAX_ROBOT_ID
+                and (expect_id is None or sender == expect_id) and type(tick) is int and 0 <= tick <= MAX_TICK
+                and type(pos) is bytes and len(pos) == 16 and type(vel) is bytes and len(vel) == 16
+                and type(target) is bytes and len(target) == 16 and m < math.inf):
+            px, py = _F8x2.unpack(pos)
+            vx, vy = _F8x2.unpack(vel)
+            tx, ty = _F8x2.unpack(target)
+            if (-m <= px <= m and -m <= py <= m and -m <= vx <= m and -m <= vy <= m and -m <= tx <= m
+                    and -m <= ty <= m):
+                # everything before the payloads is valid: from here the field-by-field checks
+                # raise what _share_checked would
+                obst, expl = obj["obst"], obj["expl"]
+                cap = limits.max_payload_bytes
+                obstacles = obst if type(obst) is bytes and len(obst) <= cap else _decode_payload(obst, "obst", limits)
+                explored = expl if type(expl) is bytes and len(expl) <= cap else _decode_payload(expl, "expl", limits)
+                codec = obj["codec"]
+                if not (type(codec) is str and codec in _CODECS_SEEN and len(codec) <= limits.max_string):
+                    codec = str_field(obj, "codec", limits, _CODEC_NAME)
+                    if len(_CODECS_SEEN) < _CODECS_SEEN_MAX:
+                        _CODECS_SEEN.add(codec)
+                # (2,) float64 each, as vec2_field makes them (a tuple of Python floats)
+                return ShareMessage(
+                    sender=sender, tick=tick, position=np.array((px, py)),
+                    velocity=np.array((vx, vy)), target=np.array((tx, ty)),
+                    obstacles=obstacles, explored=explored, codec=codec)
+    return _share_checked(obj, expect_id, limits)
+
+
+def _share_checked(obj: Any, expect_id: int | None, limits: Limits) -> ShareMessage:
+    """:func:`_share_from` field by field, in order: header, fields, id, tick, pos, vel,
+    target, obst, expl, codec."""
     obj = check_header(obj, "share")
     check_fields(obj, ("id", "tick", "pos", "vel", "target", "codec", "obst", "expl"))
     sender = robot_field(obj, "id")
@@ -159,6 +214,36 @@ def encode_bundle(receiver: int, tick: int, messages: Sequence[bytes | ShareMess
     """Deliveries for ``receiver`` at ``tick``; each item an encoded share message or a ShareMessage."""
     msgs = [m if isinstance(m, bytes) else encode_share(m) for m in messages]
     return pack({"v": SCHEMA_VERSION, "t": "rx", "to": int(receiver), "tick": int(tick), "msgs": msgs})
+
+
+def frame_bin(data: bytes) -> bytes:
+    """``data`` as one msgpack bin (header + the bytes): an item of :func:`encode_framed_bundle`,
+    framed once however many bundles carry it."""
+    return pack_bin(data)
+
+
+def _array_header(n: int) -> bytes:
+    """The msgpack header of an array of ``n`` items (fixarray, array 16 or array 32)."""
+    if n < 16:
+        return bytes((0x90 | n,))
+    if n < 1 << 16:
+        return b"\xdc" + n.to_bytes(2, "big")
+    return b"\xdd" + n.to_bytes(4, "big")
+
+
+# the map of encode_bundle, packed by hand around its two variable ints: a map of 5 entries
+# (0x85), then key, value, ... in the order of the dict literal there
+_RX_HEAD = b"".join((b"\x85", msgpack.packb("v"), msgpack.packb(SCHEMA_VERSION), msgpack.packb("t"),
+                     msgpack.packb("rx"), msgpack.packb("to")))
+_RX_TICK = msgpack.packb("tick")
+_RX_MSGS = msgpack.packb("msgs")
+
+
+def encode_framed_bundle(receiver: int, tick: int, framed: Sequence[bytes]) -> bytes:
+    """:func:`encode_bundle` (the very bytes) of messages already framed by :func:`frame_bin`:
+    the items are joined, not packed again."""
+    return b"".join((_RX_HEAD, msgpack.packb(int(receiver)), _RX_TICK, msgpack.packb(int(tick)), _RX_MSGS,
+                     _array_header(len(framed)), *framed))
 
 
 def decode_bundle(data: Any, expect_id: int | None = None, limits: Limits = DEFAULT_LIMITS) -> RadioBundle:

@@ -169,7 +169,10 @@ def test_malformed_frames_on_every_key_are_dropped_and_counted(tmp_path):
             async def inject():
                 with Bridge(session) as bridge:
                     garbage = _garbage_for(keys, 3)
-                    assert await bridge.wait_subscribers(sorted({k for k, _ in garbage if "/robot/10/" not in k}), timeout=20)
+                    # nobody in the run listens to a robot's MAVLink downlink (ground stations do; an
+                    # agent only with --watch-downlink): the network drops what is put there
+                    listened = {k for k, _ in garbage if "/robot/10/" not in k and "/mavlink/down" not in k}
+                    assert await bridge.wait_subscribers(sorted(listened), timeout=20)
                     for key, payload in garbage:
                         bridge.put(key, payload)
                     await asyncio.sleep(0.5)
@@ -186,7 +189,7 @@ def test_malformed_frames_on_every_key_are_dropped_and_counted(tmp_path):
     assert sum(rejects["radio"].values()) >= 15, rejects["radio"]  # 3 tx + faults + world keys, 5 each
     for r in range(3):
         got = rejects[f"agent-{r}"]
-        assert sum(got.values()) >= 5 + 5 + 4 + 5, got  # sensor, rx, mavlink down, ctl/run
+        assert sum(got.values()) >= 5 + 5 + 5, got  # sensor, rx, ctl/run
         assert run["agents_json"][r]["status"] == "stopped"
     assert run["sim_json"]["status"] == "ok" and run["radio_json"]["status"] == "ok"
     # dropped means dropped: nothing reached a map or a robot
