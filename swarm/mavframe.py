@@ -12,6 +12,7 @@ Framing
 
 CRC
     MAVLink's "X.25" checksum is CRC-16/MCRF4XX; :func:`x25` computes it at C speed with
+    ``fastcrc`` (which pymavlink itself depends on), or, without it, with
     :func:`binascii.crc_hqx` (the non-reflected CCITT CRC) on bit-reversed bytes.
 
 Signing (MAVLink 2)
@@ -44,6 +45,7 @@ __all__ = [
     "Cut",
     "cut_frames",
     "x25",
+    "x25_hqx",
     "check_key",
     "signing_timestamp_now",
     "SignatureCheck",
@@ -61,10 +63,22 @@ _EPOCH_2015 = 1420070400  # 2015-01-01 00:00:00 UTC, the origin of signing times
 _REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
 
 
-def x25(data: bytes) -> int:
-    """MAVLink's CRC-16/MCRF4XX of ``data`` (init 0xFFFF, reflected, no final xor)."""
+def x25_hqx(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (init 0xFFFF, reflected, no final xor), from the
+    standard library alone."""
     v = binascii.crc_hqx(data.translate(_REV8), 0xFFFF)
     return (_REV8[v & 0xFF] << 8) | _REV8[v >> 8]
+
+
+try:
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - pymavlink installs fastcrc
+    _mcrf4xx = None  # type: ignore[assignment]
+
+
+def x25(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (init 0xFFFF, reflected, no final xor)."""
+    return _mcrf4xx(data) if _mcrf4xx is not None else x25_hqx(data)
 
 
 def check_key(key: bytes) -> bytes:
@@ -150,6 +164,7 @@ class SignatureCheck:
     def __init__(self, key: bytes, new_stream_window_s: float | None = 60.0,
                  clock: Callable[[], float] = time.time) -> None:
         self.key = check_key(key)
+        self._keyed = hashlib.sha256(self.key)  # copied per frame: the key is hashed once
         self.window = None if new_stream_window_s is None else int(new_stream_window_s * 100_000)
         self._clock = clock
         self.streams: dict[tuple[int, int, int], int] = {}
@@ -158,8 +173,9 @@ class SignatureCheck:
         """None when the signed MAVLink 2 ``frame`` is genuine and new; else ``(kind, detail)``
         with kind ``bad_signature`` or ``replay``.  Only a genuine frame advances its stream."""
         sysid, compid = frame[5], frame[6]
-        sig = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
-        if not hmac.compare_digest(sig, frame[-6:]):
+        h = self._keyed.copy()
+        h.update(frame[:-6])
+        if not hmac.compare_digest(h.digest()[:6], frame[-6:]):
             return "bad_signature", f"system {sysid} component {compid}"
         link_id = frame[-SIG_LEN]
         stamp = int.from_bytes(frame[-12:-6], "little")

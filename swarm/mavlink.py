@@ -50,7 +50,10 @@ frames), returns the good messages, and counts everything else per kind in a
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
+import operator
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -60,7 +63,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .keys import check_robot_id
 from .mavframe import HDR_V2 as _HDR
-from .mavframe import IFLAG_SIGNED, SignatureCheck, check_key, cut_frames, payload_bytes, signing_timestamp_now
+from .mavframe import IFLAG_SIGNED, MAGIC_V2, SIG_LEN, SignatureCheck, check_key, cut_frames, payload_bytes, signing_timestamp_now
 from .mavframe import x25 as _x25
 from .wire.rejects import RejectCounter
 
@@ -170,18 +173,31 @@ class PositionReport:
 Message = Heartbeat | Setpoint | PositionReport
 
 
-class _Sink:
-    """pymavlink wants a file; we only pack."""
-
-    def write(self, _buf: bytes) -> None:  # pragma: no cover - never called
-        pass
-
-
 def _check_tick(tick: int) -> int:
     tick = int(tick)
     if not 0 <= tick <= MAX_TICK:
         raise ValueError(f"tick {tick} out of 0..{MAX_TICK}")
     return tick
+
+
+class _Layout:
+    """What packing one message type takes, from pymavlink's class for it: the struct of its
+    fields in wire order, its id's three bytes and its CRC extra byte."""
+
+    __slots__ = ("pack", "msgid", "extra")
+
+    def __init__(self, cls) -> None:
+        self.pack = cls.unpacker.pack
+        self.msgid = cls.id.to_bytes(3, "little")
+        self.extra = bytes((cls.crc_extra,))
+
+
+_HB = mavlink2.MAVLink_heartbeat_message
+_SP = mavlink2.MAVLink_set_position_target_local_ned_message
+_LP = mavlink2.MAVLink_local_position_ned_message
+_HB_LAYOUT, _SP_LAYOUT, _LP_LAYOUT = _Layout(_HB), _Layout(_SP), _Layout(_LP)
+_STAMP_MASK = (1 << 48) - 1  # a signing timestamp travels in 6 bytes
+_MAVLINK_VERSION = 3         # HEARTBEAT.mavlink_version, what pymavlink's heartbeat_encode puts
 
 
 class MavlinkEncoder:
@@ -191,6 +207,12 @@ class MavlinkEncoder:
     ``side="sim"``: the sim speaking for the robot's autopilot (component 1) -> :meth:`heartbeat`,
     :meth:`position`.  ``key``: 32-byte signing key (sign every frame), or None (unsigned).
     Each method returns one frame as bytes; concatenate frames to send them in one payload.
+
+    The frames are pymavlink's, byte for byte (``tests/swarm/test_mavlink.py`` compares them),
+    packed with the struct formats and CRC extras of pymavlink's message classes but without a
+    message object per frame.  :attr:`seq` counts the frames built (mod 256); a frame's signing
+    timestamp is ``max(previous + 1, now)``, so it increases along the stream however many
+    frames the caller builds and then drops.
     """
 
     def __init__(self, robot: int, side: str = "robot", key: bytes | None = None,
@@ -200,24 +222,65 @@ class MavlinkEncoder:
         self.robot = check_robot_id(robot)
         self.side = side
         self.sysid = self.robot + 1
-        comp = COMP_AGENT if side == "robot" else COMP_SIM
-        self._mav = mavlink2.MAVLink(_Sink(), srcSystem=self.sysid, srcComponent=comp)
+        self.compid = COMP_AGENT if side == "robot" else COMP_SIM
         self._clock = clock
-        if key is not None:
-            s = self._mav.signing
-            s.secret_key = check_key(key)
-            s.sign_outgoing = True
-            s.link_id = (LINK_UP if side == "robot" else LINK_DOWN) if link_id is None else int(link_id)
-            s.timestamp = signing_timestamp_now(clock)
+        self.seq = 0
+        """Sequence number of the next frame (0..255)."""
         self.signed = key is not None
+        self._key = None if key is None else check_key(key)
+        self._keyed = None if self._key is None else hashlib.sha256(self._key)  # copied per frame
+        link = (LINK_UP if side == "robot" else LINK_DOWN) if link_id is None else int(link_id)
+        self._link_id = link
+        self._link = bytes((link,)) if key is not None else b""
+        self.timestamp = signing_timestamp_now(clock) if key is not None else 0
+        """Signing: the next frame's timestamp is at least this (10 us units since 2015-01-01)."""
+        self._iflags = IFLAG_SIGNED if key is not None else 0
+        if side == "robot":
+            beat = (mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0)
+        else:
+            beat = (mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_AUTOPILOT_GENERIC, SIM_BASE_MODE, SIM_CUSTOM_MODE)
+        self._beat = beat
+        self._beat_payload: dict[int, bytes] = {}
 
-    def _pack(self, msg) -> bytes:
+    @functools.cached_property
+    def _mav(self) -> mavlink2.MAVLink:
+        """A pymavlink endpoint of this encoder's system, component and key: the factory of the
+        messages this class has no method for (``bench/fuzz.py`` builds its odd frames with it)."""
+        mav = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        if self._key is not None:
+            mav.signing.secret_key = self._key
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = self._link_id
+        return mav
+
+    def _pack(self, msg: mavlink2.MAVLink_message) -> bytes:
+        """Any pymavlink message (from :attr:`_mav`) as the next frame of this encoder's stream:
+        its sequence number and signing timestamp go on from this encoder's."""
         mav = self._mav
-        if self.signed:
-            mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp_now(self._clock))
-        buf = msg.pack(mav)
-        mav.seq = (mav.seq + 1) & 0xFF
-        return bytes(buf)
+        mav.seq = self.seq
+        if self._key is not None:
+            mav.signing.timestamp = max(self.timestamp, signing_timestamp_now(self._clock))
+        frame = bytes(msg.pack(mav))
+        self.seq = (self.seq + 1) & 0xFF
+        if self._key is not None:
+            self.timestamp = mav.signing.timestamp  # pymavlink moved it past the one it signed with
+        return frame
+
+    def _frame(self, layout: _Layout, payload: bytes) -> bytes:
+        """One MAVLink 2 frame of ``payload`` (the struct-packed fields), as pymavlink packs it."""
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 trims trailing zeros, keeping one byte
+        seq = self.seq
+        self.seq = (seq + 1) & 0xFF
+        frame = bytes((MAGIC_V2, len(body), self._iflags, 0, seq, self.sysid, self.compid)) + layout.msgid + body
+        frame += _x25(frame[1:] + layout.extra).to_bytes(2, "little")
+        if self._keyed is None:
+            return frame
+        stamp = max(self.timestamp, signing_timestamp_now(self._clock))
+        self.timestamp = stamp + 1
+        frame += self._link + (stamp & _STAMP_MASK).to_bytes(6, "little")
+        h = self._keyed.copy()
+        h.update(frame)
+        return frame + h.digest()[:6]
 
     def heartbeat(self, tick: int | None = None, system_status: int = mavlink2.MAV_STATE_ACTIVE) -> bytes:
         """HEARTBEAT with a constant mode.
@@ -227,13 +290,13 @@ class MavlinkEncoder:
         """
         if tick is not None:
             _check_tick(tick)
-        if self.side == "robot":
-            mtype, autopilot, base_mode, mode = (mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
-                                                 0, 0)
-        else:
-            mtype, autopilot = mavlink2.MAV_TYPE_GROUND_ROVER, mavlink2.MAV_AUTOPILOT_GENERIC
-            base_mode, mode = SIM_BASE_MODE, SIM_CUSTOM_MODE
-        return self._pack(self._mav.heartbeat_encode(mtype, autopilot, base_mode, mode, int(system_status)))
+        status = int(system_status)
+        payload = self._beat_payload.get(status)
+        if payload is None:
+            mtype, autopilot, base_mode, mode = self._beat
+            payload = _HB_LAYOUT.pack(mode, mtype, autopilot, base_mode, status, _MAVLINK_VERSION)
+            self._beat_payload[status] = payload
+        return self._frame(_HB_LAYOUT, payload)
 
     def setpoint(self, tick: int, accel: Sequence[float]) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED, acceleration only: ``afx, afy = accel`` (px/s^2)."""
@@ -242,19 +305,18 @@ class MavlinkEncoder:
         ax, ay = (float(v) for v in accel)
         if not (math.isfinite(ax) and math.isfinite(ay)):
             raise ValueError(f"setpoint must be finite, got ({ax}, {ay})")
-        msg = self._mav.set_position_target_local_ned_encode(
-            _check_tick(tick) * MS_PER_TICK, self.sysid, COMP_SIM, mavlink2.MAV_FRAME_LOCAL_NED,
-            ACCEL_TYPE_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, ax, ay, 0.0, 0.0, 0.0)
-        return self._pack(msg)
+        return self._frame(_SP_LAYOUT, _SP_LAYOUT.pack(
+            _check_tick(tick) * MS_PER_TICK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, ax, ay, 0.0, 0.0, 0.0,
+            ACCEL_TYPE_MASK, self.sysid, COMP_SIM, mavlink2.MAV_FRAME_LOCAL_NED))
 
     def position(self, tick: int, pos: Sequence[float], vel: Sequence[float]) -> bytes:
-        """LOCAL_POSITION_NED: ``x, y = pos``, ``vx, vy = vel``, ``z = vz = 0``."""
+        """LOCAL_POSITION_NED: ``x, y = pos``, ``vx, vy = vel``, ``z = vz = 0`` (px, px/s)."""
         if self.side != "sim":
             raise ValueError("only the sim side sends positions")
-        x, y = (float(v) for v in pos)
-        vx, vy = (float(v) for v in vel)
-        msg = self._mav.local_position_ned_encode(_check_tick(tick) * MS_PER_TICK, x, y, 0.0, vx, vy, 0.0)
-        return self._pack(msg)
+        x, y = pos
+        vx, vy = vel
+        return self._frame(_LP_LAYOUT, _LP_LAYOUT.pack(_check_tick(tick) * MS_PER_TICK, float(x), float(y), 0.0,
+                                                       float(vx), float(vy), 0.0))
 
 
 def _field_index(cls) -> dict[str, int]:
@@ -264,10 +326,13 @@ def _field_index(cls) -> dict[str, int]:
     return {name: cls.orders[i] for i, name in enumerate(cls.fieldnames)}
 
 
-_HB = mavlink2.MAVLink_heartbeat_message
-_SP = mavlink2.MAVLink_set_position_target_local_ned_message
-_LP = mavlink2.MAVLink_local_position_ned_message
 _IDX = {cls.id: _field_index(cls) for cls in (_HB, _SP, _LP)}
+_HB_TYPE, _HB_STATUS, _HB_MODE = (_IDX[_HB.id][f] for f in ("type", "system_status", "custom_mode"))
+_SP_USED = operator.itemgetter(*(_IDX[_SP.id][f] for f in ("time_boot_ms", "target_system", "target_component",
+                                                             "coordinate_frame", "type_mask", "afx", "afy", "afz")))
+_LP_USED = operator.itemgetter(*(_IDX[_LP.id][f] for f in ("time_boot_ms", "x", "y", "vx", "vy")))
+_CRC_EXTRA = {msgid: bytes((cls.crc_extra,)) for msgid, cls in _MAV_MAP.items()}
+"""Message id -> its CRC extra byte, for every message of the dialect (an id not here is unknown)."""
 
 
 class MavlinkParser:
@@ -306,6 +371,14 @@ class MavlinkParser:
         buf = payload_bytes(data, self.rejects, "garbage", "payload")
         if buf is None:
             return []
+        n = len(buf)
+        # one whole MAVLink 2 frame, the usual payload: what cut_frames would yield, without the walk
+        if n > _HDR and buf[0] == MAGIC_V2 and n == _HDR + 2 + buf[1] + (SIG_LEN if buf[2] & IFLAG_SIGNED else 0):
+            msg = self._frame(buf)
+            if msg is None:
+                return []
+            self.accepted += 1
+            return [msg]
         out: list[Message] = []
         for cut in cut_frames(buf):
             if cut.kind is not None:
@@ -325,13 +398,13 @@ class MavlinkParser:
             return None
         sysid, compid = frame[5], frame[6]
         msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-        cls = _MAV_MAP.get(msgid)
-        if cls is None:
+        extra = _CRC_EXTRA.get(msgid)
+        if extra is None:
             rej("unknown_msg", f"message id {msgid}")
             return None
         body_end = _HDR + mlen
         crc = frame[body_end] | (frame[body_end + 1] << 8)
-        if _x25(frame[1:body_end] + bytes((cls.crc_extra,))) != crc:
+        if _x25(frame[1:body_end] + extra) != crc:
             rej("bad_crc", f"message id {msgid}")
             return None
         if sysid != self.sysid:
@@ -347,46 +420,48 @@ class MavlinkParser:
                 rej(*bad)
                 return None
         elif not signed and self.require_signed:
-            rej("unsigned", f"unsigned {cls.msgname}")
+            rej("unsigned", f"unsigned {_MAV_MAP[msgid].msgname}")
             return None
         if msgid not in self.accepted_ids:
-            rej("unexpected_msg", f"{cls.msgname} from the {self.expect_from} side")
+            rej("unexpected_msg", f"{_MAV_MAP[msgid].msgname} from the {self.expect_from} side")
             return None
-        payload = frame[_HDR:body_end]
-        size = cls.unpacker.size
-        if len(payload) < size:
-            payload += bytes(size - len(payload))  # MAVLink 2 trims trailing zeros
-        values = cls.unpacker.unpack(payload[:size])
+        unpacker = _MAV_MAP[msgid].unpacker
+        size = unpacker.size
+        if mlen < size:
+            payload = frame[_HDR:body_end] + bytes(size - mlen)  # MAVLink 2 trims trailing zeros
+        else:
+            payload = frame[_HDR:_HDR + size]
+        values = unpacker.unpack(payload)
         return self._message(msgid, values, signed)
 
     # -- fields ------------------------------------------------------------------------------
     def _message(self, msgid: int, v: tuple, signed: bool) -> Message | None:
         rej = self.rejects.count
-        ix = _IDX[msgid]
         if msgid == _HB.id:
-            return Heartbeat(self.robot, self.compid, v[ix["type"]], v[ix["system_status"]], v[ix["custom_mode"]], signed)
-        ms = v[ix["time_boot_ms"]]
+            return Heartbeat(self.robot, self.compid, v[_HB_TYPE], v[_HB_STATUS], v[_HB_MODE], signed)
+        if msgid == _SP.id:
+            ms, target, target_comp, frame, mask, ax, ay, az = _SP_USED(v)
+        else:
+            ms, x, y, vx, vy = _LP_USED(v)
         if ms % MS_PER_TICK:
             rej("bad_tick", f"time_boot_ms {ms} is not a multiple of {MS_PER_TICK}")
             return None
         tick = ms // MS_PER_TICK
         if msgid == _SP.id:
-            if v[ix["target_system"]] != self.sysid or v[ix["target_component"]] != COMP_SIM:
-                rej("wrong_target", f"setpoint for {v[ix['target_system']]}/{v[ix['target_component']]}")
+            if target != self.sysid or target_comp != COMP_SIM:
+                rej("wrong_target", f"setpoint for {target}/{target_comp}")
                 return None
-            if v[ix["coordinate_frame"]] != mavlink2.MAV_FRAME_LOCAL_NED:
-                rej("bad_frame", f"coordinate frame {v[ix['coordinate_frame']]}")
+            if frame != mavlink2.MAV_FRAME_LOCAL_NED:
+                rej("bad_frame", f"coordinate frame {frame}")
                 return None
-            if v[ix["type_mask"]] != ACCEL_TYPE_MASK:
-                rej("bad_type_mask", f"type_mask {v[ix['type_mask']]}, expected {ACCEL_TYPE_MASK}")
+            if mask != ACCEL_TYPE_MASK:
+                rej("bad_type_mask", f"type_mask {mask}, expected {ACCEL_TYPE_MASK}")
                 return None
-            ax, ay, az = v[ix["afx"]], v[ix["afy"]], v[ix["afz"]]
             if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
                 rej("not_finite", f"acceleration ({ax}, {ay}, {az})")
                 return None
             return Setpoint(self.robot, tick, np.array((ax, ay), dtype=np.float64), signed)
-        x, y, vx, vy = v[ix["x"]], v[ix["y"]], v[ix["vx"]], v[ix["vy"]]
-        if not all(math.isfinite(f) for f in (x, y, vx, vy)):
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(vx) and math.isfinite(vy)):
             rej("not_finite", f"position ({x}, {y}) velocity ({vx}, {vy})")
             return None
         return PositionReport(self.robot, tick, np.array((x, y)), np.array((vx, vy)), signed)

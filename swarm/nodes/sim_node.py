@@ -9,7 +9,8 @@ The node (:func:`run_sim`), per tick k (``docs/distributed.md``):
 
 1. senses for every robot, publishes ``ctl/world`` (true positions of k, live robots), then per
    live robot its ``robot/<id>/sensor`` frame (exact float64 state, its window, and the robots
-   its range sensor sees unless robot sensing is off) and ``mavlink/down``
+   its range sensor sees unless robot sensing is off) and, while anyone subscribes to it (a
+   ground station, the telemetry node, an agent with ``--watch-downlink``), ``mavlink/down``
    (LOCAL_POSITION_NED every tick, HEARTBEAT every 10 ticks, signed with the robot's key);
 2. lockstep: waits for every live robot's signed setpoint of tick k until the deadline; a
    missing one is a failsafe (zero acceleration), counted per robot.  Real time: waits until
@@ -39,7 +40,9 @@ While the radio is gone the sim goes on (it never waits for the radio), counting
 
 from __future__ import annotations
 
+import asyncio
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -51,16 +54,16 @@ from sim.spawn import SpawnError
 from ..keys import CTL_PROGRESS, CTL_READY, CTL_RUN, CTL_WORLD, KeyExprError
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
-from ..transport import AliveEvent, Received
+from ..transport import AliveEvent, Bridge, Received, direct_callback
 from ..wire.control import RunCommand, decode_control, encode_control
 from ..wire.rejects import RejectCounter
 from ..wire.runtime import Progress, decode_ready, encode_progress, encode_world
-from ..wire.sensor import encode_sensor
+from ..wire.sensor import encode_sensors
 from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, thread_cpu, write_json
 from .sim_world import Checkpointer, CheckpointError, SimWorld, load_checkpoint
 from .timing import HEARTBEAT_EVERY
 
-__all__ = ["run_sim", "STALE_TICKS", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
+__all__ = ["run_sim", "DownlinkWatch", "STALE_TICKS", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
 
 STALE_TICKS = 10
 """Real-time mode: a setpoint older than this many ticks is not used (failsafe)."""
@@ -68,6 +71,47 @@ DEFAULT_CHECKPOINT_EVERY = 10
 """Ticks between sim checkpoints (1 s of simulated time at dt = 0.1 s)."""
 RESUME_WAIT_S = 30.0
 """A resumed sim waits at most this long (s) for the robots live at its checkpoint and the radio."""
+# ----------------------------------------------------------------------------------------------
+# who listens to the downlink
+
+
+class DownlinkWatch:
+    """Whether some subscriber anywhere matches each robot's ``robot/<id>/mavlink/down``.
+
+    The MAVLink downlink is for ground stations; nobody else needs it (the sensor frame carries
+    each robot's exact state), so the sim builds and puts a robot's frames only while
+    :attr:`wanted` says so.  A zenoh matching listener per key keeps the flag (its callback runs
+    on zenoh's thread and only sets it), so a subscriber that appears mid-run gets frames from
+    the next tick on.  ``keys[r]`` is robot r's downlink key.
+    """
+
+    def __init__(self, bridge: Bridge, keys: Sequence[str]) -> None:
+        self.wanted = [False] * len(keys)
+        self._lock = threading.Lock()
+        self._listeners = []
+        for r, key in enumerate(keys):
+            pub = bridge.publisher(key)
+            self._listeners.append(pub.declare_matching_listener(direct_callback(self._setter(r))))
+            # read after declaring, under the lock: a change the listener reports later wins
+            with self._lock:
+                status = pub.matching_status
+                self.wanted[r] = bool(getattr(status, "matching", status))
+
+    def _setter(self, r: int) -> Callable[[object], None]:
+        def on_status(status: object) -> None:
+            with self._lock:
+                self.wanted[r] = bool(getattr(status, "matching", status))
+        return on_status
+
+    def close(self) -> None:
+        for listener in self._listeners:
+            try:
+                listener.undeclare()
+            except Exception:  # noqa: BLE001 - the session or its publisher is gone already
+                pass
+        self._listeners.clear()
+
+
 # ----------------------------------------------------------------------------------------------
 # the node
 
@@ -85,6 +129,8 @@ class _Sim:
         self.up_key = {self.k.mavlink_up(r): r for r in range(n)}
         self.sensor_key = [self.k.sensor(r) for r in range(n)]
         self.down_key = [self.k.mavlink_down(r) for r in range(n)]
+        self.down_wanted: Sequence[bool] = [True] * n
+        """Per robot, whether to build and put its downlink (:class:`DownlinkWatch` keeps it in the node)."""
         self.alive_robot = {self.k.alive(r): r for r in range(n)}
         self.alive_service = {self.k.alive_service(s): s for s in ("radio", "telemetry", "launcher")}
         self.alive = np.zeros(n, dtype=bool)      # token present now
@@ -262,37 +308,38 @@ class _Sim:
         self.live = self.alive.copy()
         put = self.shell.put
         pos, vel = w.state.pos, w.state.vel
-        live = np.flatnonzero(self.live)
+        live = np.flatnonzero(self.live).tolist()
         # what the agents wait for first (their frames), then the radio's world, then MAVLink
-        robots = w.robots
-        for r in live:
-            seen = None if robots is None else (robots[0][r], robots[1][r], robots[2][r])
-            put(self.sensor_key[r], encode_sensor(k, int(r), pos[r], vel[r], origin[r], sensed[r], obstacles[r], seen))
+        for r, frame in zip(live, encode_sensors(k, live, pos, vel, origin, sensed, obstacles, w.robots)):
+            put(self.sensor_key[r], frame)
         self.world_msg = encode_world(k, pos, self.live)
         put(self.k.ctl(CTL_WORLD), self.world_msg)
+        wanted = self.down_wanted
+        down = [r for r in live if wanted[r]]
+        if not down:
+            return
         beat = k % HEARTBEAT_EVERY == 0
-        for r in live:
+        pos_l, vel_l = pos.tolist(), vel.tolist()
+        for r in down:
             enc = self.encoders[r]
             # sign in the order of the payload: signing timestamps must increase along it
-            frame = enc.heartbeat(k) + enc.position(k, pos[r], vel[r]) if beat else enc.position(k, pos[r], vel[r])
+            frame = enc.heartbeat(k) + enc.position(k, pos_l[r], vel_l[r]) if beat else enc.position(k, pos_l[r], vel_l[r])
             put(self.down_key[r], frame)
 
     async def collect_lockstep(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         k = self.world.tick
-        deadline = None if self.opts.deadline is None else time.monotonic() + self.opts.deadline
-        latest, alive = self.latest, self.alive
-        need = [int(r) for r in np.flatnonzero(self.live)]
-        while self.stop_request is None:
-            need = [r for r in need if alive[r] and ((sp := latest[r]) is None or sp.tick != k)]
-            if not need:
-                break
-            if deadline is None:
-                await self.pump(None)
-                continue
-            timeout = deadline - time.monotonic()
-            if timeout <= 0:
-                break
-            await self.pump(timeout)
+        latest, alive, next_item = self.latest, self.alive, self.shell.next
+        need = np.flatnonzero(self.live).tolist()
+        try:
+            # one timer for the whole tick (None: no deadline), not one per inbox item
+            async with asyncio.timeout(self.opts.deadline):
+                while self.stop_request is None:
+                    need = [r for r in need if alive[r] and ((sp := latest[r]) is None or sp.tick != k)]
+                    if not need:
+                        break
+                    self.handle(await next_item(None))
+        except TimeoutError:
+            pass
         return self._accel(lambda sp: sp.tick == k)
 
     async def collect_realtime(self, until: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -305,14 +352,16 @@ class _Sim:
         return self._accel(lambda sp: k - STALE_TICKS <= sp.tick <= k)
 
     def _accel(self, usable: Callable[[Setpoint], bool]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The accelerations of the tick from each robot's latest setpoint where ``usable``."""
+        """The accelerations of the tick from each robot's latest setpoint where ``usable``:
+        ``(accel (N, 2) px/s^2, live (N,) bool, failsafe (N,) bool)``."""
         k = self.world.tick
         accel = np.zeros((self.n, 2))
         failsafe = np.zeros(self.n, dtype=bool)
-        for r in range(self.n):
-            if not (self.live[r] and self.alive[r]):
-                continue  # lost during the tick: stopped, not a failsafe
-            sp = self.latest[r]
+        live = self.live & self.alive  # a robot lost during the tick is stopped, not a failsafe
+        lockstep = self.opts.clock == "lockstep"
+        latest = self.latest
+        for r in np.flatnonzero(live).tolist():
+            sp = latest[r]
             if sp is not None and usable(sp):
                 accel[r] = sp.accel
             else:
@@ -321,9 +370,8 @@ class _Sim:
                 if self.failsafe[r] == 1 or self.failsafe[r] % 100 == 0:
                     self.log.warning("robot %d: no setpoint for tick %d (failsafe: zero acceleration; %d so far)",
                                      r, k, self.failsafe[r])
-            if sp is not None and sp.tick < k and self.opts.clock == "lockstep":
+            if sp is not None and sp.tick < k and lockstep:
                 self.stale[r] += 1
-        live = self.live & self.alive  # a robot that vanished during the tick is stopped now
         return accel, live, failsafe
 
     async def run(self) -> str:
@@ -458,13 +506,18 @@ async def run_sim(opts: NodeOptions, keys_dir: Path | None = None, frame_every: 
         write_json(results_dir(opts.run_dir) / "sim.ready", {"pid": os.getpid(), "listen": list(opts.transport.listen or ())})
         for key in sim.sensor_key + sim.down_key + [k.ctl(CTL_WORLD), k.ctl(CTL_PROGRESS), k.ctl(CTL_RUN)]:
             shell.bridge.publisher(key)
+        watch = DownlinkWatch(shell.bridge, sim.down_key)
+        sim.down_wanted = watch.wanted
         log.info("sim up: run %s, %d robots, %s, deadline %s, listening %s", opts.run_id, world.n, opts.clock,
                  "none" if opts.deadline is None else f"{opts.deadline:g} s", list(opts.transport.listen or ()))
-        ok = await (sim.resume_startup() if meta is not None else sim.startup())
-        reason = await sim.run() if ok else (sim.stop_request or "startup_failed")
-        log.info("stopping after %d ticks (%s), coverage %.1f%%", world.tick, reason, 100 * world.coverage)
-        summary = sim.summary(reason)
-        write_results(opts.run_dir, world, summary, sim.tick_wall,
-                      sim.ckpt.chunks() if sim.ckpt is not None and world.rec_from else ())
-        await sim.shutdown(reason)
+        try:
+            ok = await (sim.resume_startup() if meta is not None else sim.startup())
+            reason = await sim.run() if ok else (sim.stop_request or "startup_failed")
+            log.info("stopping after %d ticks (%s), coverage %.1f%%", world.tick, reason, 100 * world.coverage)
+            summary = sim.summary(reason)
+            write_results(opts.run_dir, world, summary, sim.tick_wall,
+                          sim.ckpt.chunks() if sim.ckpt is not None and world.rec_from else ())
+            await sim.shutdown(reason)
+        finally:
+            watch.close()
     return 0 if summary["status"] in ("ok", "terminated") or summary["status"].startswith("stopped") else 1

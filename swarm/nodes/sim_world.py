@@ -26,7 +26,7 @@ from sim.spawn import start_positions
 from ..scenario import Scenario, build_grid
 from .common import json_default, results_dir
 
-__all__ = ["SimWorld", "CheckpointError", "Checkpointer", "load_checkpoint", "CHECKPOINT_FILE", "JOURNAL_FILE"]
+__all__ = ["SimWorld", "or_windows", "CheckpointError", "Checkpointer", "load_checkpoint", "CHECKPOINT_FILE", "JOURNAL_FILE"]
 
 CHECKPOINT_FILE = "sim.ckpt"
 """``RUN_DIR/nodes/`` file: the latest sim checkpoint (npz, written atomically)."""
@@ -38,6 +38,47 @@ _STATE_FIELDS = ("pos", "vel", "distance", "obstacle_collisions", "robot_collisi
 
 class CheckpointError(ValueError):
     """A sim checkpoint that cannot be used (missing, damaged, another run's); one-line message."""
+
+
+def or_windows(maps: np.ndarray, width: int, origin: np.ndarray, sensed: np.ndarray) -> None:
+    """In place, for every robot at once: ``maps[i][r, c] |= sensed[i]`` over its window.
+
+    ``maps``: (n, H, Wq) uint64 packed maps (:mod:`agents.bitmaps`), C-contiguous, ``width``
+    cells wide; ``origin``: (n, 2) int, the (row, col) map cell of each window's top-left corner
+    (a window may reach outside the map: its part outside is dropped); ``sensed``: (n, p, p)
+    bool.  The same bits as :func:`agents.bitmaps.or_region` on each robot's clipped window,
+    with no Python loop over robots: each window row is packed from bit 0, shifted to its first
+    word's bit offset, and OR-ed word by word.
+    """
+    n, h, wq = maps.shape
+    if not maps.flags.c_contiguous:
+        raise ValueError("or_windows() writes through a flat view: maps must be C-contiguous")
+    sensed = np.asarray(sensed, dtype=bool)
+    if n == 0 or sensed.size == 0:
+        return
+    p = sensed.shape[-1]
+    origin = np.asarray(origin).reshape(n, 2).astype(np.int64)
+    d = np.arange(p)
+    rows = origin[:, :1] + d  # (n, p) map row of each window row
+    cols = origin[:, 1:] + d  # (n, p) map column of each window column
+    seen = sensed & ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < int(width)))[:, None, :]
+    q0 = np.floor_divide(origin[:, 1], 64)  # (n,) first word of each window (may be < 0)
+    lead = (origin[:, 1] - 64 * q0).astype(np.uint64)[:, None, None]  # bit offset, 0..63
+    wpp = bitmaps.words_per_row(p)
+    buf = np.zeros((n, p, 64 * wpp), dtype=bool)
+    buf[:, :, :p] = seen
+    packed = bitmaps.pack(buf)  # (n, p, wpp), each window row from bit 0
+    # shift each row to its bit offset: word k spills its high bits into word k + 1
+    words = np.zeros((n, p, wpp + 1), dtype=np.uint64)
+    words[..., :wpp] = packed << lead
+    spill = packed >> ((np.uint64(64) - lead) % np.uint64(64))
+    words[..., 1:] |= np.where(lead == 0, np.uint64(0), spill)
+    # a word with a bit set lies on the map (``seen`` holds map cells only), and (robot, row,
+    # word) are distinct, so the fancy-indexed read-modify-write is exact
+    at = ((np.arange(n)[:, None, None] * h + rows[:, :, None]) * wq + (q0[:, None] + np.arange(wpp + 1))[:, None, :])
+    nz = words != 0
+    flat = maps.reshape(-1)
+    flat[at[nz]] |= words[nz]
 
 
 class SimWorld:
@@ -90,15 +131,7 @@ class SimWorld:
                                self._sensor_seed)
         origin, sensed, obstacles = seen.origin, seen.sensed, seen.obstacles
         self.robots = seen.robots
-        h, w = self.grid.shape
-        p = sensed.shape[-1]
-        for i in range(self.n):
-            r0, c0 = (int(v) for v in origin[i])
-            ra, rb = max(r0, 0), min(r0 + p, h)
-            ca, cb = max(c0, 0), min(c0 + p, w)
-            if ra >= rb or ca >= cb:
-                continue
-            bitmaps.or_region(self.self_exp[i], ra, ca, sensed[i, ra - r0: rb - r0, ca - c0: cb - c0])
+        or_windows(self.self_exp, self.grid.shape[1], origin, sensed)
         union = np.bitwise_or.reduce(self.self_exp, axis=0)
         self.coverage = float(bitmaps.popcount(union)) / self.grid.size
         self._union = union

@@ -21,10 +21,13 @@ The three come together or not at all; positions and velocities are finite and w
 
 from __future__ import annotations
 
+import functools
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from agents.types import SensedRobots, SensorPatches
@@ -48,7 +51,7 @@ from .fields import (
 )
 from .rejects import WireError
 
-__all__ = ["SensorFrame", "encode_sensor", "decode_sensor"]
+__all__ = ["SensorFrame", "encode_sensor", "encode_sensors", "decode_sensor"]
 
 _I8 = np.dtype("<i8")
 _I8x2 = struct.Struct("<2q")
@@ -110,6 +113,94 @@ def encode_sensor(tick: int, robot: int, pos: Any, vel: Any, origin: Any, sensed
         "sensed": np.packbits(sensed.reshape(-1), bitorder="little").tobytes(),
         "obst": np.packbits(obstacles.reshape(-1), bitorder="little").tobytes(),
     })
+
+
+def _str(name: str) -> bytes:
+    return msgpack.packb(name)
+
+
+@functools.lru_cache(maxsize=1024)
+def _bin_head(size: int) -> bytes:
+    """msgpack's header of a ``size``-byte bin (what it writes before the bytes)."""
+    return msgpack.packb(bytes(size), use_bin_type=True)[:-size or None]
+
+
+_K_RID, _K_RPOS, _K_RVEL = _str("rid"), _str("rpos"), _str("rvel")
+_VT = _str("v") + msgpack.packb(SCHEMA_VERSION) + _str("t") + _str("sensor") + _str("tick")
+_K_ID = _str("id")
+_K_POS, _K_VEL, _K_ORIGIN = (_str(k) + _bin_head(16) for k in ("pos", "vel", "origin"))
+_K_P, _K_SENSED, _K_OBST = _str("p"), _str("sensed"), _str("obst")
+_MAP_HEAD = {n: msgpack.Packer().pack_map_header(n) for n in (10, 13)}
+_IDS = [msgpack.packb(r) for r in range(MAX_ROBOT_ID + 1)]
+
+
+def encode_sensors(tick: int, robots: Sequence[int], pos: np.ndarray, vel: np.ndarray, origin: np.ndarray,
+                   sensed: np.ndarray, obstacles: np.ndarray,
+                   seen: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> list[bytes]:
+    """The sensor messages of robots ``robots`` at once: ``encode_sensor(tick, r, pos[r], vel[r],
+    origin[r], sensed[r], obstacles[r], (seen[0][r], seen[1][r], seen[2][r]))`` for each ``r``,
+    byte for byte, built from whole-team arrays with no numpy call per robot.
+
+    ``pos``/``vel``: (N, 2) float (px, px/s); ``origin``: (N, 2) int (row0, col0);
+    ``sensed``/``obstacles``: (N, P, P) bool; ``seen``: :func:`sim.sensing.sense_robots`'s
+    ``(ids (N, K), position (N, K, 2), velocity (N, K, 2))``, each row's ids ascending then -1
+    (None: robot sensing off).  ``ValueError`` where :func:`encode_sensor` raises one.
+    """
+    sensed = np.asarray(sensed, dtype=bool)
+    obstacles = np.asarray(obstacles, dtype=bool)
+    n = sensed.shape[0] if sensed.ndim == 3 else -1
+    if sensed.ndim != 3 or sensed.shape[1] != sensed.shape[2] or obstacles.shape != sensed.shape:
+        raise ValueError(f"sensor windows must be (N, P, P) and equal: {sensed.shape}, {obstacles.shape}")
+    pos = np.asarray(pos, dtype=F8)
+    vel = np.asarray(vel, dtype=F8)
+    org = np.asarray(origin, dtype=_I8)
+    for name, arr in (("pos", pos), ("vel", vel), ("origin", org)):
+        if arr.shape != (n, 2):
+            raise ValueError(f"{name} must have shape ({n}, 2), got {arr.shape}")
+    p = sensed.shape[1]
+    nb = _bits_len(p)
+    sensed_b = np.packbits(sensed.reshape(n, p * p), axis=1, bitorder="little").tobytes()
+    obst_b = np.packbits(obstacles.reshape(n, p * p), axis=1, bitorder="little").tobytes()
+    pos_b, vel_b, org_b = pos.tobytes(), vel.tobytes(), org.tobytes()
+    head = _VT + msgpack.packb(int(tick)) + _K_ID
+    tail = _K_P + msgpack.packb(p) + _K_SENSED + _bin_head(nb)
+    obst_head = _K_OBST + _bin_head(nb)
+    rows = [int(r) for r in robots]
+    if rows and not (0 <= min(rows) and max(rows) < n):
+        raise ValueError(f"robots must be rows of the (N = {n}) arrays, got {min(rows)}..{max(rows)}")
+
+    def body(r: int) -> list[bytes]:
+        """The fields from ``v`` on (every frame has them), as msgpack bytes."""
+        i, j = 16 * r, nb * r
+        return [head, _IDS[r] if 0 <= r <= MAX_ROBOT_ID else msgpack.packb(r), _K_POS, pos_b[i: i + 16],
+                _K_VEL, vel_b[i: i + 16], _K_ORIGIN, org_b[i: i + 16], tail, sensed_b[j: j + nb], obst_head,
+                obst_b[j: j + nb]]
+
+    if seen is None:
+        return [b"".join([_MAP_HEAD[10], *body(r)]) for r in rows]
+    ids = np.asarray(seen[0], dtype=np.int64)
+    rpos = np.asarray(seen[1], dtype=F8)
+    rvel = np.asarray(seen[2], dtype=F8)
+    k = ids.shape[1] if ids.ndim == 2 else -1
+    if ids.shape != (n, k) or rpos.shape != (n, k, 2) or rvel.shape != (n, k, 2):
+        raise ValueError(f"sensed robots must be (N, K) ids and (N, K, 2) positions and velocities, got "
+                         f"{ids.shape}, {rpos.shape}, {rvel.shape}")
+    valid = ids >= 0
+    if (valid[:, 1:] & ~valid[:, :-1]).any():  # padding between ids: not what sense_robots makes
+        return [encode_sensor(tick, r, pos[r], vel[r], org[r], sensed[r], obstacles[r],
+                              (seen[0][r], seen[1][r], seen[2][r])) for r in rows]
+    if (ids > MAX_ROBOT_ID).any() or ((np.diff(ids, axis=1) <= 0) & valid[:, 1:]).any():
+        raise ValueError(f"sensed robots must be ascending ids 0..{MAX_ROBOT_ID} with one position and velocity each")
+    counts = valid.sum(axis=1).tolist()
+    rid_b = ids.astype(np.uint8).tobytes()
+    rpos_b, rvel_b = rpos.tobytes(), rvel.tobytes()
+    out = []
+    for r in rows:
+        c, i, j = counts[r], r * k, 16 * r * k
+        vec_head = _bin_head(16 * c)
+        out.append(b"".join([_MAP_HEAD[13], _K_RID, _bin_head(c), rid_b[i: i + c], _K_RPOS, vec_head,
+                             rpos_b[j: j + 16 * c], _K_RVEL, vec_head, rvel_b[j: j + 16 * c], *body(r)]))
+    return out
 
 
 def _unbits(raw: bytes, p: int, name: str) -> np.ndarray:
