@@ -218,31 +218,39 @@ def _evaluate(
     kb = np.arange(1, brake_h + 1, dtype=np.float64)
     lo = 2.0 * p.collision_radius
     need = lo + p.robot_margin
+    n = pos.shape[0]
     for j in cols:  # fixed column order: the sum does not depend on the batch
-        valid = others.valid[:, j, None]
-        q = others.pos[:, j, :]
-        qv = others.vel[:, j, :]
+        # Only the rows that know robot j: every other row adds 0 and keeps its flags.
+        rows = np.flatnonzero(others.valid[:, j])
+        every = rows.size == n
+        h_j = held if every else held[rows]
+        tr_j = traj if every else traj[rows]
+        q = others.pos[rows, j, :]
+        qv = others.vel[rows, j, :]
         # Soft: the command held against the other going on at constant velocity.
-        pred = q[:, None, :] + qv[:, None, :] * t[None, :, None]  # (n, H, 2)
-        dx = held[..., 0] - pred[:, None, :, 0]
-        dy = held[..., 1] - pred[:, None, :, 1]
-        gap = np.sqrt(dx * dx + dy * dy)  # (n, k, H)
-        pen = np.clip((p.comfort - gap.min(axis=2)) / (p.comfort - lo), 0.0, None) ** 2
-        weight = np.where(others.gives_way[:, j], p.give_way_weight, p.keep_weight)
-        cost = cost + np.where(valid, pen * weight[:, None], 0.0)
+        pred = q[:, None, :] + qv[:, None, :] * t[None, :, None]  # (r, H, 2)
+        dx = h_j[..., 0] - pred[:, None, :, 0]
+        dy = h_j[..., 1] - pred[:, None, :, 1]
+        # sqrt is monotone, so the sqrt of the least squared gap is the least gap, bit for bit.
+        gap = np.sqrt((dx * dx + dy * dy).min(axis=2))  # (r, k)
+        pen = np.clip((p.comfort - gap) / (p.comfort - lo), 0.0, None) ** 2
+        weight = np.where(others.gives_way[rows, j], p.give_way_weight, p.keep_weight)
+        add = np.zeros_like(cost)
+        add[rows] = pen * weight[:, None]
+        cost = cost + add
         # Hard: our brake trajectories against each other (the other brakes too, as this
         # controller would): never closer than `need`, or than now if already closer.
         qs = np.sqrt(qv[:, 0] * qv[:, 0] + qv[:, 1] * qv[:, 1])
         qu = qv / np.where(qs > 0, qs, 1.0)[:, None]
         q_trav = np.cumsum(np.maximum(qs[:, None] - p.max_acceleration * p.dt * kb[None, :], 0.0), axis=1) * p.dt
-        q_brake = q[:, None, :] + qu[:, None, :] * q_trav[..., None]  # (n, Hb, 2)
-        bx = traj[..., 0] - q_brake[:, None, :, 0]
-        by = traj[..., 1] - q_brake[:, None, :, 1]
-        bgap = np.sqrt(bx * bx + by * by).min(axis=2)  # (n, k)
-        ex, ey = pos[:, 0] - q[:, 0], pos[:, 1] - q[:, 1]
+        q_brake = q[:, None, :] + qu[:, None, :] * q_trav[..., None]  # (r, Hb, 2)
+        bx = tr_j[..., 0] - q_brake[:, None, :, 0]
+        by = tr_j[..., 1] - q_brake[:, None, :, 1]
+        bgap = np.sqrt((bx * bx + by * by).min(axis=2))  # (r, k)
+        ex, ey = pos[rows, 0] - q[:, 0], pos[rows, 1] - q[:, 1]
         now = np.sqrt(ex * ex + ey * ey)
-        ok_robot &= ~valid | (bgap >= np.minimum(need, now - 1e-6)[:, None])
-        closest = np.where(valid, np.minimum(closest, bgap), closest)
+        ok_robot[rows] &= bgap >= np.minimum(need, now - 1e-6)[:, None]
+        closest[rows] = np.minimum(closest[rows], bgap)
     return ok_obst, ok_robot, cost, closest
 
 

@@ -26,7 +26,17 @@ import numpy as np
 from sim.config import WorldConfig
 
 from ..types import MindView
-from .grid import CostField, Frontiers, GridParams, PlanGrid, find_frontiers, offer_path, plan_grid_of, snap_targets
+from .grid import (
+    CostField,
+    Frontiers,
+    GridParams,
+    PlanGrid,
+    explored_extent_packed,
+    find_frontiers,
+    offer_path,
+    plan_grid_of,
+    snap_targets,
+)
 
 __all__ = ["FrontierParams", "FrontierPlannerBase", "NearestFrontierPlanner", "Scene", "least_explored_target"]
 
@@ -149,11 +159,10 @@ class FrontierPlannerBase:
         obstacles = view.map("fused_obs", i)
         explored = view.map("fused_exp", i)
         grid = plan_grid_of(view, i, p.grid)
-        fr = find_frontiers(explored, obstacles, p.segment_size, p.connectivity)
+        rows, cols = explored_extent_packed(view.fused_exp[i], view.shape[1])  # of `explored`, from its words
+        fr = find_frontiers(explored, obstacles, p.segment_size, p.connectivity, extent=(rows, cols))
         blocks = fr.cells // grid.scale
         cell_ok = ~grid.blocked[blocks[:, 0], blocks[:, 1]]
-        rows = np.flatnonzero(explored.any(axis=1))
-        cols = np.flatnonzero(explored.any(axis=0))
         pos = view.pos[i]
         r_lo = min(rows[0] if rows.size else pos[1], pos[1]) - p.search_margin
         r_hi = max(rows[-1] if rows.size else pos[1], pos[1]) + p.search_margin
@@ -268,7 +277,7 @@ class NearestFrontierPlanner(FrontierPlannerBase):
         if not cost.ok:
             return pos.copy()
         blocks = sc.frontiers.cells // sc.grid.scale
-        reach = sc.cell_ok & np.isfinite(cost.cum[blocks[:, 0], blocks[:, 1]])
+        reach = sc.cell_ok & np.isfinite(cost.cost_at_blocks(blocks))
         snapped, targets = self.snapped_targets(sc, reach)
         banned = self.banned_mask(targets, rid, tick)
         tier = self.tiers(sc, targets, snapped, pos, banned)

@@ -26,12 +26,15 @@ enters a cell within ``inflation`` of an obstacle: paths do not cut corners.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
 from skimage.graph import MCP_Geometric
+
+from .. import bitmaps
 
 if TYPE_CHECKING:
     from ..types import MindView
@@ -41,12 +44,17 @@ __all__ = [
     "Frontiers",
     "PlanGrid",
     "CostField",
+    "search_start",
+    "reachable_blocks",
     "dilate",
     "frontier_mask",
     "find_frontiers",
+    "explored_extent",
+    "explored_extent_packed",
     "snap_targets",
     "block_offsets",
     "build_plan_grid",
+    "build_plan_grid_packed",
     "plan_grid_of",
     "offer_path",
     "take_path",
@@ -90,14 +98,33 @@ def dilate(mask: np.ndarray, offsets: np.ndarray, fill: bool) -> np.ndarray:
 
     ``fill`` is the value assumed outside the array.  Cheaper than
     ``scipy.ndimage.binary_dilation`` for small footprints (measured 10x on 256 x 256).
+    Offsets sharing a row shift share their column shifts: the row's ``dc`` set is ORed
+    once over the padded height, then shifted by each ``dr`` that uses that set (a 5 x 5
+    square takes 4 + 4 ORs instead of 25).
     """
     offsets = np.asarray(offsets, dtype=np.int64).reshape(-1, 2)
     pad = int(np.abs(offsets).max()) if offsets.size else 0
     h, w = mask.shape
-    src = np.pad(mask, pad, constant_values=fill) if pad else mask
+    if pad:
+        src = np.full((h + 2 * pad, w + 2 * pad), bool(fill))
+        src[pad : pad + h, pad : pad + w] = mask
+    else:
+        src = np.asarray(mask, dtype=bool)
     out = np.zeros((h, w), dtype=bool)
-    for dr, dc in offsets:
-        out |= src[pad - dr : pad - dr + h, pad - dc : pad - dc + w]
+    by_row: dict[int, set[int]] = {}
+    for dr, dc in offsets.tolist():
+        by_row.setdefault(dr, set()).add(dc)
+    columns: dict[frozenset[int], np.ndarray] = {}
+    for dr, dcs in by_row.items():
+        key = frozenset(dcs)
+        band = columns.get(key)
+        if band is None:
+            first, *rest = sorted(dcs)
+            band = src[:, pad - first : pad - first + w].copy()
+            for dc in rest:
+                band |= src[:, pad - dc : pad - dc + w]
+            columns[key] = band
+        out |= band[pad - dr : pad - dr + h]
     return out
 
 
@@ -132,8 +159,23 @@ class Frontiers:
         return int(self.size.shape[0])
 
 
+def explored_extent(explored: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (a,) and columns (b,) holding an explored cell of ``explored`` (H, W) bool."""
+    rows = np.flatnonzero(explored.any(axis=1))
+    cols = np.flatnonzero(explored[rows[0] : rows[-1] + 1].any(axis=0)) if rows.size else rows
+    return rows, cols
+
+
+def explored_extent_packed(packed: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`explored_extent` of a packed map (H, Wq) uint64 ``width`` cells wide."""
+    rows = np.flatnonzero(packed.any(axis=1))
+    cols = np.flatnonzero(bitmaps.unpack(np.bitwise_or.reduce(packed, axis=0)[None], width)[0])
+    return rows, cols
+
+
 def find_frontiers(
-    explored: np.ndarray, obstacles: np.ndarray, segment_size: int = 30, connectivity: int = 8
+    explored: np.ndarray, obstacles: np.ndarray, segment_size: int = 30, connectivity: int = 8,
+    extent: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Frontiers:
     """Frontier segments of one robot's maps (both (H, W) bool).
 
@@ -141,19 +183,19 @@ def find_frontiers(
     each is cut along a grid of ``segment_size`` px tiles, so a long frontier offers several
     targets (one robot's sensor disk covers about one tile).  Only the explored cells'
     bounding box (grown by one cell) is looked at: frontiers cannot lie elsewhere.
+    ``extent``: :func:`explored_extent` of ``explored`` when the caller has it.
     """
     h, w = explored.shape
-    rows = np.flatnonzero(explored.any(axis=1))
+    rows, cols = explored_extent(explored) if extent is None else extent
     if rows.size == 0:
         empty = np.zeros((0, 2))
         return Frontiers(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), empty, np.zeros(0, np.int64))
-    cols = np.flatnonzero(explored[rows[0] : rows[-1] + 1].any(axis=0))
     r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
     c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
     # Every neighbour of an explored cell lies in this crop (or past the map edge).
     mask = frontier_mask(explored[r0:r1, c0:c1], obstacles[r0:r1, c0:c1], connectivity)
     labels, _ = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
-    rr, cc = np.nonzero(labels)
+    rr, cc = np.nonzero(mask)  # the labelled cells, in the same (row-major) order
     lab = labels[rr, cc]
     rr = rr + r0
     cc = cc + c0
@@ -196,7 +238,7 @@ def plan_grid_of(view: MindView, i: int, params: GridParams) -> PlanGrid:
     key = ("plan_grid", int(i), params)
     if cache is not None and key in cache:
         return cache[key]
-    grid = build_plan_grid(view.map("fused_obs", i), params)
+    grid = build_plan_grid_packed(view.fused_obs[i], view.shape, params)
     if cache is not None:
         cache[key] = grid
     return grid
@@ -219,15 +261,19 @@ def take_path(view: MindView, i: int, target: np.ndarray) -> np.ndarray | None:
     return hint[1]
 
 
+@functools.lru_cache(maxsize=64)
 def block_offsets(radius: float, scale: int) -> np.ndarray:
     """Block offsets (K, 2) ``(dr, dc)`` whose blocks hold two cells with centres within
-    ``radius`` px of each other (the conservative block-level dilation footprint)."""
+    ``radius`` px of each other (the conservative block-level dilation footprint).  Cached:
+    the array is read-only."""
     reach = int(np.ceil((radius + scale - 1) / scale))
     d = np.arange(-reach, reach + 1)
     gap = np.maximum(np.abs(d) * scale - (scale - 1), 0).astype(np.float64)
     dr, dc = np.meshgrid(d, d, indexing="ij")
     keep = gap[:, None] ** 2 + gap[None, :] ** 2 <= radius * radius
-    return np.stack([dr[keep], dc[keep]], axis=1)
+    out = np.stack([dr[keep], dc[keep]], axis=1)
+    out.flags.writeable = False
+    return out
 
 
 def _downsample_any(mask: np.ndarray, scale: int) -> np.ndarray:
@@ -244,25 +290,43 @@ def _downsample_any(mask: np.ndarray, scale: int) -> np.ndarray:
     return out
 
 
-@dataclass
 class PlanGrid:
     """One robot's coarse planning grid.
 
     ``blocked``: (Hc, Wc) bool, blocks that are not fully c-free; ``cost``: (Hc, Wc)
     float64 step-cost factor (1 in the open, ``1 + near_cost`` near obstacles, inf when
-    blocked); ``scale``: cells per block side; ``shape``: (H, W) of the fine map.
+    blocked); ``scale``: cells per block side; ``shape``: (H, W) of the fine map.  The cost
+    is kept as a code per block, ``code`` (Hc, Wc) uint8 into ``table`` (4,) float64, and
+    looked up where it is used (:meth:`cost_in`).
     """
 
-    blocked: np.ndarray
-    cost: np.ndarray
-    scale: int
-    shape: tuple[int, int]
+    def __init__(self, blocked: np.ndarray, scale: int, shape: tuple[int, int], code: np.ndarray, table: np.ndarray) -> None:
+        self.blocked = blocked
+        self.scale = int(scale)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.code = code
+        self.table = table
+        self._cost: np.ndarray | None = None
+
+    @property
+    def cost(self) -> np.ndarray:
+        """(Hc, Wc) float64 step-cost factors."""
+        if self._cost is None:
+            self._cost = self.table[self.code]
+        return self._cost
+
+    def cost_in(self, window: tuple[int, int, int, int]) -> np.ndarray:
+        """The cost factors (r1 - r0, c1 - c0) float64 of the block box ``(r0, r1, c0, c1)``."""
+        r0, r1, c0, c1 = window
+        if self._cost is not None:
+            return self._cost[r0:r1, c0:c1]
+        return self.table[self.code[r0:r1, c0:c1]]
 
     def block_of(self, pos: np.ndarray) -> np.ndarray:
         """Blocks ``(row, col)`` int64 (..., 2) of positions (..., 2) ``(x, y)``, clipped to the grid."""
         pos = np.asarray(pos, dtype=np.float64)
         b = np.floor(pos[..., ::-1] / self.scale).astype(np.int64)
-        return np.clip(b, 0, np.array(self.blocked.shape) - 1)
+        return np.minimum(np.maximum(b, 0), np.array(self.blocked.shape) - 1)  # integers: as np.clip
 
     def centre_of(self, blocks: np.ndarray) -> np.ndarray:
         """Centres ``(x, y)`` px (..., 2) of blocks (..., 2) ``(row, col)``."""
@@ -291,13 +355,91 @@ def build_plan_grid(obstacles: np.ndarray, params: GridParams) -> PlanGrid:
     """The coarse planning grid of a fused obstacle map (H, W) bool (cost: ~0.3 ms at 512)."""
     s = params.scale_for(obstacles.shape)
     coarse_obs = _downsample_any(np.asarray(obstacles, dtype=bool), s)
+    return _grid_of_coarse(coarse_obs, s, (int(obstacles.shape[0]), int(obstacles.shape[1])), params)
+
+
+def _grid_of_coarse(coarse_obs: np.ndarray, s: int, shape: tuple[int, int], params: GridParams) -> PlanGrid:
+    """The planning grid of the block obstacles ``coarse_obs`` (Hc, Wc) bool."""
     blocked = dilate(coarse_obs, block_offsets(params.inflation, s), fill=True)
-    cost = np.ones(blocked.shape)
+    # cost = table[2 * blocked + near]: 1 in the open, 1 + near_cost near, inf when blocked.
+    code = blocked.view(np.uint8) << 1
     if params.near_cost > 0 and params.near_band > 0:
-        near = dilate(blocked, block_offsets(params.near_band, s), fill=True) & ~blocked
-        cost[near] += params.near_cost
-    cost[blocked] = np.inf
-    return PlanGrid(blocked, cost, s, (int(obstacles.shape[0]), int(obstacles.shape[1])))
+        code |= dilate(blocked, block_offsets(params.near_band, s), fill=True).view(np.uint8)
+    return PlanGrid(blocked, s, shape, code, np.array([1.0, 1.0 + params.near_cost, np.inf, np.inf]))
+
+
+_PAIR_NIBBLE = np.array([sum(1 << k for k in range(4) if (b >> (2 * k)) & 3) for b in range(256)], dtype=np.uint8)
+"""``_PAIR_NIBBLE[b]``: bit k set where bit 2k or 2k + 1 of byte ``b`` is (pairs of cells
+ORed into one block)."""
+
+
+def _downsample_packed(packed: np.ndarray, shape: tuple[int, int], scale: int) -> np.ndarray:
+    """:func:`_downsample_any` on a packed map (H, Wq) uint64 for ``scale`` 1 or 2:
+    (ceil(H/s), ceil(Wc/64)) uint64 words of the coarse map, cells past the edge True."""
+    h, w = int(shape[0]), int(shape[1])
+    if scale == 1:
+        return np.array(packed, dtype=np.uint64, copy=True)
+    hc, wc = -(-h // 2), -(-w // 2)
+    fine = np.zeros((2 * hc, packed.shape[-1]), dtype=np.uint64)
+    fine[:h] = packed
+    if 2 * wc != w:  # the last block's missing cell lies outside: an obstacle
+        fine[:h, w // 64] |= np.uint64(1 << (w % 64))
+    if 2 * hc != h:
+        fine[h] = _row_of_ones(2 * wc, packed.shape[-1])
+    rows = fine[0::2] | fine[1::2]  # (hc, Wq)
+    b = rows.view(np.uint8)  # (hc, 8 Wq), cell 8 j + k = bit k of byte j
+    half = _PAIR_NIBBLE[b[:, 0::2]] | (_PAIR_NIBBLE[b[:, 1::2]] << np.uint8(4))  # (hc, 4 Wq)
+    qc = -(-wc // 64)
+    out = np.zeros((hc, 8 * qc), dtype=np.uint8)
+    out[:, : min(half.shape[1], 8 * qc)] = half[:, : 8 * qc]
+    return out.view(np.uint64)
+
+
+def _row_of_ones(width: int, words: int) -> np.ndarray:
+    """(words,) uint64 with the bits of columns ``0 .. width - 1`` set."""
+    out = np.zeros(words, dtype=np.uint64)
+    full, rest = divmod(int(width), 64)
+    out[:full] = np.uint64(0xFFFFFFFFFFFFFFFF)
+    if rest:
+        out[full] = np.uint64((1 << rest) - 1)
+    return out
+
+
+def build_plan_grid_packed(packed: np.ndarray, shape: tuple[int, int], params: GridParams) -> PlanGrid:
+    """:func:`build_plan_grid` of a packed fused obstacle map (H, Wq) uint64 of ``shape``
+    (H, W), bit for bit; blocks of scale 1 or 2 are ORed on the packed words (other scales
+    unpack the map first)."""
+    h, w = int(shape[0]), int(shape[1])
+    s = params.scale_for((h, w))
+    if s not in (1, 2):
+        return build_plan_grid(bitmaps.unpack(packed, w), params)
+    coarse = bitmaps.unpack(_downsample_packed(packed, (h, w), s), -(-w // s))
+    return _grid_of_coarse(coarse, s, (h, w), params)
+
+
+def search_start(grid: PlanGrid, start: np.ndarray, window: tuple[int, int, int, int] | None = None,
+                 escape: float = 12.0) -> np.ndarray | None:
+    """The block (2,) ``(row, col)`` a search from position ``start`` (2,) ``(x, y)`` starts
+    from: the start's own block, or the nearest free one within ``escape`` px when it is
+    blocked; None when there is none or it lies outside ``window`` ``(r0, r1, c0, c1)``."""
+    hc, wc = grid.blocked.shape
+    r0, r1, c0, c1 = (0, hc, 0, wc) if window is None else window
+    block = grid.nearest_free(grid.block_of(np.asarray(start, dtype=np.float64).reshape(2)), int(np.ceil(escape / grid.scale)))
+    if block is None or not (r0 <= block[0] < r1 and c0 <= block[1] < c1):
+        return None
+    return block
+
+
+def reachable_blocks(grid: PlanGrid, start_block: np.ndarray, window: tuple[int, int, int, int]) -> np.ndarray:
+    """(Hc, Wc) bool: the blocks a :class:`CostField` search from ``start_block`` (a free
+    block inside ``window``) confined to ``window`` reaches when nothing bounds it: the
+    8-connected component of free blocks holding the start (the search steps to any of the
+    8 neighbours that is not blocked)."""
+    r0, r1, c0, c1 = window
+    labels, _ = ndimage.label(~grid.blocked[r0:r1, c0:c1], structure=np.ones((3, 3), dtype=bool))
+    out = np.zeros(grid.blocked.shape, dtype=bool)
+    out[r0:r1, c0:c1] = labels == labels[int(start_block[0]) - r0, int(start_block[1]) - c0]
+    return out
 
 
 class CostField:
@@ -305,11 +447,14 @@ class CostField:
 
     ``start``: the robot's ``(x, y)``.  If its block is blocked (it stands close to an
     obstacle) the search starts from the nearest free block within ``escape`` px.
-    ``ends``: optional (k, 2) blocks; with ``find_all_ends=False`` the search stops at the
-    first one reached.  ``window``: optional ``(r0, r1, c0, c1)`` block box the search is
-    confined to (the start must lie inside it).  ``max_nodes``: stop once this many blocks
-    are settled (the cheapest ones: a bounded Dijkstra).  ``escape``: px.  ``ok`` is False
-    when no free start exists.
+    ``ends``: optional (k, 2) blocks; the search stops once the first of them
+    (``find_all_ends=False``) or all of them are reached (``cum`` is then inf beyond the
+    blocks settled so far; those it holds are exactly what the full search gives).
+    ``window``: optional ``(r0, r1, c0, c1)`` block box the search is confined to (the start
+    must lie inside it).  ``max_nodes``: stop once this many blocks are settled (the
+    cheapest ones: a bounded Dijkstra).  ``escape``: px.  ``ok`` is False when no free start
+    exists.  ``bounded`` is True when ``max_nodes`` may have cut the search short (a search
+    without ``ends`` that ran out of blocks first is the full search).
     """
 
     def __init__(
@@ -325,18 +470,17 @@ class CostField:
         self.grid = grid
         self.start_pos = np.asarray(start, dtype=np.float64).reshape(2)
         hc, wc = grid.blocked.shape
-        self.window = (0, hc, 0, wc) if window is None else tuple(int(v) for v in window)
-        r0, r1, c0, c1 = self.window
-        start_block = grid.nearest_free(grid.block_of(self.start_pos), int(np.ceil(escape / grid.scale)))
-        inside = start_block is not None and r0 <= start_block[0] < r1 and c0 <= start_block[1] < c1
-        self.ok = bool(inside)
+        r0, r1, c0, c1 = (0, hc, 0, wc) if window is None else (int(v) for v in window)
+        self.window = (r0, r1, c0, c1)
+        start_block = search_start(grid, self.start_pos, self.window, escape)
+        self.ok = start_block is not None
         self.bounded = False
         self.start_block = start_block
-        self.cum = np.full((hc, wc), np.inf)
-        if not self.ok:
+        self._local = np.full((r1 - r0, c1 - c0), np.inf)
+        self._cum: np.ndarray | None = None
+        if start_block is None:
             return
-        assert start_block is not None
-        self._mcp = MCP_Geometric(grid.cost[r0:r1, c0:c1], fully_connected=True)
+        self._mcp = MCP_Geometric(grid.cost_in(self.window), fully_connected=True)
         starts = [(int(start_block[0]) - r0, int(start_block[1]) - c0)]
         local_ends = None
         if ends is not None:
@@ -345,18 +489,35 @@ class CostField:
             local_ends = [(int(a) - r0, int(b) - c0) for a, b in e]
         area = (r1 - r0) * (c1 - c0)
         coverage = 1.0 if max_nodes is None else min(1.0, max(int(max_nodes), 1) / max(area, 1))
-        self.bounded = coverage < 1.0
         cum, _ = self._mcp.find_costs(
             starts, local_ends if local_ends else None, find_all_ends=find_all_ends, max_coverage=coverage
         )
+        if coverage < 1.0:
+            # The search pops at most int(coverage * area) blocks; fewer (without ends) means
+            # its heap ran dry: every reachable block is settled.
+            settled = int(np.count_nonzero(np.isfinite(cum)))
+            self.bounded = bool(local_ends) or settled >= int(coverage * area)
         # MCP counts block steps; one block step is `scale` px.  The escape hop is added.
         hop = float(np.hypot(*(grid.centre_of(start_block) - self.start_pos)))
-        self.cum[r0:r1, c0:c1] = cum * grid.scale + hop
+        self._local = cum * grid.scale + hop
+
+    @property
+    def cum(self) -> np.ndarray:
+        """(Hc, Wc) float64 path costs (px) to every block; inf where not reached."""
+        if self._cum is None:
+            r0, r1, c0, c1 = self.window
+            self._cum = np.full(self.grid.blocked.shape, np.inf)
+            self._cum[r0:r1, c0:c1] = self._local
+        return self._cum
 
     def cost_at_blocks(self, blocks: np.ndarray) -> np.ndarray:
         """Path cost (px) to blocks (k, 2) ``(row, col)``; inf where not reached."""
         b = np.asarray(blocks, dtype=np.int64).reshape(-1, 2)
-        return self.cum[b[:, 0], b[:, 1]]
+        r0, r1, c0, c1 = self.window
+        inside = (b[:, 0] >= r0) & (b[:, 0] < r1) & (b[:, 1] >= c0) & (b[:, 1] < c1)
+        out = np.full(b.shape[0], np.inf)
+        out[inside] = self._local[b[inside, 0] - r0, b[inside, 1] - c0]
+        return out
 
     def cost_at(self, pos: np.ndarray) -> np.ndarray:
         """Path cost (px) to the blocks of positions (k, 2) ``(x, y)``; inf where not reached."""
@@ -367,7 +528,7 @@ class CostField:
         the block centres of the optimal path, then ``goal`` if given (it must lie in or next
         to the last block).  None when the block was not reached."""
         r, c = int(block[0]), int(block[1])
-        if not np.isfinite(self.cum[r, c]):
+        if not np.isfinite(self.cost_at_blocks(np.array([r, c]))[0]):
             return None
         r0, _, c0, _ = self.window
         steps = np.array(self._mcp.traceback((r - r0, c - c0)), dtype=np.int64).reshape(-1, 2)

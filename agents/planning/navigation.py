@@ -34,8 +34,8 @@ from sim.config import WorldConfig
 from ..types import MindView
 from .avoidance import AvoidParams, Others, known_others, select_velocities
 from .grid import CostField, GridParams, plan_grid_of, take_path
-from .local import BatchClearance, ClearanceCache, LocalClearance
-from .path import Polyline, shortcut_path
+from .local import BatchClearance, ClearanceCache
+from .path import Polyline, PolylineTable, shortcut_path
 
 __all__ = ["NavParams", "PathNavigator", "route_guide"]
 
@@ -92,21 +92,73 @@ class NavParams:
         )
 
 
-@dataclass
-class _Track:
-    """One robot's waypoint, its current path and its progress bookkeeping."""
+class _Tracks:
+    """Every robot's waypoint and progress bookkeeping, one row per robot id (rows never
+    move, so a robot's state is the same whichever batch it comes in).
 
-    target: np.ndarray
-    started: int
-    line: Polyline | None = None
-    planned: int = -(10**9)
-    failed: bool = False
-    best: float = math.inf
-    best_tick: int = 0
+    ``target`` (R, 2) px; ``started``/``planned``/``best_tick`` (R,) ticks; ``failed`` (R,)
+    bool (the last search found no path); ``best`` (R,) px, the least remaining path length
+    seen; ``live`` (R,) bool (the row holds a track).  ``paths`` holds the current paths.
+    """
+
+    def __init__(self) -> None:
+        self.row: dict[int, int] = {}
+        self.target = np.zeros((0, 2))
+        self.started = np.zeros(0, dtype=np.int64)
+        self.planned = np.zeros(0, dtype=np.int64)
+        self.best_tick = np.zeros(0, dtype=np.int64)
+        self.failed = np.zeros(0, dtype=bool)
+        self.best = np.zeros(0)
+        self.live = np.zeros(0, dtype=bool)
+        self.paths = PolylineTable()
+        self._ids: np.ndarray | None = None
+        self._rows = np.zeros(0, dtype=np.int64)
+
+    def rows_of(self, ids: np.ndarray) -> np.ndarray:
+        """Rows (n,) of robots ``ids`` (n,), new robots getting new (not live) rows."""
+        if self._ids is not None and np.array_equal(self._ids, ids):
+            return self._rows
+        out = np.empty(ids.size, dtype=np.int64)
+        for k, rid in enumerate(ids.tolist()):
+            r = self.row.get(rid)
+            if r is None:
+                r = self.row[rid] = len(self.row)
+            out[k] = r
+        cap = self.live.size
+        if len(self.row) > cap:
+            grow = max(len(self.row), 2 * cap, 8) - cap
+            self.target = np.concatenate([self.target, np.zeros((grow, 2))])
+            self.started = np.concatenate([self.started, np.zeros(grow, dtype=np.int64)])
+            self.planned = np.concatenate([self.planned, np.zeros(grow, dtype=np.int64)])
+            self.best_tick = np.concatenate([self.best_tick, np.zeros(grow, dtype=np.int64)])
+            self.failed = np.concatenate([self.failed, np.zeros(grow, dtype=bool)])
+            self.best = np.concatenate([self.best, np.zeros(grow)])
+            self.live = np.concatenate([self.live, np.zeros(grow, dtype=bool)])
+        self.paths.reserve(len(self.row))
+        self._ids, self._rows = ids.copy(), out
+        return out
+
+    def restart(self, rows: np.ndarray, targets: np.ndarray, tick: int) -> None:
+        """New tracks toward ``targets`` (k, 2) for rows ``rows`` (k,): no path yet."""
+        self.target[rows] = targets
+        self.started[rows] = tick
+        self.best_tick[rows] = tick
+        self.planned[rows] = -(10**9)
+        self.failed[rows] = False
+        self.best[rows] = math.inf
+        self.live[rows] = True
+        self.paths.has[rows] = False
 
 
 class PathNavigator:
-    """Grid-path follower with robot avoidance (see the module docstring)."""
+    """Grid-path follower with robot avoidance (see the module docstring).
+
+    The per-robot bookkeeping (projection onto the path, lookahead points, speed profile,
+    the checks of the path ahead, the clearance windows) runs for the whole batch at once;
+    only the path searches run robot by robot.  Every batched step is elementwise or a
+    reduction over one robot's own data, so a robot alone gets bit for bit the result it
+    gets inside any batch.
+    """
 
     def __init__(self, params: NavParams | None = None) -> None:
         self.params = params or NavParams()
@@ -117,7 +169,7 @@ class PathNavigator:
             robot_margin=p.robot_margin, paper_rule=p.paper_rule,
             obstacle_margin=p.obstacle_margin,
         )
-        self._tracks: dict[int, _Track] = {}
+        self._tracks = _Tracks()
         self._windows = ClearanceCache(p.window_half + int(math.ceil(p.grid.inflation)) + 1, p.window_reuse)
         self.plans = 0
         """Paths set up since the last reset (searched, or taken from the planner), all robots."""
@@ -125,7 +177,7 @@ class PathNavigator:
     # ------------------------------------------------------------------ protocol
     def reset(self, ids: np.ndarray, seed: int = 0) -> None:
         """Forget every path (``seed`` is unused: the navigator draws no random numbers)."""
-        self._tracks = {}
+        self._tracks = _Tracks()
         self._windows.clear()
         self.plans = 0
 
@@ -134,15 +186,8 @@ class PathNavigator:
         p = self.params
         targets = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
         new_target = np.asarray(new_target, dtype=bool).reshape(-1)
-        n = view.n
-        looks = np.zeros((n, 4, 2))
-        speed = np.zeros(n)
-        stuck = np.zeros(n, dtype=bool)
-        windows = []
-        for i in range(n):
-            looks[i], speed[i], stuck[i], win = self._prepare(view, i, targets[i], bool(new_target[i]))
-            windows.append(win)
-        clear = BatchClearance(windows)
+        rows, off_path, clear = self._bookkeep(view, targets, new_target)
+        looks, speed, stuck = self._profile(view, rows, off_path)
         v_des = self._desired(view.pos, looks, speed, clear)
         v_cmd = select_velocities(view.pos, view.vel, v_des, clear, self._others(view), self._avoid)
         return (v_cmd - view.vel) / p.dt, stuck
@@ -156,73 +201,112 @@ class PathNavigator:
         without this navigator's commands."""
         targets = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
         out = targets.copy()
-        for i in range(view.n):
-            self._prepare(view, i, targets[i], False)
-            line = self._tracks[int(view.ids[i])].line
-            if line is not None:
-                out[i] = line.points_at(np.array([line.s + float(distance)]))[0]
+        rows, off_path, _ = self._bookkeep(view, targets, np.zeros(view.n, dtype=bool))
+        self._profile(view, rows, off_path)
+        paths = self._tracks.paths
+        on = np.flatnonzero(paths.has[rows])
+        if on.size:
+            r = rows[on]
+            out[on] = paths.points_at(r, (paths.s[r] + float(distance))[:, None])[:, 0]
         return out
 
     def path_of(self, robot_id: int) -> np.ndarray | None:
         """The current path (K, 2) ``(x, y)`` px of robot ``robot_id`` (None if none)."""
-        tr = self._tracks.get(int(robot_id))
-        return None if tr is None or tr.line is None else tr.line.vertices.copy()
+        row = self._tracks.row.get(int(robot_id))
+        return None if row is None or not self._tracks.live[row] else self._tracks.paths.path(row)
 
-    # ------------------------------------------------------------------ one robot
-    def _prepare(self, view: MindView, i: int, target: np.ndarray, new: bool) -> tuple[np.ndarray, float, bool, LocalClearance]:
-        """Path bookkeeping of batch row ``i``: (re)plans, progress, stuck flag; returns the
-        lookahead points (4, 2) (farthest first, the last on the path at the robot), the
-        profile's speed (px/s), stuck, and the robot's clearance window."""
+    # ------------------------------------------------------------------ the batch
+    def _bookkeep(self, view: MindView, targets: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, np.ndarray, BatchClearance]:
+        """Path bookkeeping of every batch row: new tracks, (re)plans, progress along the
+        paths.  Returns the track rows (n,), each robot's distance (n,) px from its path (0
+        without one) and the batch's clearance windows."""
         p = self.params
-        rid, tick = int(view.ids[i]), int(view.tick)
-        pos = view.pos[i]
-        tr = self._tracks.get(rid)
-        if tr is None or new or not np.array_equal(tr.target, target):
-            tr = _Track(target=target.copy(), started=tick, best_tick=tick)
-            self._tracks[rid] = tr
-        local = self._windows.get(rid, view.fused_obs[i], view.shape, pos)
-        replan = (tr.line is None and not tr.failed) or tick - tr.planned >= p.replan_every
-        off_path = tr.line.advance(pos) if tr.line is not None else 0.0
-        if not replan and tr.line is not None and (tick + rid) % p.check_every == 0:
-            if self._blocked_ahead(tr.line, pos, local):
-                replan, tr.best, tr.best_tick = True, math.inf, tick
-            elif off_path > p.max_deviation:
-                replan = True
-        if replan:
-            self._plan(view, i, tr)
-            off_path = tr.line.advance(pos) if tr.line is not None else 0.0
-        if tr.line is None:
-            return np.repeat(pos[None, :], 4, axis=0), 0.0, True, local
-        line = tr.line
-        remaining = line.length - line.s + off_path
-        looks = line.points_at(line.s + p.lookahead * _LOOK_FRACTIONS)
+        tr, paths = self._tracks, self._tracks.paths
+        tick = int(view.tick)
+        ids = np.asarray(view.ids, dtype=np.int64).reshape(-1)
+        pos = np.asarray(view.pos, dtype=np.float64).reshape(-1, 2)
+        rows = tr.rows_of(ids)
+        # NaN targets never equal the stored ones (as np.array_equal): a new track each tick.
+        fresh = new | ~tr.live[rows] | ~np.all(tr.target[rows] == targets, axis=1)
+        if fresh.any():
+            tr.restart(rows[fresh], targets[fresh], tick)
+        clear = self._windows.batch(ids, view.fused_obs, view.shape, pos)
+        has = paths.has[rows]
+        replan = (~has & ~tr.failed[rows]) | (tick - tr.planned[rows] >= p.replan_every)
+        off_path = np.zeros(ids.size)
+        on = np.flatnonzero(has)
+        if on.size:
+            off_path[on] = paths.advance(rows[on], pos[on])
+        check = np.flatnonzero(~replan & has & ((tick + ids) % p.check_every == 0))
+        if check.size:
+            blocked = self._blocked_ahead(rows[check], pos[check], clear, check)
+            hit = check[blocked]
+            replan[hit] = True
+            tr.best[rows[hit]] = math.inf
+            tr.best_tick[rows[hit]] = tick
+            drift = check[~blocked]
+            replan[drift[off_path[drift] > p.max_deviation]] = True
+        again = np.flatnonzero(replan)
+        for i in again.tolist():
+            self._plan(view, i, int(rows[i]))
+        again = again[paths.has[rows[again]]]
+        if again.size:
+            off_path[again] = paths.advance(rows[again], pos[again])
+        return rows, off_path, clear
+
+    def _profile(self, view: MindView, rows: np.ndarray, off_path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lookahead points (n, 4, 2) (farthest first, the last on the path at the
+        robot; the robot's position without a path), the speed profile's speeds (n,) px/s
+        and the stuck flags (n,) bool; updates the progress records."""
+        p = self.params
+        tr, paths = self._tracks, self._tracks.paths
+        tick = int(view.tick)
+        n = rows.size
+        looks = np.repeat(np.asarray(view.pos, dtype=np.float64).reshape(-1, 1, 2), 4, axis=1)
+        speed = np.zeros(n)
+        stuck = np.ones(n, dtype=bool)
+        on = np.flatnonzero(paths.has[rows])
+        if on.size == 0:
+            return looks, speed, stuck
+        r = rows[on]
+        remaining = paths.length[r] - paths.s[r] + off_path[on]
+        looks[on] = paths.points_at(r, paths.s[r][:, None] + (p.lookahead * _LOOK_FRACTIONS)[None, :])
         brake = p.brake_share * p.max_acceleration
         horizon = p.max_velocity**2 / (2.0 * brake) + p.lookahead
-        speed = min(
-            p.max_velocity,
-            math.sqrt(2.0 * brake * max(remaining - 0.5 * p.goal_tolerance, 0.0)),
-            2.0 * remaining,
-            line.speed_limit(brake, horizon, 0.5 * p.lookahead, p.goal_tolerance),
-        )
-        if remaining < tr.best - p.progress_eps:
-            tr.best, tr.best_tick = remaining, tick
+        # min() and max() of Python floats, as np.where: the same value, -0.0 and NaN included.
+        room = remaining - 0.5 * p.goal_tolerance
+        room = np.where(0.0 > room, 0.0, room)
+        sp = np.full(on.size, p.max_velocity)
+        for cand in (np.sqrt(2.0 * brake * room), 2.0 * remaining,
+                     paths.speed_limit(r, brake, horizon, 0.5 * p.lookahead, p.goal_tolerance)):
+            sp = np.where(cand < sp, cand, sp)
+        speed[on] = sp
+        better = remaining < tr.best[r] - p.progress_eps
+        tr.best[r[better]] = remaining[better]
+        tr.best_tick[r[better]] = tick
         at_goal = remaining <= p.goal_tolerance
-        stuck = not at_goal and (tick - tr.best_tick >= p.stuck_ticks or tick - tr.started >= p.max_ticks_per_target)
-        return looks, speed, stuck, local
+        late = (tick - tr.best_tick[r] >= p.stuck_ticks) | (tick - tr.started[r] >= p.max_ticks_per_target)
+        stuck[on] = ~at_goal & late
+        return looks, speed, stuck
 
-    def _plan(self, view: MindView, i: int, tr: _Track) -> None:
-        """Search a path to ``tr.target`` (first in the start/goal box, then everywhere)."""
+    # ------------------------------------------------------------------ one robot
+    def _plan(self, view: MindView, i: int, row: int) -> None:
+        """Search a path for batch row ``i`` (track row ``row``) to its target (first in
+        the start/goal box, then everywhere)."""
         p = self.params
+        tr = self._tracks
         self.plans += 1
-        tr.planned = int(view.tick)
-        tr.line, tr.failed = None, True
+        tr.planned[row] = int(view.tick)
+        tr.failed[row] = True
+        tr.paths.set(row, None)
+        target = tr.target[row].copy()
         grid = plan_grid_of(view, i, p.grid)
-        hint = take_path(view, i, tr.target)
+        hint = take_path(view, i, target)
         if hint is not None:  # the planner just searched this very path on this very grid
-            tr.line = Polyline(shortcut_path(hint, grid), p.max_velocity, p.turn_speed, p.min_speed)
-            tr.failed = False
+            tr.paths.set(row, Polyline(shortcut_path(hint, grid), p.max_velocity, p.turn_speed, p.min_speed))
+            tr.failed[row] = False
             return
-        goal_block = grid.nearest_free(grid.block_of(tr.target), int(math.ceil(p.goal_snap / grid.scale)))
+        goal_block = grid.nearest_free(grid.block_of(target), int(math.ceil(p.goal_snap / grid.scale)))
         if goal_block is None:
             return
         start_block = grid.block_of(view.pos[i])
@@ -232,28 +316,30 @@ class PathNavigator:
         box = (max(int(lo[0]), 0), min(int(hi[0]), hc), max(int(lo[1]), 0), min(int(hi[1]), wc))
         ends = goal_block[None, :]
         cost = CostField(grid, view.pos[i], ends, find_all_ends=False, window=box)
-        reached = cost.ok and np.isfinite(cost.cum[goal_block[0], goal_block[1]])
+        reached = cost.ok and bool(np.isfinite(cost.cost_at_blocks(goal_block)[0]))
         if not reached and cost.ok and box != (0, hc, 0, wc):
             cost = CostField(grid, view.pos[i], ends, find_all_ends=False)
-            reached = cost.ok and np.isfinite(cost.cum[goal_block[0], goal_block[1]])
+            reached = cost.ok and bool(np.isfinite(cost.cost_at_blocks(goal_block)[0]))
         if not reached:
             return
-        goal = tr.target if np.array_equal(grid.block_of(tr.target), goal_block) else grid.centre_of(goal_block)
+        goal = target if np.array_equal(grid.block_of(target), goal_block) else grid.centre_of(goal_block)
         route = cost.path_to(goal_block, goal)
         assert route is not None  # reached: the cost to goal_block is finite
         path = shortcut_path(route, grid)
-        tr.line = Polyline(path, p.max_velocity, p.turn_speed, p.min_speed)
-        tr.failed = False
+        tr.paths.set(row, Polyline(path, p.max_velocity, p.turn_speed, p.min_speed))
+        tr.failed[row] = False
 
-    def _blocked_ahead(self, line: Polyline, pos: np.ndarray, local: LocalClearance) -> bool:
-        """Does the path inside the clearance window now run next to a known obstacle?"""
-        if local.empty:
-            return False
+    def _blocked_ahead(self, rows: np.ndarray, pos: np.ndarray, clear: BatchClearance, batch_rows: np.ndarray) -> np.ndarray:
+        """(k,) bool: does the path of track rows ``rows`` (k,) inside the clearance window
+        now run next to a known obstacle?  ``pos`` (k, 2) px; ``batch_rows`` (k,): the rows'
+        windows in ``clear``."""
         p = self.params
+        paths = self._tracks.paths
         reach = p.window_half - p.grid.inflation - 1
-        pts = line.points_at(line.s + np.arange(0.0, reach, 1.0))
-        pts = pts[np.hypot(*(pts - pos).T) <= reach]
-        return bool(np.any(local.at(pts) <= p.grid.collision_radius + 0.5))
+        pts = paths.points_at(rows, paths.s[rows][:, None] + np.arange(0.0, reach, 1.0)[None, :])  # (k, m, 2)
+        near = np.hypot(pts[..., 0] - pos[:, None, 0], pts[..., 1] - pos[:, None, 1]) <= reach
+        close = clear.at(pts, rows=batch_rows) <= p.grid.collision_radius + 0.5
+        return np.any(near & close, axis=1) & ~clear.empty[batch_rows]
 
     def _desired(self, pos: np.ndarray, looks: np.ndarray, speed: np.ndarray, clear: BatchClearance) -> np.ndarray:
         """Desired velocities (n, 2): toward the farthest lookahead point (of ``looks``

@@ -149,7 +149,7 @@ class SafetyShield:
             goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
             if goals.shape[0] != n:
                 raise ValueError(f"goals has {goals.shape[0]} rows, the view {n}")
-        windows = [self._windows.get(int(view.ids[i]), view.fused_obs[i], view.shape, view.pos[i]) for i in range(n)]
+        clear = self._windows.batch(view.ids, view.fused_obs, view.shape, view.pos)
         a = kinematics.clip_norm(accel, a_p.max_acceleration)
         v_des = kinematics.clip_norm(view.vel + a * a_p.dt, a_p.max_velocity)
         rescue = self._stalled(view, goals)
@@ -157,7 +157,6 @@ class SafetyShield:
             assert goals is not None  # _stalled rescues nobody without goals
             pull = p.goal_pull * a_p.max_velocity * _toward(goals, view.pos)
             v_des[rescue] = pull[rescue]
-        clear = BatchClearance(windows)
         others = known_others(view, p.peer_window, a_p.dt)
         v_cmd = select_velocities(view.pos, view.vel, v_des, clear, others, a_p)
         replaced = np.any(v_cmd != v_des, axis=1) | rescue

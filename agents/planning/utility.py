@@ -29,11 +29,19 @@ import numpy as np
 
 from sim.config import WorldConfig
 
+from .. import bitmaps
 from ..types import MindView
 from .frontier import FrontierParams, FrontierPlannerBase, Scene
-from .grid import CostField
+from .grid import CostField, reachable_blocks, search_start
 
-__all__ = ["UtilityParams", "UtilityPlanner", "claimed_targets", "discounted_utility", "unexplored_fraction"]
+__all__ = [
+    "UtilityParams",
+    "UtilityPlanner",
+    "claimed_targets",
+    "discounted_utility",
+    "unexplored_fraction",
+    "unexplored_fraction_packed",
+]
 
 
 @dataclass(frozen=True)
@@ -110,6 +118,47 @@ def unexplored_fraction(explored: np.ndarray, targets: np.ndarray, radius: float
     return out
 
 
+def unexplored_fraction_packed(packed: np.ndarray, shape: tuple[int, int], targets: np.ndarray, radius: float) -> np.ndarray:
+    """:func:`unexplored_fraction` (S,) on the packed explored map ``packed`` (H, Wq)
+    uint64 of ``shape`` (H, W), every target at once: the explored cells of each box are a
+    popcount of its rows' words under a column mask, and ``1 - count / size`` is what
+    ``1 - box.mean()`` computes (the mean of booleans sums them exactly)."""
+    h, w = int(shape[0]), int(shape[1])
+    targets = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(targets.shape[0])
+    if targets.shape[0] == 0:
+        return out
+    k = int(round(radius))
+    r = np.floor(targets[:, 1]).astype(np.int64)
+    c = np.floor(targets[:, 0]).astype(np.int64)
+    r0, r1 = np.maximum(r - k, 0), np.minimum(r + k + 1, h)
+    c0, c1 = np.maximum(c - k, 0), np.minimum(c + k + 1, w)
+    # The slices' stops as Python reads them (a negative stop counts from the end).
+    r1 = np.clip(np.where(r1 < 0, r1 + h, r1), 0, h)
+    c1 = np.clip(np.where(c1 < 0, c1 + w, c1), 0, w)
+    r0, c0 = np.minimum(r0, h), np.minimum(c0, w)
+    size = np.maximum(r1 - r0, 0) * np.maximum(c1 - c0, 0)
+    span_r = int(max(int((r1 - r0).max()), 1))
+    span_c = int(max(int((c1 - c0).max()), 1))
+    rows = r0[:, None] + np.arange(span_r)[None, :]  # (S, rows of the tallest box)
+    q = (c0 // 64)[:, None] + np.arange((span_c + 63) // 64 + 1)[None, :]  # (S, nq) words
+    words = packed[np.clip(rows, 0, h - 1)[:, :, None], np.minimum(q, packed.shape[-1] - 1)[:, None, :]]
+    first = 64 * q
+    lo = np.clip(c0[:, None] - first, 0, 64)
+    hi = np.clip(c1[:, None] - first, 0, 64)
+    mask = _LOW_BITS[hi] & ~_LOW_BITS[lo]  # (S, nq): the box's columns in each word
+    bits = words & mask[:, None, :]
+    bits[rows >= r1[:, None]] = 0
+    count = bitmaps.popcount(bits, axis=(1, 2))
+    nonempty = size > 0
+    out[nonempty] = 1.0 - count[nonempty].astype(np.float64) / size[nonempty]
+    return out
+
+
+_LOW_BITS = np.array([(1 << b) - 1 for b in range(65)], dtype=np.uint64)
+"""``_LOW_BITS[b]``: the word with bits ``0 .. b - 1`` set (b = 0 .. 64)."""
+
+
 class UtilityPlanner(FrontierPlannerBase):
     """Cost-utility frontier choice with utility discounting by announced targets."""
 
@@ -136,7 +185,8 @@ class UtilityPlanner(FrontierPlannerBase):
         if u.utility == "unit":
             util = np.ones(targets.shape[0])
         else:
-            util = unexplored_fraction(scene.explored, targets, self.params.sensing_radius)
+            # scene.explored is the unpacked view.fused_exp[i]: count on the packed words.
+            util = unexplored_fraction_packed(view.fused_exp[i], view.shape, targets, self.params.sensing_radius)
         radius = self.params.sensing_radius if u.claim_radius is None else float(u.claim_radius)
         util = discounted_utility(util, targets, self.active_claims(view, i), radius)
         top = float(cost.max()) if cost.size else 0.0
@@ -146,17 +196,32 @@ class UtilityPlanner(FrontierPlannerBase):
         sc = self.scene(view, i)
         pos = np.asarray(view.pos[i], dtype=np.float64)
         box, _ = self.local_window(sc, pos)
+        g = sc.grid
+        blocks = sc.frontiers.cells // g.scale
         # Stages: near the robot, then the explored area (both bounded), then everything.
         stages = [(box, self.params.search_nodes), (sc.window, self.params.search_nodes), (sc.window, None)]
         field_: CostField | None = None
+        searched: tuple[tuple[int, int, int, int], int | None] | None = None
+        complete = False
         for k, (window, nodes) in enumerate(stages):
-            if field_ is not None and window == stages[k - 1][0] and not field_.bounded:
+            if k > 0 and window == stages[k - 1][0] and complete:
                 continue  # the previous stage already searched all of this
-            field_ = CostField(sc.grid, pos, window=window, max_nodes=nodes)
-            if not field_.ok:
-                return pos.copy()
-            blocks = sc.frontiers.cells // sc.grid.scale
-            reach = sc.cell_ok & np.isfinite(field_.cum[blocks[:, 0], blocks[:, 1]])
+            r0, r1, c0, c1 = window
+            if nodes is None or nodes >= (r1 - r0) * (c1 - c0):
+                # Nothing bounds this search: what it reaches is the start's free component,
+                # and only the costs to the candidates are needed (searched below, once).
+                start = search_start(g, pos, window)
+                if start is None:
+                    return pos.copy()
+                reached = reachable_blocks(g, start, window)[blocks[:, 0], blocks[:, 1]]
+                field_, searched, complete = None, (window, nodes), True
+            else:
+                field_ = CostField(g, pos, window=window, max_nodes=nodes)
+                if not field_.ok:
+                    return pos.copy()
+                reached = np.isfinite(field_.cost_at_blocks(blocks))
+                searched, complete = (window, nodes), not field_.bounded
+            reach = sc.cell_ok & reached
             snapped, targets = self.snapped_targets(sc, reach)
             banned = self.banned_mask(targets, int(view.ids[i]), int(view.tick))
             tier = self.tiers(sc, targets, snapped, pos, banned)
@@ -164,11 +229,18 @@ class UtilityPlanner(FrontierPlannerBase):
             # A partial search that found only second-rate targets may miss first-rate ones.
             if usable.any() and tier[usable].min() == 1:
                 break
-        assert field_ is not None
+        assert searched is not None
         if not usable.any():
+            if field_ is None:
+                field_ = CostField(g, pos, window=searched[0], max_nodes=searched[1])
             return self.fallback(view, i, sc, field_)
         best_tier = int(tier[usable].min())
         cand = np.flatnonzero(tier == best_tier)
+        if field_ is None:
+            # The full search settles blocks in the same order; it may stop once every
+            # candidate's block is settled, which leaves their costs and paths as they are.
+            ends = np.unique(g.block_of(targets[cand]), axis=0)
+            field_ = CostField(g, pos, ends, find_all_ends=True, window=searched[0], max_nodes=searched[1])
         cost = field_.cost_at(targets[cand])
         score = self.scores(view, i, sc, targets[cand], cost)
         k = np.lexsort((np.arange(cand.size), cost, -score))[0]
