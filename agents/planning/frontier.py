@@ -26,8 +26,8 @@ import numpy as np
 from sim.config import WorldConfig
 
 from ..types import MindView
+from .costfield import CostField
 from .grid import (
-    CostField,
     Frontiers,
     GridParams,
     PlanGrid,

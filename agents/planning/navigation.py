@@ -33,7 +33,8 @@ from sim.config import WorldConfig
 
 from ..types import MindView
 from .avoidance import AvoidParams, Others, known_others, select_velocities
-from .grid import CostField, GridParams, plan_grid_of, take_path
+from .costfield import CostField
+from .grid import GridParams, plan_grid_of, take_path
 from .local import BatchClearance, ClearanceCache
 from .path import Polyline, PolylineTable, shortcut_path
 

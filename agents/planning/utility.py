@@ -31,8 +31,8 @@ from sim.config import WorldConfig
 
 from .. import bitmaps
 from ..types import MindView
+from .costfield import CostField, reachable_blocks, search_start
 from .frontier import FrontierParams, FrontierPlannerBase, Scene
-from .grid import CostField, reachable_blocks, search_start
 
 __all__ = [
     "UtilityParams",

@@ -16,7 +16,7 @@ import pytest
 
 from agents import bitmaps
 from agents.codec import LosslessCodec
-from agents.planning import avoidance, grid, local, path
+from agents.planning import avoidance, costfield, grid, local, path
 from agents.planning.controller import make_controller
 from agents.planning.navigation import NavParams, PathNavigator
 from agents.planning.utility import unexplored_fraction, unexplored_fraction_packed
@@ -245,9 +245,9 @@ def test_a_search_that_stops_at_its_ends_keeps_the_full_search_costs_and_paths()
         if not full.ok:
             continue
         reach = np.argwhere(np.isfinite(full.cum))
-        assert np.array_equal(grid.reachable_blocks(g, full.start_block, window), np.isfinite(full.cum))
+        assert np.array_equal(costfield.reachable_blocks(g, full.start_block, window), np.isfinite(full.cum))
         ends = np.unique(reach[rng.choice(len(reach), 6)], axis=0)
-        part = grid.CostField(g, start, ends, find_all_ends=True, window=window, max_nodes=100000)
+        part = costfield.CostField(g, start, ends, find_all_ends=True, window=window, max_nodes=100000)
         done = np.isfinite(part.cum)
         assert np.array_equal(part.cum[done], full.cum[done])
         early += int(done.sum() < np.isfinite(full.cum).sum())
@@ -260,9 +260,9 @@ def test_a_bounded_search_that_ran_dry_is_not_bounded() -> None:
     obs = np.zeros((60, 60), dtype=bool)
     obs[:, 30] = True
     g = grid.build_plan_grid(obs, grid.GridParams(scale=1))
-    left = grid.CostField(g, np.array([10.5, 10.5]), max_nodes=2000)  # ~25 x 60 blocks reachable
+    left = costfield.CostField(g, np.array([10.5, 10.5]), max_nodes=2000)  # ~25 x 60 blocks reachable
     assert left.bounded is False and np.isfinite(left.cum).sum() < 2000
-    cut = grid.CostField(g, np.array([10.5, 10.5]), max_nodes=500)
+    cut = costfield.CostField(g, np.array([10.5, 10.5]), max_nodes=500)
     assert cut.bounded is True and np.isfinite(cut.cum).sum() <= 500
 
 
@@ -310,7 +310,7 @@ def test_shortcut_paths_equal_the_reference() -> None:
         scale = int(rng.choice([1, 2, 3, 4]))
         obs = rng.random((120, 120)) < 0.02
         g = grid.build_plan_grid(obs, grid.GridParams(scale=scale))
-        field = grid.CostField(g, rng.uniform(10.0, 110.0, 2))
+        field = costfield.CostField(g, rng.uniform(10.0, 110.0, 2))
         reached = np.argwhere(np.isfinite(field.cum))
         if not field.ok or reached.size == 0:
             continue

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from agents.planning.costfield import CostField
 from agents.planning.grid import (
-    CostField,
     GridParams,
     block_offsets,
     build_plan_grid,
