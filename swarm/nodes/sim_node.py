@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -54,16 +53,17 @@ from sim.spawn import SpawnError
 from ..keys import CTL_PROGRESS, CTL_READY, CTL_RUN, CTL_WORLD, KeyExprError
 from ..keystore import KeyStore, KeyStoreError
 from ..mavlink import MavlinkEncoder, MavlinkParser, Setpoint
-from ..transport import AliveEvent, Bridge, Received, direct_callback
+from ..transport import AliveEvent, Received
 from ..wire.control import RunCommand, decode_control, encode_control
 from ..wire.rejects import RejectCounter
 from ..wire.runtime import Progress, decode_ready, encode_progress, encode_world
 from ..wire.sensor import encode_sensors
 from .common import STOP, NodeOptions, NodeShell, load_scenario, results_dir, thread_cpu, write_json
+from .downlink import DownlinkWatch
 from .sim_world import Checkpointer, CheckpointError, SimWorld, load_checkpoint
 from .timing import HEARTBEAT_EVERY
 
-__all__ = ["run_sim", "DownlinkWatch", "STALE_TICKS", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
+__all__ = ["run_sim", "STALE_TICKS", "DEFAULT_CHECKPOINT_EVERY", "RESUME_WAIT_S"]
 
 STALE_TICKS = 10
 """Real-time mode: a setpoint older than this many ticks is not used (failsafe)."""
@@ -71,47 +71,6 @@ DEFAULT_CHECKPOINT_EVERY = 10
 """Ticks between sim checkpoints (1 s of simulated time at dt = 0.1 s)."""
 RESUME_WAIT_S = 30.0
 """A resumed sim waits at most this long (s) for the robots live at its checkpoint and the radio."""
-# ----------------------------------------------------------------------------------------------
-# who listens to the downlink
-
-
-class DownlinkWatch:
-    """Whether some subscriber anywhere matches each robot's ``robot/<id>/mavlink/down``.
-
-    The MAVLink downlink is for ground stations; nobody else needs it (the sensor frame carries
-    each robot's exact state), so the sim builds and puts a robot's frames only while
-    :attr:`wanted` says so.  A zenoh matching listener per key keeps the flag (its callback runs
-    on zenoh's thread and only sets it), so a subscriber that appears mid-run gets frames from
-    the next tick on.  ``keys[r]`` is robot r's downlink key.
-    """
-
-    def __init__(self, bridge: Bridge, keys: Sequence[str]) -> None:
-        self.wanted = [False] * len(keys)
-        self._lock = threading.Lock()
-        self._listeners = []
-        for r, key in enumerate(keys):
-            pub = bridge.publisher(key)
-            self._listeners.append(pub.declare_matching_listener(direct_callback(self._setter(r))))
-            # read after declaring, under the lock: a change the listener reports later wins
-            with self._lock:
-                status = pub.matching_status
-                self.wanted[r] = bool(getattr(status, "matching", status))
-
-    def _setter(self, r: int) -> Callable[[object], None]:
-        def on_status(status: object) -> None:
-            with self._lock:
-                self.wanted[r] = bool(getattr(status, "matching", status))
-        return on_status
-
-    def close(self) -> None:
-        for listener in self._listeners:
-            try:
-                listener.undeclare()
-            except Exception:  # noqa: BLE001 - the session or its publisher is gone already
-                pass
-        self._listeners.clear()
-
-
 # ----------------------------------------------------------------------------------------------
 # the node
 

@@ -7,7 +7,7 @@
   message for message and reject (kind and detail) for reject.
 - :func:`swarm.wire.sensor.encode_sensors` must give :func:`encode_sensor`'s bytes.
 - the sim puts a robot's MAVLink downlink only while someone subscribes to it
-  (:class:`swarm.nodes.sim_node.DownlinkWatch`), and a ground station that subscribes mid-run
+  (:class:`swarm.nodes.downlink.DownlinkWatch`), and a ground station that subscribes mid-run
   gets signed frames its parser accepts from then on.
 """
 
@@ -496,7 +496,7 @@ def test_a_ground_station_subscribing_mid_run_gets_frames_within_a_tick(tmp_path
     """Real zenoh: the sim's session publishes, a second session subscribes at tick 5 and
     unsubscribes at tick 15; its parser accepts every frame it got, and it got every tick's
     from the first one after its subscription was known."""
-    from swarm.nodes.sim_node import DownlinkWatch
+    from swarm.nodes.downlink import DownlinkWatch
     from swarm.transport import Bridge, TransportSettings, free_tcp_port, open_session, tcp_endpoint
 
     ep = tcp_endpoint(free_tcp_port())
