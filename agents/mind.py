@@ -165,7 +165,8 @@ class Minds:
         # Choose, decode the chosen; a neighbour whose maps do not decode is dropped and the
         # choice is made again without it (decoding only the chosen keeps latents cheap).
         while True:
-            nbrs = self._choose(pos, usable)
+            cands = self._candidates(usable)
+            nbrs = self._choose(pos, cands)
             chosen = []
             for i in np.flatnonzero((nbrs.ids >= 0).any(axis=1)).tolist():
                 by_sender = {m.sender: m for m in usable[i]}
@@ -175,21 +176,16 @@ class Minds:
                 break
             bad = {id(c[2]) for c, good in zip(chosen, ok) if not good}
             usable = [[m for m in row if id(m) not in bad] for row in usable]
-        peers = self.peers
-        for i, row in enumerate(usable):
-            if not row:
-                continue
-            senders = np.fromiter((m.sender for m in row), np.int64, len(row))
-            ticks = np.fromiter((m.tick for m in row), np.int64, len(row))
-            newer = ticks >= peers.last_tick[i, senders]
-            if not newer.all():
-                senders, ticks = senders[newer], ticks[newer]
-                row = [m for m, keep in zip(row, newer.tolist()) if keep]
-            state = np.array([(m.position, m.velocity, m.target) for m in row], dtype=np.float64).reshape(-1, 3, 2)
-            peers.last_tick[i, senders] = ticks
-            peers.position[i, senders] = state[:, 0]
-            peers.velocity[i, senders] = state[:, 1]
-            peers.target[i, senders] = state[:, 2]
+        rows, _, senders, ticks, state = cands
+        if senders.size:
+            # (row, sender) pairs are distinct, so one fancy-indexed update per array is exact
+            peers = self.peers
+            newer = ticks >= peers.last_tick[rows, senders]
+            rows, senders, ticks, state = rows[newer], senders[newer], ticks[newer], state[newer]
+            peers.last_tick[rows, senders] = ticks
+            peers.position[rows, senders] = state[:, 0]
+            peers.velocity[rows, senders] = state[:, 1]
+            peers.target[rows, senders] = state[:, 2]
         (h, w), wq = self.shape, self.self_obs.shape[-1]
         soft = self.soft and bool(chosen)  # nobody heard: the packed program, no float maps
         nbr_exp = np.zeros((n, m_max, h, wq), dtype=np.uint64)
@@ -204,22 +200,31 @@ class Minds:
         )
         return nbrs
 
-    def _choose(self, pos: np.ndarray, usable: list[list[ShareMessage]]) -> NeighbourSet:
-        """Algorithm 2 over the usable messages of each batch row."""
-        n = self.n
-        k = max((len(row) for row in usable), default=0)
-        if k == 0:
+    @staticmethod
+    def _candidates(usable: list[list[ShareMessage]]) -> tuple[np.ndarray, ...]:
+        """The usable messages of every batch row, flat: (row, slot, sender, tick) (k,) int64
+        each and the reported state (k, 3, 2) float64 (position, velocity, target)."""
+        flat = [m for row in usable for m in row]
+        k = len(flat)
+        rows = np.repeat(np.arange(len(usable)), [len(row) for row in usable])
+        slots = np.fromiter((j for row in usable for j in range(len(row))), np.int64, k)
+        senders = np.fromiter((m.sender for m in flat), np.int64, k)
+        ticks = np.fromiter((m.tick for m in flat), np.int64, k)
+        state = np.array([(m.position, m.velocity, m.target) for m in flat], dtype=np.float64).reshape(k, 3, 2)
+        return rows, slots, senders, ticks, state
+
+    def _choose(self, pos: np.ndarray, cands: tuple[np.ndarray, ...]) -> NeighbourSet:
+        """Algorithm 2 over the usable messages of each batch row (:meth:`_candidates`)."""
+        rows, slots, senders, _, state = cands
+        if senders.size == 0:
             return virtual_neighbours(pos, self.cfg.max_neighbours, self.shape)
+        n, k = self.n, int(slots.max()) + 1
         cand_ids = np.full((n, k), -1, dtype=np.int64)
         cand = np.zeros((n, k, 3, 2))  # position, velocity, target
-        flat = [m for row in usable for m in row]
-        ii = np.repeat(np.arange(n), [len(row) for row in usable])
-        jj = np.fromiter((j for row in usable for j in range(len(row))), np.int64, len(flat))
-        cand_ids[ii, jj] = np.fromiter((m.sender for m in flat), np.int64, len(flat))
-        cand[ii, jj] = np.array([(m.position, m.velocity, m.target) for m in flat], dtype=np.float64).reshape(-1, 3, 2)
-        cand_pos, cand_vel, cand_tgt = cand[:, :, 0], cand[:, :, 1], cand[:, :, 2]
+        cand_ids[rows, slots] = senders
+        cand[rows, slots] = state
         return choose_neighbours(
-            np.asarray(pos, dtype=np.float64), self.ids, cand_ids, cand_pos, cand_vel, cand_tgt,
+            np.asarray(pos, dtype=np.float64), self.ids, cand_ids, cand[:, :, 0], cand[:, :, 1], cand[:, :, 2],
             self.cfg.max_neighbours, self.shape, self.comm_range,
         )
 
