@@ -115,19 +115,19 @@ def _nav_section(preset_name: str, seeds: list[int], ticks: int, workers: int | 
     return md, rows
 
 
-def _training_section(preset_name: str) -> list[str]:
+def _training_section(preset_name: str, choice: bool = False) -> list[str]:
     """How each shipped policy was trained, from the metadata beside its weights."""
     from policies.controllers import policy_paths
 
     md = ["## How the shipped policies were trained\n",
-        "| policy | transitions (SAC) | warm start | reward scale | lr | network | wall time | kept evaluation |",
+        "| policy | RL transitions | warm start | reward scale | lr | network | wall time | kept evaluation |",
           "|---|---|---|---|---|---|---|---|"]
     for task in ("navigation", "exploration"):
         _, meta_path = policy_paths(preset_name, task)
         meta = json.loads(meta_path.read_text())
         a = meta.get("args", {})
         best = (meta.get("best") or {})
-        md.append(f"| {task} | {meta.get('timesteps')} | {_warm_start(meta)} | {a.get('reward_scale', 1.0)} | "
+        md.append(f"| {task} | {meta.get('timesteps')} (SAC) | {_warm_start(meta)} | {a.get('reward_scale', 1.0)} | "
                   f"{a.get('learning_rate')} | {a.get('features') or 'default'} features"
                   + (f" + {a['probe_side']}x{a['probe_side']} crop probe" if a.get("probe_side") else "")
                   + (f", route guidance {a['guide_ahead']:g} px ahead" if a.get("guide_ahead") else "")
@@ -139,6 +139,50 @@ def _training_section(preset_name: str) -> list[str]:
                      if a.get("map_decoder") else "")
                   + f", {meta.get('net_arch')} LeakyReLU | "
                   f"{meta.get('wall_s', 0) / 60:.0f} min | at {best.get('timesteps', '-')} transitions |")
+    if choice:
+        md.append(_choice_row(preset_name))
+    md.append("")
+    return md
+
+
+def _choice_row(preset_name: str) -> str:
+    """The training row of the candidate-choice head (planner ``learned-choice``)."""
+    from policies.choice_episodes import choice_path
+
+    doc = json.loads(choice_path(preset_name).read_text())
+    rl, clone, best, a = doc["rl"], doc["clone"], doc["kept_evaluation"], doc["args"]
+    return (f"| exploration, candidate choice (`learned-choice`) | {rl['transitions']} of {rl['transitions_run']} run "
+            f"(evolution strategies, {a['generations']} generations) | behaviour cloning of cost-utility, {clone['labels']} "
+            f"choices, agreement {clone['val_agreement']:.3f} on validation choices | - | {a['es_lr']} x RMS | "
+            f"{len(doc['features'])} features per candidate, linear + {doc['hidden']} tanh units, scored per candidate | "
+            f"{doc['train_seconds'] / 60:.0f} min | generation {best['generation']}: x{best['val_speedup_geo']:.3f} the "
+            f"speed of cost-utility on {len(doc['validation_tasks'])} validation worlds ({rl['kept_because']}) |")
+
+
+def _verdict_section(tables: dict, utables: dict, cells: list[tuple], ucells: list[tuple]) -> list[str]:
+    """Each non-classical planner's T80 against cost-utility's, cell by cell: the goal the
+    learned exploration is measured by (no worse in at least 6 of 8 cells and in the mean, on
+    unfamiliar maps too, every episode reaching 80 %)."""
+    if "utility" not in tables:
+        return []
+    md = ["## Learned planners against cost-utility (T80, lower is better)\n",
+          "| planner | cells no worse than cost-utility | mean T80 (planner / cost-utility) | unfamiliar kinds no worse | "
+          "unfamiliar mean T80 | episodes reaching 80 % |", "|---|---|---|---|---|---|"]
+    for p in tables:
+        if p in ("utility", "frontier"):
+            continue
+        t, u = tables[p], tables["utility"]
+        ok = sum(t[c]["time_mean"] <= u[c]["time_mean"] for c in cells if c in t and c in u)
+        tm, um = np.mean([t[c]["time_mean"] for c in cells]), np.mean([u[c]["time_mean"] for c in cells])
+        ut, uu = utables.get(p, {}), utables.get("utility", {})
+        uc = [c for c in ucells if c in ut and c in uu]
+        uok = sum(ut[c]["time_mean"] <= uu[c]["time_mean"] for c in uc)
+        utm = np.mean([ut[c]["time_mean"] for c in uc]) if uc else float("nan")
+        uum = np.mean([uu[c]["time_mean"] for c in uc]) if uc else float("nan")
+        reached = sum(t[c]["reached"] for c in cells) + sum(ut[c]["reached"] for c in uc)
+        total = sum(t[c]["episodes"] for c in cells) + sum(ut[c]["episodes"] for c in uc)
+        md.append(f"| {p} | {ok} of {len(cells)} | {tm:.1f} / {um:.1f} s | {uok} of {len(uc)} | {utm:.1f} / {uum:.1f} s | "
+                  f"{reached} of {total} |")
     md.append("")
     return md
 
@@ -221,6 +265,13 @@ def main_results(args: argparse.Namespace, executor: Executor) -> int:
         load_learned_controller(args.preset, shield=True)  # the learned files exist and fit, before any episode runs
     except (FileNotFoundError, ValueError, ImportError) as exc:
         raise UsageError(f"the learned planner cannot be loaded: {str(exc).splitlines()[0]}") from None
+    if "learned-choice" in args.planners:
+        try:
+            from policies.choice_episodes import load_choice_controller
+
+            load_choice_controller(args.preset)
+        except (FileNotFoundError, ValueError, ImportError) as exc:
+            raise UsageError(f"planner learned-choice cannot be loaded: {str(exc).splitlines()[0]}") from None
     cells = [lambda s, n=n, d=d: replace(s, n_agents=n, difficulty=d) for n in args.agents for d in args.difficulty]
     ucells = [lambda s, n=n, k=k: replace(s, n_agents=n, unfamiliar=k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS]
     uargs = argparse.Namespace(**{**vars(args), "episodes": args.unfamiliar_episodes})
@@ -240,7 +291,7 @@ def main_results(args: argparse.Namespace, executor: Executor) -> int:
           f"unless `--codec` says otherwise (here: {args.codec}).", ""]
     if args.notes and not Path(args.notes).is_file():
         raise UsageError(f"--notes {args.notes}: no such file")
-    md += _training_section(args.preset)
+    md += _training_section(args.preset, choice="learned-choice" in args.planners)
     nav_md, nav_rows = _nav_section(args.preset, list(args.nav_seeds), int(args.nav_ticks), executor)
     md += nav_md
     tables: dict[str, dict[tuple, dict[str, float]]] = {}
@@ -271,6 +322,7 @@ def main_results(args: argparse.Namespace, executor: Executor) -> int:
                         ("N", "map kind"), [(n, k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS],
                         utables, "time", ".1f")
     md.append("")
+    md += _verdict_section(tables, utables, cells_nd, [(n, k) for n in args.unfamiliar_agents for k in UNFAMILIAR_KINDS])
     if args.notes:
         md += [Path(args.notes).read_text().rstrip(), ""]
     page.write_text("\n".join(md) + "\n")

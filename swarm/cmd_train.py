@@ -99,7 +99,24 @@ def _team_fits_first(run: Callable[[argparse.Namespace], int]) -> Callable[[argp
     return checked
 
 
-TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder, register_sac]
+def register_choice(train_sub: argparse._SubParsersAction) -> None:
+    """``swarm train choice`` (flags: :mod:`policies.choice_cli`, one per ``ChoiceArgs`` field)."""
+    from policies.choice_cli import register_choice_command
+
+    p = register_choice_command(train_sub)
+    run = p.get_default("func")
+
+    def checked(ns: argparse.Namespace) -> int:
+        try:
+            return run(ns)
+        except ValueError as exc:  # arguments that do not fit together
+            raise UsageError(str(exc).splitlines()[0]) from None
+
+    p.set_defaults(func=checked)
+    _PARSERS["choice"] = p
+
+
+TRAINERS: list[Callable[[argparse._SubParsersAction], None]] = [register_autoencoder, register_sac, register_choice]
 """One registration function per ``swarm train`` subcommand."""
 
 

@@ -22,9 +22,11 @@ from .faultplan import FaultPlan, load_fault_plan
 __all__ = ["Scenario", "scenario_from_args", "build_grid", "make_codec", "make_controller", "PLANNERS", "CODECS",
            "planner_list", "small_scenario", "check_spawn", "spawn_from_arg", "spawn_usage_error"]
 
-PLANNERS = ("frontier", "utility", "learned", "learned-shield", "frontier-learned-nav", "random")
+PLANNERS = ("frontier", "utility", "learned", "learned-shield", "learned-choice", "frontier-learned-nav", "random")
 """``frontier-learned-nav``: nearest-frontier waypoints flown by the learned navigation policy
-behind the shield, an ablation that sets the navigation policy apart from the exploration one."""
+behind the shield, an ablation that sets the navigation policy apart from the exploration one.
+``learned-choice``: the learned candidate-choice head (:mod:`policies.choice`) picks among
+cost-utility's candidate waypoints, flown by the classical navigator."""
 CODECS = ("lossless", "latent")
 
 
@@ -280,6 +282,15 @@ def make_controller(sc: Scenario):
         w = sc.preset.world
         return RandomWaypointController((w.size, w.size), macro_step=sc.preset.episode.macro_step,
                                         speed=w.max_velocity, dt=w.dt)
+    if sc.planner == "learned-choice":
+        try:
+            from policies.choice_episodes import load_choice_controller
+        except ImportError as exc:
+            raise UsageError(f"the learned planner is not available in this checkout ({exc})") from None
+        try:
+            return load_choice_controller(sc.preset)
+        except (FileNotFoundError, ValueError) as exc:
+            raise UsageError(str(exc)) from None
     if sc.planner in ("learned", "learned-shield", "frontier-learned-nav"):
         try:
             from policies.controllers import load_learned_controller

@@ -87,3 +87,14 @@ def test_bad_config_is_one_line_error(tmp_path, capsys, text, message):
 def test_missing_config_file(tmp_path, capsys):
     assert main(["train", "navigation", "--config", str(tmp_path / "none.toml")]) == 2
     assert "no file" in capsys.readouterr().err
+
+
+def test_config_reproduces_the_shipped_choice_policy_arguments():
+    from policies.choice_cli import args_from_namespace
+
+    args = dataclasses.asdict(args_from_namespace(_namespace(["train", "choice", "--config", str(CONFIGS / "choice_small.toml")])))
+    meta = json.loads((WEIGHTS_DIR / "choice_small.json").read_text())["args"]
+    differ = {k: (args.get(k), v) for k, v in meta.items() if k not in ("out", "workers") and args.get(k) != v}
+    assert differ == {}
+    assert set(args) == set(meta)
+    assert not args["out"].startswith("policies/weights")

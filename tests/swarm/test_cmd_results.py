@@ -78,3 +78,22 @@ def test_planners_flag_picks_the_columns_and_rejects_unknown_names(tmp_path, cap
     assert md[3] == "| 5 | 0.10 | 1.0 ± 0.0 (1/1) | 3.0 ± 0.0 (1/1) |"
     by_n, _ = _by_n_section(tables, [5])
     assert "| 5 | 1.0 | 3.0 | 0.0 / 0.0 |" in by_n
+
+
+def test_verdict_counts_cells_no_worse_than_cost_utility():
+    from swarm.cmd_results import _verdict_section
+
+    def cell(t, reached=2):
+        return {"time_mean": t, "reached": reached, "episodes": 2}
+
+    cells = [(5, 0.1), (5, 0.2), (10, 0.1)]
+    tables = {"utility": {c: cell(10.0) for c in cells},
+              "learned-choice": {(5, 0.1): cell(9.0), (5, 0.2): cell(10.0), (10, 0.1): cell(14.0, reached=1)},
+              "frontier": {c: cell(1.0) for c in cells}}
+    ucells = [(10, "circles"), (10, "corners")]
+    utables = {"utility": {c: cell(20.0) for c in ucells}, "learned-choice": {(10, "circles"): cell(25.0), (10, "corners"): cell(15.0)}}
+    md = _verdict_section(tables, utables, cells, ucells)
+    rows = [r for r in md if r.startswith("| learned-choice")]
+    assert rows == ["| learned-choice | 2 of 3 | 11.0 / 10.0 s | 1 of 2 | 20.0 / 20.0 s | 9 of 10 |"]
+    assert not any(r.startswith("| frontier") for r in md)  # classical columns are not judged
+    assert _verdict_section({"learned": tables["learned-choice"]}, {}, cells, ucells) == []  # nothing to compare with
