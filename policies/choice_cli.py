@@ -72,7 +72,7 @@ def _run(ns: argparse.Namespace) -> int:
         print(f"note: writing into the shipped weights directory ({args.out})")
     doc = train(args, log=lambda s: print(s, flush=True))
     best = doc["kept_evaluation"]
-    print(f"kept generation {best['generation']} after {doc['rl']['transitions']} RL transitions: "
+    print(f"kept {best['name']} after {doc['rl']['transitions']} RL transitions: "
           f"x{best['val_speedup_geo']:.3f} the speed of cost-utility on {len(doc['validation_tasks'])} validation worlds "
           f"({doc['train_seconds']:.0f} s) -> {args.out}")
     return 0

@@ -25,7 +25,10 @@ from sim.mapgen import generate_map
 
 from .choice import ChoicePlanner, ChoiceScorer, load_scorer
 
-__all__ = ["Task", "choice_controller", "run_task", "task_grid", "choice_path", "load_choice_controller"]
+FRACTIONS = (0.5, 0.6, 0.7, 0.8)
+"""Explored fractions whose first ticks :func:`run_task` reports (the last one is T80)."""
+
+__all__ = ["FRACTIONS", "Task", "choice_controller", "run_task", "task_grid", "choice_path", "load_choice_controller"]
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,8 @@ def run_task(job: dict[str, Any]) -> dict[str, Any]:
     ``hidden``, and ``record`` (collect cloning labels: cost-utility flies and its choices are
     logged beside the features).
 
-    Returns ``t80`` (ticks, or None when the limit came first), ``ticks``, ``decisions`` (the
+    Returns ``t80`` (ticks, or None when the limit came first), ``times`` (the first tick at
+    each of :data:`FRACTIONS`, None where never), ``ticks``, ``decisions`` (the
     scorer's choices, i.e. RL transitions of the head), and ``labels`` when recording."""
     from agents.planning.controller import make_controller
 
@@ -97,8 +101,11 @@ def run_task(job: dict[str, Any]) -> dict[str, Any]:
     counter = _count_choices(controller)
     metrics = team.run(max_steps=int(job["max_steps"]))
     t80 = metrics.get("t80_s")
+    curve = np.asarray(team.recorder.curve, dtype=np.float64)
+    times = [np.flatnonzero(curve >= f) for f in FRACTIONS]
     out: dict[str, Any] = {
         "task": asdict(task), "t80": None if t80 is None else int(round(float(t80) / preset.world.dt)),
+        "times": [int(t[0]) if t.size else None for t in times],
         "ticks": int(team.tick), "decisions": counter(),
     }
     if record is not None:

@@ -5,23 +5,31 @@ by evolution strategies on whole episodes, keeping what beats the clone on held-
    label (the candidates' features, the index it picked).  The scorer is fitted by softmax
    cross-entropy over each choice's candidates (L2 ``weight_decay``).  Agreement (top-1, on the
    choices with two or more candidates) is reported on the validation worlds' labels.
+   Cost-utility's decisions are often close (a tenth of them by less than 0.01 in ``U - V``), so
+   the fit agrees on about 96 % of choices and the few it gets wrong cost time; with
+   ``init = "rule"`` ES therefore starts from cost-utility's rule itself, written in the
+   scorer's own parameters (:func:`rule_theta`: exactly cost-utility, by construction), and the
+   clone stays a candidate for keeping.
 2. **Improve.** OpenAI-style evolution strategies (Salimans et al. 2017): each generation draws
    ``es_tasks`` worlds from the training pool and ``es_pairs`` antithetic perturbations
    ``theta +- sigma eps``; each perturbed scorer flies every drawn world; its return is the mean
    over worlds of ``log(T_teacher / T)``, T the ticks to 80 % (the tick limit when never
-   reached), so one number says "faster than cost-utility on the same world".  Returns are
+   reached), so one number says "faster than cost-utility on the same world".  With
+   ``fitness = "thresholds"`` the log ratio is averaged over the ticks to 50, 60, 70 and 80 %:
+   a threshold crossing is a noisy readout of a chaotic team, and four of them along the same
+   curve vary less than one while still rewarding only speed.  Returns are
    centred ranks; Adam follows the estimate.  Each episode's waypoint choices are the head's RL
    transitions, counted as ``transitions``.
-3. **Keep.** The clone and every ``eval_every``-th generation's mean are flown on the
-   validation worlds (disjoint seeds from training and from ``swarm eval results``); the best
-   by mean log speed-up is written, the clone included as a candidate, so a file ships RL
-   transitions only when they beat the clone there.
+3. **Keep.** The clone, the start and every ``eval_every``-th generation's mean are flown on
+   the validation worlds (disjoint seeds from training and from ``swarm eval results``); the
+   best by mean log speed-up is written, so a file ships RL transitions only when they beat
+   both the clone and cost-utility's rule there.
 
 Why episodes and T80 rather than the paper's per-step exploration reward: the head chooses
 among a handful of candidates (a discrete action, which SAC's squashed Gaussian does not
 model), and the paper's reward pays each robot for cells it explored itself, so a choice that
 sends two robots over the same ground earns more of it, not less.  The measure users compare
-(Table 3) is the time to 80 %, which is what the return here is.
+(Table 3) is the time to 80 %, which is what the return here measures.
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ from tqdm import tqdm
 from .choice import FEATURES, ChoiceScorer, save_scorer
 from .choice_episodes import Task, run_task
 
-__all__ = ["ChoiceArgs", "make_tasks", "fit_clone", "train", "agreement"]
+__all__ = ["ChoiceArgs", "make_tasks", "fit_clone", "train", "agreement", "rule_theta", "plot_curve"]
 
 
 @dataclass
@@ -85,6 +93,13 @@ class ChoiceArgs:
     """Perturbation scale, relative to the clone's parameter RMS."""
     es_lr: float = 0.02
     """Adam step of the ES update, relative to the clone's parameter RMS."""
+    init: str = "rule"
+    """Where ES starts: "rule" (the skip weights set to cost-utility's own rule U - V, the tanh
+    layer's output weights zero: cost-utility exactly, by construction) or "clone" (the
+    cross-entropy fit).  Both are evaluated on the validation worlds and may be kept."""
+    fitness: str = "thresholds"
+    """ES return and validation score: "t80" (log speed-up to 80 %) or "thresholds" (mean log
+    speed-up to 50, 60, 70 and 80 %)."""
     es_params: str = "linear"
     """Which parameters ES perturbs: "linear" (the skip weights, one per feature: a small search
     that a few episodes per generation can steer) or "all"."""
@@ -113,6 +128,10 @@ class ChoiceArgs:
             raise ValueError(f"training seeds {a0}-{a1 - 1} overlap validation seeds {b0}-{b1 - 1}")
         if min(a0, b0) < 1000:
             raise ValueError("training and validation seeds must be >= 1000 (seeds below are the results page's)")
+        if self.init not in ("rule", "clone"):
+            raise ValueError(f"init must be 'rule' or 'clone', got {self.init!r}")
+        if self.fitness not in ("t80", "thresholds"):
+            raise ValueError(f"fitness must be 't80' or 'thresholds', got {self.fitness!r}")
         if self.es_params not in ("linear", "all"):
             raise ValueError(f"es-params must be 'linear' or 'all', got {self.es_params!r}")
         if self.workers < 0:
@@ -138,8 +157,16 @@ def _ticks(r: dict, limit: int) -> int:
     return int(r["t80"]) if r["t80"] is not None else int(limit)
 
 
-def _log_speedup(results: list[dict], base: dict[int, int], limit: int) -> np.ndarray:
-    return np.array([math.log(base[r["task"]["seed"]] / _ticks(r, limit)) for r in results])
+def _times(r: dict, limit: int, fitness: str) -> np.ndarray:
+    """The ticks the return compares: T80 alone, or the first ticks at 50/60/70/80 %."""
+    ts = [r["times"][-1]] if fitness == "t80" else r["times"]
+    return np.array([int(limit) if t is None else max(int(t), 1) for t in ts], dtype=np.float64)
+
+
+def _log_speedup(results: list[dict], base: dict[int, dict], limit: int, fitness: str) -> np.ndarray:
+    """Per episode, the mean log ratio of cost-utility's ticks to the scorer's (> 0: faster)."""
+    return np.array([float(np.mean(np.log(_times(base[r["task"]["seed"]], limit, fitness) / _times(r, limit, fitness))))
+                     for r in results])
 
 
 def _padded(labels: list[tuple[np.ndarray, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -207,6 +234,20 @@ class _Adam:
         return self.lr * mh / (np.sqrt(vh) + 1e-8)
 
 
+def rule_theta(like: ChoiceScorer) -> np.ndarray:
+    """Parameters of ``like``'s shape that score ``U - V``, cost-utility's rule: skip weights 1 on
+    ``utility_claimed`` and -1 on ``cost_relative``, the tanh layer's output weights 0 (its input
+    weights kept, so ``es_params = "all"`` can grow it)."""
+    theta = like.theta.copy()
+    w, _, _, v, _ = like.unflat(theta)
+    w[:] = 0.0
+    w[FEATURES.index("utility_claimed")] = 1.0
+    w[FEATURES.index("cost_relative")] = -1.0
+    v[:] = 0.0
+    theta[-1] = 0.0
+    return theta
+
+
 def _centred_ranks(x: np.ndarray) -> np.ndarray:
     r = np.empty(x.size)
     r[np.argsort(x, kind="stable")] = np.arange(x.size)
@@ -232,7 +273,7 @@ def train(args: ChoiceArgs, log=print) -> dict[str, Any]:
         nc = args.clone_tasks
         teacher = run(_jobs(pool[:nc], args, None, record=True) + _jobs(pool[nc:], args, None)
                       + _jobs(val, args, None, record=True), "cost-utility (baselines, labels)")
-        base = {r["task"]["seed"]: _ticks(r, args.max_steps) for r in teacher}
+        base = {r["task"]["seed"]: r for r in teacher}
         labels = [lab for r in teacher[:nc] for lab in r["labels"]]
         val_labels = [lab for r in teacher[len(pool):] for lab in r["labels"]]
         scorer, losses = fit_clone(labels, args.hidden, args.clone_epochs, args.clone_lr, args.weight_decay, args.seed)
@@ -241,26 +282,38 @@ def train(args: ChoiceArgs, log=print) -> dict[str, Any]:
         log(f"clone: {len(labels)} labels, agreement with cost-utility {clone['train_agreement']:.3f} (train) / "
             f"{clone['val_agreement']:.3f} (validation choices)")
 
-        def validate(theta: np.ndarray, gen: int, transitions: int, episodes: int) -> dict[str, Any]:
-            res = run(_jobs(val, args, theta), f"validation (generation {gen})")
-            sp = _log_speedup(res, base, args.max_steps)
-            row = {"generation": gen, "transitions": transitions, "episodes": episodes,
+        def validate(theta: np.ndarray, gen: int, transitions: int, episodes: int, name: str = "") -> dict[str, Any]:
+            name = name or f"generation {gen}"
+            res = run(_jobs(val, args, theta), f"validation ({name})")
+            sp = _log_speedup(res, base, args.max_steps, args.fitness)
+            t80 = _log_speedup(res, base, args.max_steps, "t80")
+            row = {"name": name, "generation": gen, "transitions": transitions, "episodes": episodes,
                    "val_log_speedup": float(sp.mean()), "val_speedup_geo": float(np.exp(sp.mean())),
+                   "val_t80_speedup_geo": float(np.exp(t80.mean())),
                    "val_reached": int(sum(r["t80"] is not None for r in res)),
                    "val_t80_mean": float(np.mean([_ticks(r, args.max_steps) for r in res])),
                    "val_wins": int((sp > 0).sum()), "val_losses": int((sp < 0).sum())}
             curve.append(row)
-            log(f"generation {gen}: validation speed-up x{row['val_speedup_geo']:.3f} over cost-utility "
+            log(f"{name}: validation speed-up x{row['val_speedup_geo']:.3f} over cost-utility "
+                f"(T80 alone x{row['val_t80_speedup_geo']:.3f}) "
                 f"(wins {row['val_wins']}, losses {row['val_losses']}, reached {row['val_reached']}/{len(val)})")
             return row
 
-        theta = scorer.theta.copy()
+        clone_row = validate(scorer.theta, 0, 0, 0, "clone")
+        best, best_theta = clone_row, scorer.theta.copy()
+        if args.init == "rule":
+            theta = rule_theta(scorer)
+            row = validate(theta, 0, 0, 0, "cost-utility's rule (ES start)")
+            if row["val_log_speedup"] > best["val_log_speedup"]:
+                best, best_theta = row, theta.copy()
+        else:
+            theta = scorer.theta.copy()
+        clone["val_t80_speedup_geo"] = clone_row["val_t80_speedup_geo"]
+        clone["val_speedup_geo"] = clone_row["val_speedup_geo"]
         free = np.arange(theta.size) if args.es_params == "all" else np.arange(len(FEATURES))
         scale = float(np.sqrt(np.mean(theta[free] ** 2))) or 1.0
         sigma = args.sigma * scale
         adam = _Adam(free.size, args.es_lr * scale)
-        best = validate(theta, 0, 0, 0)
-        best_theta = theta.copy()
         transitions = episodes = 0
         train_curve = []
         for gen in tqdm(range(1, args.generations + 1), desc="ES generations", unit="gen"):
@@ -272,7 +325,7 @@ def train(args: ChoiceArgs, log=print) -> dict[str, Any]:
             res = run(jobs, f"generation {gen}")
             transitions += sum(r["decisions"] for r in res)
             episodes += len(res)
-            ret = np.array([_log_speedup(res[k * len(drawn):(k + 1) * len(drawn)], base, args.max_steps).mean()
+            ret = np.array([_log_speedup(res[k * len(drawn):(k + 1) * len(drawn)], base, args.max_steps, args.fitness).mean()
                             for k in range(len(cands))])
             shaped = _centred_ranks(ret)
             grad = ((shaped[: args.es_pairs] - shaped[args.es_pairs:])[:, None] * eps).sum(0) / (2 * args.es_pairs * sigma)
@@ -287,37 +340,47 @@ def train(args: ChoiceArgs, log=print) -> dict[str, Any]:
     kept = ChoiceScorer(args.hidden, FEATURES, best_theta)
     meta = {
         "preset": args.preset, "args": asdict(args), "clone": clone,
-        "rl": {"method": "evolution strategies (antithetic, centred ranks, Adam) on log(T80 cost-utility / T80)",
+        "rl": {"method": "evolution strategies (antithetic, centred ranks, Adam) on the mean log speed-up over "
+                         + ("cost-utility's T80" if args.fitness == "t80" else "cost-utility's ticks to 50/60/70/80 %"),
                "transitions": int(best["transitions"]), "episodes": int(best["episodes"]),
                "transitions_run": int(transitions), "episodes_run": int(episodes),
                "kept_generation": int(best["generation"]),
-               "kept_because": ("the clone scored best on the validation worlds" if best["generation"] == 0 else
-                                f"generation {best['generation']}'s mean beat the clone and every other evaluated "
-                                "generation on the validation worlds")},
+               "start": args.init,
+               "kept": best["name"],
+               "kept_because": (f"{best['name']} scored best on the validation worlds" if best["generation"] == 0 else
+                                f"generation {best['generation']}'s mean beat the clone, the start and every other "
+                                "evaluated generation on the validation worlds")},
         "kept_evaluation": best, "curve": curve, "train_curve": train_curve,
         "validation_tasks": [asdict(t) for t in val], "train_seconds": round(time.time() - start, 1),
     }
     doc = save_scorer(kept, args.out, meta)
-    _plot(curve, train_curve, Path(args.out).with_suffix(".png"))
-    log(f"kept generation {best['generation']} ({best['transitions']} RL transitions): validation speed-up "
+    plot_curve(doc, Path(args.out).with_suffix(".png"))
+    log(f"kept {best['name']} ({best['transitions']} RL transitions): validation speed-up "
         f"x{best['val_speedup_geo']:.3f} over cost-utility -> {args.out}")
     return doc
 
 
-def _plot(curve: list[dict], train_curve: list[dict], path: Path) -> None:
+def plot_curve(doc: dict[str, Any], path: Path) -> None:
+    """The learning curve of a choice policy's metadata ``doc``: speed-up over cost-utility
+    against RL transitions, on the training worlds (the perturbed scorers' mean return) and on
+    the validation worlds (the mean scorer; its T80 alone beside the return's measure)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    if train_curve:
-        ax.plot([r["transitions"] for r in train_curve], [math.exp(r["train_log_speedup_mean"]) for r in train_curve],
-                ".-", alpha=0.5, label="training worlds (perturbed scorers' mean)")
-    ax.plot([r["transitions"] for r in curve], [r["val_speedup_geo"] for r in curve], "o-", label="validation worlds (mean scorer)")
-    ax.axhline(1.0, color="k", lw=0.8, ls="--", label="cost-utility")
+    what = "T80" if doc["args"]["fitness"] == "t80" else "ticks to 50/60/70/80 %"
+    curve = [r for r in doc["curve"] if r["name"] != "clone"]
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    if doc["train_curve"]:
+        ax.plot([r["transitions"] for r in doc["train_curve"]], [math.exp(r["train_log_speedup_mean"]) for r in doc["train_curve"]],
+                ".-", alpha=0.5, label=f"training worlds, {what} (perturbed scorers' mean)")
+    ax.plot([r["transitions"] for r in curve], [r["val_speedup_geo"] for r in curve], "o-", label=f"validation worlds, {what}")
+    ax.plot([r["transitions"] for r in curve], [r["val_t80_speedup_geo"] for r in curve], "s--", label="validation worlds, T80")
+    ax.plot([0], [doc["clone"]["val_t80_speedup_geo"]], "kx", label="cross-entropy clone, T80 (validation)")
+    ax.axhline(1.0, color="k", lw=0.8, ls=":", label="cost-utility")
     ax.set_xlabel("RL transitions (waypoint choices)")
-    ax.set_ylabel("speed-up to 80 % (geometric mean)")
+    ax.set_ylabel("speed-up over cost-utility (geometric mean)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -155,7 +155,7 @@ def _choice_row(preset_name: str) -> str:
             f"(evolution strategies, {a['generations']} generations) | behaviour cloning of cost-utility, {clone['labels']} "
             f"choices, agreement {clone['val_agreement']:.3f} on validation choices | - | {a['es_lr']} x RMS | "
             f"{len(doc['features'])} features per candidate, linear + {doc['hidden']} tanh units, scored per candidate | "
-            f"{doc['train_seconds'] / 60:.0f} min | generation {best['generation']}: x{best['val_speedup_geo']:.3f} the "
+            f"{doc['train_seconds'] / 60:.0f} min | {best['name']}: x{best['val_speedup_geo']:.3f} the "
             f"speed of cost-utility on {len(doc['validation_tasks'])} validation worlds ({rl['kept_because']}) |")
 
 

@@ -116,6 +116,16 @@ def _synthetic_labels(rng, teacher: ChoiceScorer, n: int) -> list:
     return out
 
 
+def test_rule_start_is_cost_utility_exactly():
+    from policies.train_choice import rule_theta
+
+    s = ChoiceScorer(4, theta=np.random.default_rng(8).standard_normal(ChoiceScorer(4).size))
+    rule = s.with_theta(rule_theta(s))
+    f = np.random.default_rng(9).uniform(-1, 3, size=(50, len(FEATURES)))
+    assert np.array_equal(rule.score(f), f[:, U] - f[:, V])
+    assert np.array_equal(rule.unflat()[1], s.unflat()[1])  # the tanh layer's inputs kept for es-params all
+
+
 def test_clone_fit_is_deterministic_and_learns_a_known_rule():
     rng = np.random.default_rng(5)
     teacher = _cost_utility_scorer()
@@ -141,6 +151,21 @@ def test_run_task_counts_choices_and_matches_recording():
     rec = run_task({**job, "theta": None, "record": True})
     assert plain["ticks"] == rec["ticks"] == 80
     assert rec["decisions"] == len(rec["labels"]) > 0
+    assert plain["times"] == rec["times"] and len(plain["times"]) == 4
+    known = [t for t in plain["times"] if t is not None]
+    assert known == sorted(known)  # 50 % comes no later than 60 %, ...
+
+
+def test_log_speedup_compares_the_same_world():
+    from policies.train_choice import _log_speedup
+
+    base = {7: {"task": {"seed": 7}, "times": [10, 20, 40, 80]}}
+    faster = {"task": {"seed": 7}, "times": [5, 10, 20, 40]}
+    never = {"task": {"seed": 7}, "times": [10, 20, 40, None]}
+    assert _log_speedup([faster], base, 160, "t80")[0] == pytest.approx(np.log(2.0))
+    assert _log_speedup([faster], base, 160, "thresholds")[0] == pytest.approx(np.log(2.0))
+    assert _log_speedup([never], base, 160, "t80")[0] == pytest.approx(np.log(0.5))  # the limit stands in
+    assert _log_speedup([never], base, 160, "thresholds")[0] == pytest.approx(np.log(0.5) / 4)
 
 
 def _tiny_args(tmp_path, name: str):
@@ -156,10 +181,11 @@ def test_same_seed_training_gives_identical_weights(tmp_path):
     a = train(_tiny_args(tmp_path, "a.json"), log=lambda s: None)
     b = train(_tiny_args(tmp_path, "b.json"), log=lambda s: None)
     assert a["theta"] == b["theta"] and a["theta_sha256"] == b["theta_sha256"]
-    assert a["curve"] == b["curve"] and [r["generation"] for r in a["curve"]] == [0, 1]
+    assert a["curve"] == b["curve"] and [r["generation"] for r in a["curve"]] == [0, 0, 1]
+    assert [r["name"] for r in a["curve"]][:2] == ["clone", "cost-utility's rule (ES start)"]
     assert a["rl"]["transitions_run"] > 0 and a["rl"]["episodes_run"] == 2
     # what was kept says why, and its transitions are those of the kept generation
-    assert a["rl"]["kept_generation"] in (0, 1)
+    assert a["rl"]["kept"] in [r["name"] for r in a["curve"]]
     assert a["rl"]["transitions"] == (0 if a["rl"]["kept_generation"] == 0 else a["rl"]["transitions_run"])
     assert (tmp_path / "a.png").stat().st_size > 0
     scorer, _ = load_scorer(tmp_path / "a.json")

@@ -1,8 +1,8 @@
 """THE central integration test: same seed and config, lossless radio, lockstep -> the embedded
 and the distributed runtimes give bit-for-bit the same trajectories and the same final maps of
 every robot (3 robots, small preset, 300 ticks), for the classical utility planner, for the learned
-hierarchical policy behind its safety shield (shipped small-preset weights) and for the
-cheapest controller; and a robot's recording replays offline to the same outputs."""
+hierarchical policy behind its safety shield (shipped small-preset weights), for the learned
+candidate choice and for the cheapest controller; and a robot's recording replays offline to the same outputs."""
 
 import pytest
 import zenoh  # noqa: F401  (a hard dependency: a broken install fails here)
@@ -21,7 +21,7 @@ SAME_METRICS = ("t80_s", "t90_s", "coverage", "distance_px", "distance_px_per_ro
 
 
 @pytest.mark.parametrize("planner,record", [("utility", False), ("random", True), ("learned-shield", False),
-                                            ("frontier-learned-nav", False)])
+                                            ("frontier-learned-nav", False), ("learned-choice", False)])
 def test_distributed_lockstep_equals_embedded_bit_for_bit(tmp_path, planner, record):
     sc = small_scenario(n=3, steps=300, planner=planner)
     out = tmp_path / "run"
