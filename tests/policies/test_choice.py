@@ -213,3 +213,36 @@ def test_cli_refuses_bad_arguments_in_one_line(capsys):
     assert main(["train", "choice", "--pool", "3", "--clone-tasks", "5"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "clone-tasks (5) must not exceed pool (3)" in err[0]
+
+
+def test_a_robot_alone_and_in_a_batch_of_20_picks_the_same_waypoint():
+    """Real views of a 20-robot team (utility flying it) at several ticks: the shipped scorer's
+    planner, asked for all 20 at once, picks for each robot what a fresh planner picks when
+    asked for that robot alone."""
+    from policies.choice_episodes import choice_path
+    from sim.spawn import SpawnConfig
+
+    def planner():
+        return choice_controller(PRESET.world, PRESET.episode, scorer).planner
+
+    scorer, _ = load_scorer(choice_path("small"))
+    task = Task(1105, 20, 0.3)
+    ctrl = make_controller("utility", PRESET.world, PRESET.episode)
+    team = EmbeddedTeam(task_grid(PRESET, task), PRESET, 20, ctrl, LosslessCodec(), seed=task.seed,
+                        spawn=SpawnConfig("anywhere"))
+    checked = 0
+    for tick in range(61):
+        view = team.begin_tick()
+        if tick in (20, 60):
+            batch = planner()
+            batch.reset(view.ids)
+            together = batch.choose(view, np.ones(view.n, dtype=bool))
+            for i in range(view.n):
+                alone = planner()
+                alone.reset(view.ids[i:i + 1])
+                one = alone.choose(view.subset(np.array([i])), np.ones(1, dtype=bool))
+                assert np.array_equal(one[0], together[i]), (tick, i)
+                checked += 1
+        accel, targets = ctrl.act(view)
+        team.end_tick(accel, targets)
+    assert checked == 40
