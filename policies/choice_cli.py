@@ -27,7 +27,9 @@ def field_docs(cls: type) -> dict[str, str]:
     for a, b in zip(body, body[1:]):
         if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
                 and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str):
-            out[a.target.id] = " ".join(b.value.value.split())
+            # reST literals read as plain words in a terminal
+            # (and argparse formats help with %, so a literal one is doubled)
+            out[a.target.id] = " ".join(b.value.value.replace("``", "").replace("%", "%%").split())
     return out
 
 

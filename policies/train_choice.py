@@ -59,7 +59,7 @@ class ChoiceArgs:
     preset: str = "small"
     """Preset whose worlds the episodes run in."""
     out: str = "runs/train/choice_small.json"
-    """Where the kept scorer and its metadata go (never the shipped file by default)."""
+    """Where the kept scorer and its metadata go (the shipped file only when named here)."""
     seed: int = 0
     """Seeds the task draws, the scorer's initialisation and the perturbations."""
     hidden: int = 4
