@@ -61,12 +61,14 @@ def _unit_rows(d: np.ndarray) -> np.ndarray:
 
 
 def candidate_features(view: MindView, i: int, targets: np.ndarray, cost: np.ndarray, claims: np.ndarray,
-                       sensing_radius: float, vmax: float, claim_window: int,
+                       sensing_radius: float, vmax: float, claimed: tuple[np.ndarray, np.ndarray, np.ndarray],
                        previous: np.ndarray | None) -> np.ndarray:
     """(S, len(FEATURES)) float64 features of candidates ``targets`` (S, 2) px of batch row ``i``.
 
     ``cost``: (S,) finite path costs px; ``claims``: (m, 2) the targets of stronger claimants
-    (what cost-utility discounts); ``previous``: (2,) this robot's last waypoint or None."""
+    (what cost-utility discounts); ``claimed``: :func:`claimed_targets` of the row (ids,
+    targets, positions of every robot heard from); ``previous``: (2,) this robot's last
+    waypoint or None."""
     rs = float(sensing_radius)
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
     cost = np.asarray(cost, dtype=np.float64).reshape(-1)
@@ -84,7 +86,7 @@ def candidate_features(view: MindView, i: int, targets: np.ndarray, cost: np.nda
     out[:, 3] = cost / (4.0 * rs)
     out[:, 4] = unexplored_fraction_packed(view.fused_exp[i], view.shape, targets, 2.0 * rs)
     out[:, 5] = _unit_rows(targets - pos) @ (np.asarray(view.vel[i], dtype=np.float64) / float(vmax))
-    ids, announced, peer_pos = claimed_targets(view, i, claim_window)
+    _, announced, peer_pos = claimed
     others = peer_pos
     if view.sensed is not None:
         sensed = view.sensed.position[i][view.sensed.ids[i] >= 0]
@@ -179,8 +181,9 @@ class ChoicePlanner(UtilityPlanner):
 
     def scores(self, view: MindView, i: int, scene: Scene, targets: np.ndarray, cost: np.ndarray) -> np.ndarray:
         rid = int(view.ids[i])
-        feats = candidate_features(view, i, targets, cost, self.active_claims(view, i), self.params.sensing_radius,
-                                   self.vmax, self.uparams.claim_window, self._previous.get(rid))
+        claimed = claimed_targets(view, i, self.uparams.claim_window)
+        feats = candidate_features(view, i, targets, cost, self.active_claims(view, i, claimed), self.params.sensing_radius,
+                                   self.vmax, claimed, self._previous.get(rid))
         if self.record is not None:
             teacher = super().scores(view, i, scene, targets, cost)
             k = int(np.lexsort((np.arange(targets.shape[0]), cost, -teacher))[0])

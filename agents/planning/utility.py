@@ -168,10 +168,12 @@ class UtilityPlanner(FrontierPlannerBase):
             raise ValueError(f"utility must be 'unit' or 'area', got {self.uparams.utility!r}")
         super().__init__(self.uparams.frontier)
 
-    def active_claims(self, view: MindView, i: int) -> np.ndarray:
-        """Claimed targets (m, 2) that count against batch row ``i`` (see module docstring)."""
+    def active_claims(self, view: MindView, i: int,
+                      claimed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Claimed targets (m, 2) that count against batch row ``i`` (see module docstring);
+        ``claimed``: :func:`claimed_targets` of that row when the caller has it already."""
         me = int(view.ids[i])
-        ids, tgt, pos = claimed_targets(view, i, self.uparams.claim_window)
+        ids, tgt, pos = claimed if claimed is not None else claimed_targets(view, i, self.uparams.claim_window)
         if ids.size == 0:
             return np.zeros((0, 2))
         theirs = np.hypot(*(pos - tgt).T)
